@@ -1,0 +1,45 @@
+# Two commands on a fresh clone:  `make demo`  and  `make test`.
+# Python >= 3.12 is found through pyenv's .python-version (or PYTHON=...); uv (pinned) is
+# installed from PyPI into .tools/, the locked environment (uv.lock) into .venv/.
+
+PYTHON ?= $(shell command -v python3.12 2>/dev/null || ls -d $$HOME/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | tail -n 1 || echo python3)
+UV_VERSION := 0.13.13
+UV := .tools/bin/uv
+export UV_PYTHON_DOWNLOADS := never
+export UV_PYTHON := $(PYTHON)
+JOBS ?= 2
+OUT ?= runs/demo
+
+.PHONY: demo test test-slow test-all lint bench clean env
+
+$(UV):
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else "probgrasp needs Python >= 3.12; set PYTHON=/path/to/python3.12")'
+	$(PYTHON) -m venv .tools
+	.tools/bin/pip install --quiet --disable-pip-version-check uv==$(UV_VERSION)
+
+.venv/.synced: uv.lock pyproject.toml | $(UV)
+	$(UV) sync --frozen
+	@touch $@
+
+env: .venv/.synced
+
+demo: .venv/.synced
+	.venv/bin/probgrasp demo --out $(OUT) --force
+
+test: .venv/.synced
+	.venv/bin/python -m pytest -n $(JOBS) -m "not slow"
+
+test-slow: .venv/.synced
+	.venv/bin/python -m pytest -n $(JOBS) -m slow
+
+test-all: .venv/.synced
+	.venv/bin/python -m pytest -n $(JOBS)
+
+lint: .venv/.synced
+	.venv/bin/ruff check .
+
+bench: .venv/.synced
+	.venv/bin/python -m benchmarks.run
+
+clean:
+	rm -rf .venv .tools runs .pytest_cache

@@ -1,0 +1,153 @@
+"""The belief type every engine returns, the engine interface, and weighted statistics.
+
+A :class:`Belief` is a set of particles of the object attributes ``O`` with a leading
+``(chain, draw)`` layout shared by every engine:
+
+* weighted particle sets (particle filter, SMC, grid samples): one row per independent
+  replicate, ``log_weights`` normalised within each row;
+* MCMC (NUTS): one row per chain, uniform ``log_weights``.
+
+Engines implement :class:`Engine`; the closed grasp loop (``inference.loop``) and the
+comparison (``inference.comparison``) talk to engines only through it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.special import logsumexp
+
+from models.observations import Observations
+
+__all__ = [
+    "Belief",
+    "Engine",
+    "weighted_mean",
+    "weighted_sd",
+    "belief_summary",
+    "flat_particles",
+    "normalise_log_weights",
+    "ess_from_log_weights",
+    "stack_params",
+    "unstack_params",
+]
+
+
+class Belief(NamedTuple):
+    """Samples or weighted particles of ``O``; every array has leading shape ``(C, D)``."""
+
+    particles: dict  # site name -> (C, D) array
+    log_weights: jax.Array  # (C, D), logsumexp over D is 0 for each chain
+    log_evidence: jax.Array  # (C,) running log p(T_1:t) estimate; NaN-free, 0 if not estimated
+    has_evidence: bool  # static: whether the engine estimates the evidence
+    collapsed: jax.Array  # (C,) bool: the last update saw weight collapse (and recovered)
+
+    @property
+    def shape(self):
+        return self.log_weights.shape
+
+    @classmethod
+    def from_weighted(cls, particles, log_weights, log_evidence=0.0, collapsed=False,
+                      has_evidence=True) -> Belief:
+        """One weighted particle set ``(N,)`` as a single-chain belief."""
+        return cls(
+            particles={k: v[None] for k, v in particles.items()},
+            log_weights=normalise_log_weights(log_weights)[None],
+            log_evidence=jnp.reshape(jnp.asarray(log_evidence, jnp.float32), (1,)),
+            has_evidence=has_evidence,
+            collapsed=jnp.reshape(jnp.asarray(collapsed), (1,)),
+        )
+
+    @classmethod
+    def from_draws(cls, draws) -> Belief:
+        """Equally weighted MCMC draws ``site -> (C, D)``."""
+        shape = next(iter(draws.values())).shape[:2]
+        return cls(
+            particles=dict(draws),
+            log_weights=jnp.full(shape, -jnp.log(shape[1])),
+            log_evidence=jnp.zeros(shape[:1]),
+            has_evidence=False,
+            collapsed=jnp.zeros(shape[:1], bool),
+        )
+
+
+class Engine(Protocol):
+    """A belief-update engine: the interface of the closed loop and the comparison.
+
+    ``obs`` always holds the whole history; the newest attempt is slot ``obs.count - 1``.
+    Engines with ``jittable = True`` can be traced (``jit``, ``vmap`` over episodes, ``scan``
+    over attempts); the others (NUTS through ``numpyro.infer.MCMC``) are driven eagerly.
+    """
+
+    name: str
+    jittable: bool
+
+    def init(self, rng_key) -> Any: ...
+
+    def update(self, rng_key, state, obs: Observations) -> tuple[Any, Any]: ...
+
+    def belief(self, state) -> Belief: ...
+
+
+# --- statistics -------------------------------------------------------------------------
+
+
+def normalise_log_weights(log_weights, axis=-1):
+    """Log weights that sum to one along ``axis``; all ``-inf`` becomes uniform (never NaN)."""
+    lw = jnp.asarray(log_weights)
+    lw = jnp.where(jnp.isnan(lw), -jnp.inf, lw)
+    total = logsumexp(lw, axis=axis, keepdims=True)
+    n = lw.shape[axis]
+    ok = jnp.isfinite(total)
+    return jnp.where(ok, lw - jnp.where(ok, total, 0.0), -jnp.log(n))
+
+
+def ess_from_log_weights(log_weights, axis=-1):
+    """Kish effective sample size ``1 / sum w^2`` of normalised weights, in ``[1, N]``."""
+    lw = normalise_log_weights(log_weights, axis)
+    return jnp.exp(-logsumexp(2 * lw, axis=axis))
+
+
+def flat_particles(belief: Belief):
+    """All chains pooled: ``(particles (M,), log_weights (M,))`` normalised over ``M = C*D``."""
+    c, d = belief.shape
+    parts = {k: jnp.reshape(v, (c * d,) + v.shape[2:]) for k, v in belief.particles.items()}
+    return parts, jnp.reshape(belief.log_weights, (c * d,)) - jnp.log(c)
+
+
+def stack_params(params: dict, sites) -> jax.Array:
+    """Site dict -> array ``(..., len(sites))``."""
+    return jnp.stack([params[s] for s in sites], -1)
+
+
+def unstack_params(x, sites) -> dict:
+    """Array ``(..., len(sites))`` -> site dict."""
+    return {s: x[..., i] for i, s in enumerate(sites)}
+
+
+def weighted_mean(x, log_weights):
+    w = jnp.exp(normalise_log_weights(log_weights))
+    return jnp.sum(w * x, -1)
+
+
+def weighted_sd(x, log_weights):
+    w = jnp.exp(normalise_log_weights(log_weights))
+    m = jnp.sum(w * x, -1, keepdims=True)
+    return jnp.sqrt(jnp.maximum(jnp.sum(w * jnp.square(x - m), -1), 0.0))
+
+
+def belief_summary(belief: Belief) -> dict:
+    """Pooled weighted mean and sd per site, mass of ``theta0 > 0``, ESS, evidence."""
+    parts, lw = flat_particles(belief)
+    out = {
+        "mean": {k: weighted_mean(v, lw) for k, v in parts.items()},
+        "sd": {k: weighted_sd(v, lw) for k, v in parts.items()},
+        "ess": ess_from_log_weights(lw),
+        "log_evidence": jnp.mean(belief.log_evidence),
+        "collapsed": jnp.any(belief.collapsed),
+    }
+    if "theta0" in parts:
+        out["mass_theta0_positive"] = jnp.sum(jnp.exp(lw) * (parts["theta0"] > 0))
+    return out

@@ -1,0 +1,28 @@
+"""Declarative NumPyro models of the paper's Section III: prior, P(T|G,O), P(S|G,O)."""
+
+from models.grasp_model import (
+    PAPER_MODEL,
+    GraspModel,
+    ObjectState,
+    joint_model,
+    latent_sites,
+    log_joint,
+    log_joint_fn,
+    object_from_params,
+    object_prior,
+    stability_log_prob,
+    stability_model,
+    stability_prob_fn,
+    tactile_model,
+)
+from models.observations import MeasurementError, Observations
+from models.registry import available_models, get_model, register
+from models.scenario import Scenario, ScenarioError, load_scenario
+
+__all__ = [
+    "PAPER_MODEL", "GraspModel", "ObjectState", "joint_model", "latent_sites", "log_joint",
+    "log_joint_fn", "object_from_params", "object_prior", "stability_log_prob",
+    "stability_model", "stability_prob_fn", "tactile_model", "MeasurementError",
+    "Observations", "available_models", "get_model", "register", "Scenario", "ScenarioError",
+    "load_scenario",
+]

@@ -1,0 +1,216 @@
+"""The paper's two probabilistic models (Sec. III, Fig. 3) as declarative NumPyro functions.
+
+A :class:`GraspModel` bundles three NumPyro functions:
+
+``object_prior(scenario) -> ObjectState``
+    samples the object attributes ``O`` (sites ``x0``, ``y0``, ``theta0`` in degrees; the
+    unknown-size model adds ``length`` and ``width``).
+``tactile_model(scenario, obj, obs)``
+    ``P(T|G,O)``: per attempt (``plate("attempt")``) and finger (``plate("finger")``), a touch
+    flag and a contact distance around the simulated ``d*(G, O)``.
+``stability_model(scenario, obj, grasp, outcome=None, mask=None)``
+    ``P(S|G,O)``: ``S ~ Bernoulli(p(G, O))``; observed when outcomes are known.
+
+:func:`joint_model` composes them; it is the single model every engine uses (PF weights, NUTS,
+SMC, grid).  Treatment of misses (beyond the paper): the touch flag ``touched`` is observed for
+every finger, ``Bernoulli(1 - eps)`` when the geometry predicts a contact and ``Bernoulli(eps)``
+when it predicts a miss (``eps = sensor.contact_error``); the distance is scored only for fingers
+that reported a contact, since a missed finger's reading is its end of stroke (0) and carries no
+further information.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpyro
+import numpyro.distributions as dist
+from numpyro import handlers
+from numpyro.infer.util import log_density
+
+from models.observations import Observations
+from models.scenario import Scenario
+from sim.contact import contact
+from sim.geometry import relative_pose
+
+__all__ = [
+    "ObjectState",
+    "GraspModel",
+    "object_prior",
+    "tactile_model",
+    "stability_model",
+    "gaussian_stability_prob",
+    "joint_model",
+    "PAPER_MODEL",
+    "log_joint",
+    "log_joint_fn",
+    "stability_log_prob",
+    "stability_prob_fn",
+    "latent_sites",
+    "object_from_params",
+]
+
+POSE_SITES = ("x0", "y0", "theta0")
+
+
+class ObjectState(NamedTuple):
+    """Object attributes ``O``: world pose ``(x0, y0, theta0)`` and the shape at that pose."""
+
+    pose: jax.Array
+    shape: object
+
+
+# --- the paper's components --------------------------------------------------------------
+
+
+def object_prior(scenario: Scenario) -> ObjectState:
+    """``O ~ N(mean, sigma_init^2)`` per axis (Alg. 1 line 1)."""
+    mu, sd = scenario.prior.mean, scenario.prior.sigma_init
+    x0 = numpyro.sample("x0", dist.Normal(mu[0], sd[0]))
+    y0 = numpyro.sample("y0", dist.Normal(mu[1], sd[1]))
+    theta0 = numpyro.sample("theta0", dist.Normal(mu[2], sd[2]))
+    return ObjectState(jnp.stack([x0, y0, theta0], -1), scenario.shape)
+
+
+def _touch_and_distance(scenario, obj, obs, distance_dist):
+    """Shared body of the tactile models: touch flags and scored distances in the plates."""
+    c = contact(obj.shape, scenario.gripper_model, obs.grasp, obj.pose[..., None, :])
+    eps = scenario.sensor.contact_error
+    p_touch = jnp.where(c.touched, 1.0 - eps, eps)
+    n_attempts = obs.mask.shape[-1]
+    with numpyro.plate("attempt", n_attempts, dim=-2), numpyro.plate("finger", 2, dim=-1):
+        with handlers.mask(mask=obs.mask[..., None]):
+            touched = numpyro.sample(
+                "touched", dist.Bernoulli(probs=p_touch), obs=_maybe(obs.touched, float)
+            )
+            scored = obs.mask[..., None] & (touched > 0.5)
+            with handlers.mask(mask=scored):
+                d = numpyro.sample("distance", distance_dist(c.distance), obs=obs.distance)
+    numpyro.deterministic("d_star", c.distance)
+    return d, touched
+
+
+def _maybe(x, dtype):
+    return None if x is None else jnp.asarray(x, dtype)
+
+
+def tactile_model(scenario: Scenario, obj: ObjectState, obs: Observations):
+    """``P(T|G,O)``: ``d ~ Normal(d*(G,O), noise_sd)`` per touching finger (Fig. 3a)."""
+    sd = scenario.sensor.noise_sd
+    return _touch_and_distance(scenario, obj, obs, lambda d_star: dist.Normal(d_star, sd))
+
+
+def gaussian_stability_prob(scenario: Scenario, obj: ObjectState, grasp):
+    """Factorised ``P(S|x,x0) P(S|y,y0) P(S|theta,theta0)`` with Gaussian bumps (Fig. 3b).
+
+    Returns the log-probability of a stable grasp; the argument is the gripper pose in the
+    object frame (angle wrapped with the 180-degree grasp symmetry).
+    """
+    rel = relative_pose(grasp, obj.pose)
+    widths = jnp.asarray(scenario.stability.widths)
+    return -0.5 * jnp.sum(jnp.square(rel / widths), -1)
+
+
+def _bernoulli_from_logp(logp):
+    # probs kept inside (0, 1) so an observed failure at a perfect pose stays finite
+    p = jnp.clip(jnp.exp(logp), 1e-6, 1 - 1e-6)
+    return dist.Bernoulli(probs=p)
+
+
+def stability_model(scenario: Scenario, obj: ObjectState, grasp, outcome=None, mask=None,
+                    log_prob_fn: Callable = gaussian_stability_prob):
+    """``S ~ Bernoulli(P(S|G,O))``; ``grasp`` is ``(..., 3)``, one ``S`` per grasp."""
+    logp = log_prob_fn(scenario, obj, grasp)
+    with handlers.mask(mask=True if mask is None else mask):
+        return numpyro.sample("stable", _bernoulli_from_logp(logp), obs=outcome)
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspModel:
+    """A named grasp model: the three NumPyro components plus documentation.
+
+    To define an alternative model, write one NumPyro function for the component you change
+    and ``dataclasses.replace(PAPER_MODEL, name=..., tactile_model=...)``; register it with
+    :func:`models.registry.register`.
+    """
+
+    name: str
+    description: str
+    object_prior: Callable = object_prior
+    tactile_model: Callable = tactile_model
+    stability_log_prob: Callable = gaussian_stability_prob
+
+    def latent_sites(self, scenario: Scenario) -> tuple[str, ...]:
+        return latent_sites(self, scenario)
+
+
+PAPER_MODEL = GraspModel(
+    "paper", "The paper's models: Gaussian contact noise, factorised Gaussian stability."
+)
+
+
+def joint_model(model: GraspModel, scenario: Scenario, obs: Observations):
+    """Prior x tactile likelihood over all recorded attempts x observed stability outcomes."""
+    obj = model.object_prior(scenario)
+    model.tactile_model(scenario, obj, obs)
+    if obs.outcome is not None:
+        with numpyro.plate("outcome", obs.mask.shape[-1]):
+            stability_model(
+                scenario, obj, obs.grasp, outcome=obs.outcome, mask=obs.outcome_mask,
+                log_prob_fn=model.stability_log_prob,
+            )
+    return obj
+
+
+# --- evaluation helpers used by every engine -------------------------------------------------
+
+
+def latent_sites(model: GraspModel, scenario: Scenario) -> tuple[str, ...]:
+    """Names of the latent sample sites of ``model.object_prior``, in model order."""
+    tr = handlers.trace(handlers.seed(model.object_prior, 0)).get_trace(scenario)
+    return tuple(k for k, v in tr.items() if v["type"] == "sample" and not v["is_observed"])
+
+
+def object_from_params(model: GraspModel, scenario: Scenario, params: dict) -> ObjectState:
+    """The ``ObjectState`` the prior produces when its sites take the values ``params``."""
+    return handlers.substitute(handlers.seed(model.object_prior, 0), data=params)(scenario)
+
+
+def log_joint(model: GraspModel, scenario: Scenario, params: dict, obs: Observations):
+    """``log p(O = params, T_obs)`` of :func:`joint_model` for one particle (vmap for many)."""
+    lp, _ = log_density(joint_model, (model, scenario, obs), {}, params)
+    return lp
+
+
+def log_joint_fn(model: GraspModel, scenario: Scenario):
+    """``fn(params, obs) -> log p`` with model and scenario closed over (jit/vmap-friendly)."""
+
+    def fn(params, obs):
+        return log_joint(model, scenario, params, obs)
+
+    return fn
+
+
+def stability_log_prob(model: GraspModel, scenario: Scenario, params: dict, grasp):
+    """``log P(S=1 | G=grasp, O=params)``, read off the NumPyro stability model's ``stable`` site."""
+
+    def query(scenario, grasp):
+        obj = model.object_prior(scenario)
+        stability_model(scenario, obj, grasp, log_prob_fn=model.stability_log_prob)
+
+    seeded = handlers.seed(handlers.substitute(query, data=params), 0)
+    site = handlers.trace(seeded).get_trace(scenario, grasp)["stable"]
+    return site["fn"].log_prob(jnp.ones_like(site["value"]))
+
+
+def stability_prob_fn(model: GraspModel, scenario: Scenario):
+    """``fn(params, grasp) -> P(S=1|G,O)`` for one particle and one grasp ``(3,)``."""
+
+    def fn(params, grasp):
+        return jnp.exp(stability_log_prob(model, scenario, params, grasp))
+
+    return fn

@@ -1,0 +1,128 @@
+"""Measurement history as a fixed-capacity buffer.
+
+Every engine receives the whole history ``(G_1:t, T_1:t)`` as one :class:`Observations`
+pytree of constant shape ``(capacity, ...)`` with a boolean ``mask`` marking the attempts made
+so far, so appending an attempt changes only array *values*: nothing recompiles.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Observations", "MeasurementError", "check_measurement"]
+
+
+class MeasurementError(ValueError):
+    """A measurement passed through the Python API is malformed (shape, NaN, negative ...)."""
+
+
+class Observations(NamedTuple):
+    """Grasp attempts ``G_t`` and tactile readings ``T_t``; leading axis = attempt slot."""
+
+    grasp: jax.Array  # (A, 3) world gripper pose (x, y, theta_deg)
+    distance: jax.Array  # (A, 2) measured contact distances d1, d2 (0 on a miss)
+    touched: jax.Array  # (A, 2) bool: the finger reported a contact
+    mask: jax.Array  # (A,) bool: slot holds a real attempt
+    outcome: jax.Array  # (A,) float: observed stability outcome S (0/1) where known
+    outcome_mask: jax.Array  # (A,) bool: S was observed for this attempt
+
+    @property
+    def capacity(self) -> int:
+        return self.mask.shape[-1]
+
+    @property
+    def count(self):
+        """Number of attempts recorded (traced-friendly)."""
+        return jnp.sum(self.mask, axis=-1)
+
+    @classmethod
+    def empty(cls, capacity: int, dtype=None) -> Observations:
+        dtype = dtype or jnp.zeros(()).dtype
+        return cls(
+            grasp=jnp.zeros((capacity, 3), dtype),
+            distance=jnp.zeros((capacity, 2), dtype),
+            touched=jnp.zeros((capacity, 2), bool),
+            mask=jnp.zeros((capacity,), bool),
+            outcome=jnp.zeros((capacity,), dtype),
+            outcome_mask=jnp.zeros((capacity,), bool),
+        )
+
+    @classmethod
+    def from_arrays(cls, grasp, distance, touched, capacity: int | None = None) -> Observations:
+        """Build a buffer from ``(t, 3)``, ``(t, 2)``, ``(t, 2)`` arrays, validating them."""
+        grasp = np.asarray(grasp, dtype=float).reshape(-1, 3) if np.size(grasp) else np.zeros((0, 3))
+        distance = np.asarray(distance, dtype=float)
+        touched = np.asarray(touched)
+        t = grasp.shape[0]
+        capacity = t if capacity is None else capacity
+        if t > capacity:
+            raise MeasurementError(f"observations: {t} attempts exceed the capacity {capacity}")
+        obs = cls.empty(capacity)
+        for i in range(t):
+            obs = obs.append(grasp[i], distance[i], touched[i])
+        return obs
+
+    def append(self, grasp, distance, touched, *, check: bool = True) -> Observations:
+        """Record one attempt in the first free slot (jittable when ``check=False``).
+
+        Appending past capacity leaves the buffer unchanged under ``jit``; in eager use it
+        raises :class:`MeasurementError`.
+        """
+        if check:
+            grasp, distance, touched = check_measurement(grasp, distance, touched)
+            if int(self.count) >= self.capacity:
+                raise MeasurementError(
+                    f"observations: buffer full ({self.capacity} attempts); raise loop.max_attempts"
+                )
+        i = self.count
+        ok = i < self.capacity
+        j = jnp.minimum(i, self.capacity - 1)
+        return self._replace(
+            grasp=jnp.where(ok, self.grasp.at[j].set(grasp), self.grasp),
+            distance=jnp.where(ok, self.distance.at[j].set(distance), self.distance),
+            touched=jnp.where(ok, self.touched.at[j].set(touched), self.touched),
+            mask=jnp.where(ok, self.mask.at[j].set(True), self.mask),
+        )
+
+    def with_outcome(self, index, stable) -> Observations:
+        """Record an observed stability outcome ``S`` for attempt ``index``."""
+        return self._replace(
+            outcome=self.outcome.at[index].set(jnp.asarray(stable, self.outcome.dtype)),
+            outcome_mask=self.outcome_mask.at[index].set(True),
+        )
+
+    def upto(self, t) -> Observations:
+        """The same buffer with only the first ``t`` attempts marked present."""
+        keep = jnp.arange(self.capacity) < t
+        return self._replace(mask=self.mask & keep, outcome_mask=self.outcome_mask & keep)
+
+    def only(self, t) -> Observations:
+        """The same buffer with only attempt ``t`` marked present (one likelihood term)."""
+        keep = jnp.arange(self.capacity) == t
+        return self._replace(mask=self.mask & keep, outcome_mask=self.outcome_mask & keep)
+
+
+def check_measurement(grasp, distance, touched):
+    """Validate one attempt at the Python boundary; raise :class:`MeasurementError`."""
+    grasp = np.asarray(grasp, dtype=float)
+    distance = np.asarray(distance, dtype=float)
+    touched = np.asarray(touched)
+    if grasp.shape != (3,):
+        raise MeasurementError(f"grasp: expected shape (3,) (x, y, theta), got {grasp.shape}")
+    if distance.shape != (2,):
+        raise MeasurementError(f"distance: expected shape (2,) (d1, d2), got {distance.shape}")
+    if touched.shape != (2,):
+        raise MeasurementError(f"touched: expected shape (2,), got {touched.shape}")
+    if not np.all(np.isfinite(grasp)):
+        raise MeasurementError(f"grasp: must be finite, got {grasp.tolist()}")
+    if not np.all(np.isfinite(distance)):
+        raise MeasurementError(f"distance: must be finite, got {distance.tolist()}")
+    if np.any(distance < 0):
+        raise MeasurementError(f"distance: must be >= 0, got {distance.tolist()}")
+    if touched.dtype != bool and not np.all(np.isin(touched, (0, 1))):
+        raise MeasurementError(f"touched: must be booleans, got {touched.tolist()}")
+    return jnp.asarray(grasp), jnp.asarray(distance), jnp.asarray(touched.astype(bool))

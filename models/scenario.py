@@ -1,0 +1,378 @@
+"""The scenario: every number of one experiment, frozen, validated, TOML round-trippable.
+
+A scenario is a tree of frozen dataclasses (hashable, so it can be closed over by ``jit`` as
+static configuration).  ``Scenario.from_toml`` / ``to_toml`` read and write it; every value is
+checked at load time and a :class:`ScenarioError` names the offending field
+(``sensor.noise_sd``), so nothing invalid reaches the numerics.
+
+Numbers the paper gives are used as given; the others are our choices, each documented in the
+field's ``doc`` metadata and in ``scenarios/paper.toml`` (see ``PAPER_NOTES``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tomli_w
+
+__all__ = [
+    "ScenarioError",
+    "Scenario",
+    "ObjectSpec",
+    "GripperSpec",
+    "PriorSpec",
+    "SensorSpec",
+    "StabilitySpec",
+    "FilterSpec",
+    "PlannerSpec",
+    "LoopSpec",
+    "SMCSpec",
+    "NUTSSpec",
+    "builtin_scenarios",
+    "load_scenario",
+]
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario value; the message starts with the dotted field name."""
+
+
+def _f(default, *, check=None, doc="", n=None):
+    """A scenario field with a validity check (``pos``, ``nonneg``, ``prob``, ``int>=1`` ...)."""
+    factory = (lambda: default) if isinstance(default, tuple) else None
+    kw = {"default_factory": factory} if factory else {"default": default}
+    return field(metadata={"check": check, "doc": doc, "n": n}, **kw)
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    shape: str = _f("rectangle", check=("rectangle", "polygon"), doc="object shape kind")
+    length: float = _f(6.0, check="pos", doc="rectangle side along the object x axis (paper)")
+    width: float = _f(2.0, check="pos", doc="rectangle side along the object y axis (paper)")
+    vertices: tuple = _f((), doc="polygon vertices [[x, y], ...] (shape = 'polygon' only)")
+    true_pose: tuple = _f(
+        (0.0, -0.3, -15.0), n=3, doc="true (x0, y0, theta0_deg) of the object (paper Sec. IV-2)"
+    )
+
+
+@dataclass(frozen=True)
+class GripperSpec:
+    finger_width: float = _f(
+        1.0, check="pos", doc="finger width l_finger; not given by the paper. 1.0 makes |phi| "
+        "visible in d1 + d2 through the (w/2)|tan phi| term"
+    )
+    max_opening: float = _f(
+        4.0, check="pos", doc="finger start distance from the centre; not given by the paper. "
+        "Above the rectangle's half-diagonal (3.16) so centred grasps are never invalid"
+    )
+
+
+@dataclass(frozen=True)
+class PriorSpec:
+    mean: tuple = _f((0.0, 0.0, 0.0), n=3, doc="prior mean of the object pose (nominal frame)")
+    sigma_init: tuple = _f((0.3, 0.3, 6.0), check="pos", n=3, doc="prior sd per axis (paper)")
+    size_sd: tuple = _f(
+        (0.3, 0.2), check="pos", n=2, doc="prior sd of (length, width), unknown-size model only"
+    )
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    noise_sd: float = _f(
+        0.05, check="pos", doc="sd of the contact-distance noise (Fig. 3a; not given by the "
+        "paper). 0.05 separates the theta0 = 0 and |theta0| = 15 hypotheses by ~5 sd"
+    )
+    contact_error: float = _f(
+        0.01, check="prob_open", doc="probability that the touch flag is wrong (a contact "
+        "reported as a miss or vice versa); keeps every likelihood finite"
+    )
+    student_df: float = _f(4.0, check="pos", doc="degrees of freedom, Student-t model only")
+
+
+@dataclass(frozen=True)
+class StabilitySpec:
+    widths: tuple = _f(
+        (0.5, 0.15, 6.0), check="pos", n=3, doc="per-axis sd of P(S|G,O) = prod exp(-r^2/2s^2) "
+        "(Fig. 3b; not given by the paper). Wide in x (x0 cannot be observed), narrow in y and "
+        "theta so the first, uncorrected grasp is unstable"
+    )
+    softness: tuple = _f(
+        (0.1, 0.03, 1.5), check="pos", n=3, doc="logistic-plateau model only: edge softness"
+    )
+    threshold: float = _f(0.5, check="prob_open", doc="stop when P(S) exceeds this (paper)")
+
+
+@dataclass(frozen=True)
+class FilterSpec:
+    n_particles: int = _f(2000, check="int>=1", doc="particles of the object belief O1")
+    sigma_1: tuple = _f((0.02, 0.02, 2.0), check="pos", n=3, doc="Alg. 1 jitter sd (paper)")
+    resampler: str = _f(
+        "systematic", check=("systematic", "stratified", "multinomial", "residual"),
+        doc="resampling scheme",
+    )
+    ess_threshold: float = _f(0.5, check="prob", doc="Bayes mode: resample when ESS < this * N")
+    max_iterations: int = _f(20, check="int>=1", doc="Alg. 1 inner loop cap")
+    convergence_tol: float = _f(
+        0.1, check="pos", doc="Alg. 1 converged when the mean moves < tol * sigma_1 per axis"
+    )
+    rejuvenation_steps: int = _f(5, check="int>=0", doc="Bayes mode: MCMC moves per update")
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    n_particles: int = _f(500, check="int>=1", doc="particles of the motion set G1 (Alg. 2)")
+    spread: float = _f(5.0, check="pos", doc="G1 ~ N(0, spread * sigma_O^2) (paper: 5)")
+    sigma_2_factor: float = _f(0.2, check="pos", doc="sigma_2 = factor * sigma_init (paper)")
+    max_iterations: int = _f(20, check="int>=1", doc="Alg. 2 loop cap")
+    convergence_tol: float = _f(1e-3, check="pos", doc="Alg. 2 stops when best P(S) gains < tol")
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    max_attempts: int = _f(6, check="int>=1", doc="attempt cap of the closed loop (Fig. 2)")
+
+
+@dataclass(frozen=True)
+class SMCSpec:
+    n_particles: int = _f(2000, check="int>=1", doc="tempered SMC population")
+    mcmc_steps: int = _f(5, check="int>=1", doc="random-walk Metropolis moves per tempering step")
+    target_ess: float = _f(0.5, check="prob_open", doc="adaptive tempering: ESS kept per step")
+    target_acceptance: float = _f(0.3, check="prob_open", doc="proposal scale adaptation target")
+    kernel: str = _f("rmh", check=("rmh", "hmc"), doc="inner MCMC kernel")
+
+
+@dataclass(frozen=True)
+class NUTSSpec:
+    chains: int = _f(4, check="int>=1", doc="chains, run in parallel on the host devices")
+    warmup: int = _f(500, check="int>=1", doc="warm-up iterations per chain")
+    samples: int = _f(500, check="int>=1", doc="kept draws per chain")
+    target_accept: float = _f(0.8, check="prob_open", doc="dual-averaging target")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """All numbers of one experiment.  ``Scenario()`` is the paper's scenario."""
+
+    name: str = _f("paper", doc="scenario name")
+    description: str = _f(
+        "The paper's Section IV demonstration: a 6 x 2 rectangle at (0, -0.3, -15).",
+        doc="free text",
+    )
+    model: str = _f("paper", doc="name of the grasp model in models.registry")
+    seed: int = _f(0, check="int>=0", doc="root PRNG seed")
+    offline_grasps: tuple = _f(
+        (), doc="fixed grasp sequence [[x, y, theta], ...] for offline comparisons"
+    )
+    object: ObjectSpec = field(default_factory=ObjectSpec)
+    gripper: GripperSpec = field(default_factory=GripperSpec)
+    prior: PriorSpec = field(default_factory=PriorSpec)
+    sensor: SensorSpec = field(default_factory=SensorSpec)
+    stability: StabilitySpec = field(default_factory=StabilitySpec)
+    filter: FilterSpec = field(default_factory=FilterSpec)
+    planner: PlannerSpec = field(default_factory=PlannerSpec)
+    loop: LoopSpec = field(default_factory=LoopSpec)
+    smc: SMCSpec = field(default_factory=SMCSpec)
+    nuts: NUTSSpec = field(default_factory=NUTSSpec)
+
+    def __post_init__(self):
+        _validate(self, "")
+        if self.object.shape == "polygon" and len(self.object.vertices) < 3:
+            raise ScenarioError("object.vertices: a polygon needs at least 3 vertices")
+        from models.registry import available_models
+
+        if self.model not in available_models():
+            raise ScenarioError(
+                f"model: unknown model {self.model!r}; available: {', '.join(available_models())}"
+            )
+        for i, g in enumerate(self.offline_grasps):
+            if len(g) != 3:
+                raise ScenarioError(f"offline_grasps[{i}]: expected [x, y, theta], got {g!r}")
+
+    # -- derived objects -------------------------------------------------------------
+    @property
+    def shape(self):
+        """The ``sim`` shape object of this scenario."""
+        from sim.shapes import ConvexPolygon, Rectangle
+
+        if self.object.shape == "polygon":
+            return ConvexPolygon(self.object.vertices)
+        return Rectangle(self.object.length, self.object.width)
+
+    @property
+    def gripper_model(self):
+        from sim.shapes import ParallelJawGripper
+
+        return ParallelJawGripper(self.gripper.finger_width, self.gripper.max_opening)
+
+    @property
+    def sigma_2(self):
+        """Alg. 2 jitter ``sigma_2 = 0.2 sigma_init`` (paper)."""
+        return tuple(self.planner.sigma_2_factor * s for s in self.prior.sigma_init)
+
+    # -- TOML --------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return _to_plain(self)
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(self.to_dict())
+
+    def save(self, path) -> None:
+        Path(path).write_text(self.to_toml())
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Scenario:
+        return _from_plain(cls, data, "")
+
+    @classmethod
+    def from_toml(cls, text: str) -> Scenario:
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ScenarioError(f"scenario file is not valid TOML: {e}") from None
+        return cls.from_dict(data)
+
+    def replace(self, **changes) -> Scenario:
+        """Copy with changes; nested values by dotted name: ``replace(**{"sensor.noise_sd": 0.01})``."""
+        data = self.to_dict()
+        for key, value in changes.items():
+            node = data
+            *head, last = key.split(".")
+            for h in head:
+                if h not in node or not isinstance(node[h], dict):
+                    raise ScenarioError(f"{key}: unknown field")
+                node = node[h]
+            if last not in node:
+                raise ScenarioError(f"{key}: unknown field")
+            node[last] = value
+        return Scenario.from_dict(data)
+
+
+def _to_plain(obj):
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [_to_plain(v) for v in obj]
+    return obj
+
+
+def _from_plain(cls, data, prefix):
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{prefix.rstrip('.') or 'scenario'}: expected a table")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            raise ScenarioError(f"{prefix}{key}: unknown field")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value, name, hint = data[f.name], prefix + f.name, hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[f.name] = _from_plain(hint, value, name + ".")
+        else:
+            kwargs[f.name] = _coerce(value, hint, name)
+    try:
+        return cls(**kwargs)
+    except ScenarioError:
+        raise
+    except (TypeError, ValueError) as e:  # pragma: no cover - defensive
+        raise ScenarioError(f"{prefix.rstrip('.')}: {e}") from None
+
+
+def _coerce(value, hint, name):
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ScenarioError(f"{name}: expected a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{name}: expected an integer, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{name}: expected a string, got {value!r}")
+        return value
+    if hint is tuple:
+        if not isinstance(value, list | tuple):
+            raise ScenarioError(f"{name}: expected a list, got {value!r}")
+        out = []
+        for i, v in enumerate(value):
+            if isinstance(v, list | tuple):
+                out.append(tuple(_coerce(x, float, f"{name}[{i}]") for x in v))
+            else:
+                out.append(_coerce(v, float, f"{name}[{i}]"))
+        return tuple(out)
+    raise ScenarioError(f"{name}: unsupported type")  # pragma: no cover
+
+
+def _validate(obj, prefix):
+    for f in dataclasses.fields(obj):
+        value, name = getattr(obj, f.name), prefix + f.name
+        if dataclasses.is_dataclass(value):
+            _validate(value, name + ".")
+            continue
+        meta = f.metadata
+        n, check = meta.get("n"), meta.get("check")
+        values = value if isinstance(value, tuple) else (value,)
+        if isinstance(value, tuple) and n is not None and len(value) != n:
+            raise ScenarioError(f"{name}: expected {n} values, got {len(value)}")
+        for v in values:
+            _check_one(v, check, name)
+
+
+def _check_one(v, check, name):
+    if isinstance(v, tuple):
+        for x in v:
+            _check_one(x, check, name)
+        return
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ScenarioError(f"{name}: must be finite, got {v!r}")
+    if check is None:
+        return
+    if isinstance(check, tuple):
+        if v not in check:
+            raise ScenarioError(f"{name}: must be one of {', '.join(check)}; got {v!r}")
+    elif check == "pos" and not v > 0:
+        raise ScenarioError(f"{name}: must be > 0, got {v!r}")
+    elif check == "prob" and not 0 <= v <= 1:
+        raise ScenarioError(f"{name}: must be in [0, 1], got {v!r}")
+    elif check == "prob_open" and not 0 < v < 1:
+        raise ScenarioError(f"{name}: must be in (0, 1), got {v!r}")
+    elif check == "int>=1" and not (isinstance(v, int) and v >= 1):
+        raise ScenarioError(f"{name}: must be an integer >= 1, got {v!r}")
+    elif check == "int>=0" and not (isinstance(v, int) and v >= 0):
+        raise ScenarioError(f"{name}: must be an integer >= 0, got {v!r}")
+
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+
+
+def builtin_scenarios() -> dict[str, Path]:
+    """Names of the shipped scenario files (``models/scenarios/*.toml``)."""
+    return {p.stem: p for p in sorted(SCENARIO_DIR.glob("*.toml"))}
+
+
+def load_scenario(name_or_path) -> Scenario:
+    """A shipped scenario by name (``paper``, ``precise-sensor`` ...) or a TOML file path."""
+    if isinstance(name_or_path, Scenario):
+        return name_or_path
+    builtin = builtin_scenarios()
+    key = str(name_or_path)
+    path = builtin.get(key, Path(key))
+    if key not in builtin and not path.suffix == ".toml" and not path.exists():
+        raise ScenarioError(
+            f"scenario: unknown name {key!r} (shipped: {', '.join(builtin)}) and no such file"
+        )
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario: file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(f"scenario: cannot read {path}: {e}") from None
+    return Scenario.from_toml(text)
