@@ -1,48 +1,219 @@
-"""The ``probgrasp`` command line."""
+"""The ``probgrasp`` command line: ``demo``, ``compare``, ``report``, ``calibrate``, ``scenarios``.
+
+Bad input never produces a traceback: every known error becomes one line on stderr
+(``error: <field>: <what is wrong>``) and exit status 2; an existing run directory is never
+replaced without ``--force``.  JAX is configured (host devices for parallel NUTS chains,
+persistent compilation cache) before it is first imported, so heavy imports stay inside the
+commands.
+"""
 
 from __future__ import annotations
 
+import os
 import sys
+from pathlib import Path
 
 import typer
+from typer.exceptions import Abort, Exit, TyperException
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False)
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+
+class CLIError(Exception):
+    """A bad command-line value; the message names the option."""
 
 
 @app.callback()
 def _root():
-    """Probabilistic sensor-based grasping: demo, compare, report, calibrate."""
+    """Probabilistic sensor-based grasping (the paper's framework, NumPyro/BlackJAX/ArviZ)."""
+
+
+def _setup_jax():
+    from probgrasp.jaxconfig import configure
+
+    configure()
+
+
+def _versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("probgrasp", "jax", "jaxlib", "numpyro", "blackjax", "arviz", "arviz-base",
+                "arviz-stats", "arviz-plots", "xarray", "numpy"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:  # pragma: no cover
+            out[pkg] = "not installed"
+    return out
+
+
+def _load(scenario: str, *, seed=None, particles=None, model=None):
+    from models import ScenarioError, load_scenario
+
+    sc = load_scenario(scenario)
+    changes = {}
+    if seed is not None:
+        changes["seed"] = seed
+    if particles is not None:
+        changes["filter.n_particles"] = particles
+        changes["smc.n_particles"] = particles
+    if model is not None:
+        changes["model"] = model
+    try:
+        return sc.replace(**changes) if changes else sc
+    except ScenarioError as e:
+        opt = {"seed": "--seed", "filter.n_particles": "--particles", "smc.n_particles": "--particles",
+               "model": "--model"}
+        field = str(e).split(":", 1)[0]
+        raise CLIError(f"{opt.get(field, field)}: {str(e).split(':', 1)[1].strip()}") from None
+
+
+def _engine_names(text: str) -> list[str]:
+    from inference.engines import ENGINE_NAMES
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise CLIError("--engines: give at least one engine")
+    for n in names:
+        if n not in ENGINE_NAMES:
+            raise CLIError(f"--engine(s): unknown engine {n!r}; choose from {', '.join(ENGINE_NAMES)}")
+    return names
+
+
+def _progress():
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
+                    transient=True, disable=not sys.stderr.isatty())
 
 
 @app.command()
 def demo(
-    scenario: str = typer.Option("paper", help="shipped scenario name or TOML file"),
+    scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
+    engine: str = typer.Option("pf-paper", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid"),
     seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
-    out: str = typer.Option(None, help="run directory"),
-    force: bool = typer.Option(False, help="overwrite an existing run directory"),
+    particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
+    out: Path = typer.Option("runs/demo", help="run directory to write"),  # noqa: B008
+    force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
 ):
-    """Simulate one grasp of the paper's scenario and print it."""
-    import jax
-    import jax.numpy as jnp
+    """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
+    _setup_jax()
+    from probgrasp.rundir import check_destination, staged_run_dir
 
-    from models import ScenarioError, load_scenario
-    from sim import sense
+    sc = _load(scenario, seed=seed, particles=particles)
+    (name,) = _engine_names(engine)
+    check_destination(out, force=force)
+    from reports.figures import write_demo_figures
+    from reports.html import build_report
 
+    from probgrasp.demo import run_demo
+
+    with _progress() as bar, staged_run_dir(out, force=force) as stage:
+        task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
+        result = run_demo(sc, name, sc.seed, stage, versions=_versions())
+        bar.update(task, advance=1, description="figures")
+        write_demo_figures(stage, result["episode"], sc, result["model"], name)
+        bar.update(task, advance=1, description="report")
+        build_report(stage)
+        bar.update(task, advance=1)
+    _print_attempts(result["summary"])
+    typer.echo(f"run directory: {out}  (report: {out / 'report.html'})")
+
+
+def _print_attempts(summary: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    sites = summary["sites"]
+    t = Table(title=f"{summary['scenario_name']} / {summary['engine']} / seed {summary['seed']}")
+    for col in ("attempt", "grasp (x, y, θ)", "d1, d2", "belief mean", "belief sd", "P(θ0>0)",
+                "P(S)", "truly stable"):
+        t.add_column(col)
+    for a in summary["attempts"]:
+        t.add_row(
+            str(a["attempt"]),
+            ", ".join(f"{v:.2f}" for v in a["grasp"]),
+            ", ".join(f"{d:.3f}" if h else "miss" for d, h in zip(a["distance"], a["touched"], strict=True)),
+            ", ".join(f"{a['belief_mean'][s]:.2f}" for s in sites),
+            ", ".join(f"{a['belief_sd'][s]:.2f}" for s in sites),
+            f"{a['mass_theta0_positive']:.2f}",
+            f"{a['p_stable']:.3f}",
+            "yes" if a["true_outcome"] else "no",
+        )
+    Console().print(t)
+    verdict = "stable" if summary["stable"] else "NOT stable within the attempt cap"
+    typer.echo(f"{verdict} after {summary['n_attempts']} attempt(s); truly stable at the true pose: "
+               f"{'yes' if summary['truly_stable'] else 'no'}")
+
+
+@app.command()
+def report(run_dir: Path = typer.Argument(help="a run directory written by demo/compare")):  # noqa: B008
+    """Rebuild report.html and report.md from a saved run directory alone."""
+    from reports.html import build_report
+
+    if not run_dir.is_dir():
+        raise CLIError(f"RUN_DIR: {run_dir} is not a directory")
+    html, md = build_report(run_dir)
+    typer.echo(f"wrote {html} and {md}")
+
+
+@app.command()
+def scenarios():
+    """List the shipped scenarios and the registered grasp models."""
+    from models import available_models, load_scenario
+    from models.scenario import builtin_scenarios
+
+    for name in builtin_scenarios():
+        typer.echo(f"{name:18s} {load_scenario(name).description}")
+    typer.echo("models: " + ", ".join(available_models()))
+
+
+def _known_errors():
+    from models import MeasurementError, ScenarioError
+    from probgrasp.rundir import RunDirError
+
+    errs = [CLIError, ScenarioError, MeasurementError, RunDirError]
     try:
-        sc = load_scenario(scenario)
-    except ScenarioError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
-    key = jax.random.key(sc.seed if seed is None else seed)
-    grasp = jnp.zeros(3)
-    d, t = sense(key, sc.shape, sc.gripper_model, grasp, jnp.asarray(sc.object.true_pose),
-                 sc.sensor.noise_sd, sc.sensor.contact_error)
-    typer.echo(f"scenario {sc.name}: grasp {grasp.tolist()} -> distances {d.tolist()} touched {t.tolist()}")
+        from reports.html import ReportError
+
+        errs.append(ReportError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(errs)
 
 
-def main():
-    app()
+def main(argv=None) -> int:
+    """Entry point; returns the exit status (``probgrasp`` console script)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv:
+        argv = ["--help"]
+    try:
+        rv = app(args=argv, standalone_mode=False)
+        return rv if isinstance(rv, int) else 0
+    except Exit as e:
+        return e.exit_code
+    except (Abort, KeyboardInterrupt):
+        typer.echo("error: interrupted", err=True)
+        return 130
+    except TyperException as e:
+        typer.echo(f"error: {e.format_message()}", err=True)
+        return 2
+    except Exception as e:  # noqa: BLE001 - the CLI's contract is one line, no traceback
+        if os.environ.get("PROBGRASP_DEBUG"):
+            raise
+        known = isinstance(e, _known_errors())
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        typer.echo(f"error: {msg}" if known else f"error: {type(e).__name__}: {msg} "
+                   "(internal error; PROBGRASP_DEBUG=1 shows the traceback)", err=True)
+        return 2
+
+
+def console():  # pragma: no cover - thin wrapper for the console script
+    sys.exit(main())
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console()

@@ -1,0 +1,102 @@
+"""``probgrasp demo``: the paper's Section IV demonstration, end to end, into a run directory."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from inference.engines import make_engine
+from inference.loop import find_stable_grasp
+
+from models import get_model, latent_sites
+from probgrasp.rundir import write_json
+
+__all__ = ["run_demo", "episode_summary"]
+
+
+def _beliefs_at(beliefs, i):
+    return jax.tree_util.tree_map(lambda x: x[i], beliefs)
+
+
+def episode_summary(episode, scenario, engine_name, seed, sites, timings, versions) -> dict:
+    """The machine-readable ``summary.json`` of one episode (plain Python types only)."""
+    ep = jax.tree_util.tree_map(np.asarray, episode._replace(beliefs=None, plans=None))
+    n = int(ep.n_attempts)
+    attempts = []
+    for t in range(n):
+        attempts.append(
+            {
+                "attempt": t + 1,
+                "grasp": ep.grasp[t].tolist(),
+                "planned_p_stable": float(ep.planned_p[t]),
+                "distance": ep.distance[t].tolist(),
+                "touched": [bool(b) for b in ep.touched[t]],
+                "belief_mean": dict(zip(sites, map(float, ep.mean[t]), strict=True)),
+                "belief_sd": dict(zip(sites, map(float, ep.sd[t]), strict=True)),
+                "mass_theta0_positive": float(ep.mass_theta0_positive[t]),
+                "p_stable": float(ep.p_stable[t]),
+                "true_outcome": bool(ep.true_outcome[t]),
+                "ess": float(ep.ess[t]),
+                "collapsed": bool(ep.collapsed[t]),
+            }
+        )
+    last = max(n - 1, 0)
+    return {
+        "scenario_name": scenario.name,
+        "model": scenario.model,
+        "engine": engine_name,
+        "seed": seed,
+        "versions": versions,
+        "true_pose": list(scenario.object.true_pose),
+        "sites": list(sites),
+        "n_attempts": n,
+        "max_attempts": scenario.loop.max_attempts,
+        "stable": bool(ep.stable),
+        "truly_stable": bool(ep.truly_stable),
+        "final_pose_error": ep.final_pose_error.tolist(),
+        "attempts": attempts,
+        "final_belief": {
+            "mean": dict(zip(sites, map(float, ep.mean[last]), strict=True)),
+            "sd": dict(zip(sites, map(float, ep.sd[last]), strict=True)),
+        },
+        "timings": timings,
+    }
+
+
+def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: dict,
+             progress=None) -> dict:
+    """Run one closed-loop episode and write the run directory contents into ``stage``."""
+    from reports.datatree import belief_to_datatree
+    from reports.io import atomic_write_text, save_datatree
+
+    model = get_model(scenario.model)
+    sites = latent_sites(model, scenario)
+    engine = make_engine(engine_name, model, scenario)
+    key = jax.random.key(seed)
+    k_episode, k_report = jax.random.split(key)
+
+    t0 = time.perf_counter()
+    episode = find_stable_grasp(k_episode, engine, model, scenario)
+    jax.block_until_ready(episode.p_stable)
+    wall = time.perf_counter() - t0
+    timings = {"episode_s": wall}
+
+    atomic_write_text(stage / "scenario.toml", scenario.to_toml())
+    summary = episode_summary(episode, scenario, engine_name, seed, sites, timings, versions)
+    n = summary["n_attempts"]
+    bdir = stage / "beliefs" / engine_name
+    bdir.mkdir(parents=True, exist_ok=True)
+    if episode.beliefs is not None:
+        for t in range(n + 1):
+            if progress:
+                progress(f"saving belief {t}/{n}")
+            belief = _beliefs_at(episode.beliefs, t)
+            dt = belief_to_datatree(
+                belief, engine=engine_name, scenario=scenario, obs=episode.obs.upto(t),
+                attempt=t, seed=seed, model=model, rng_key=jax.random.fold_in(k_report, t),
+            )
+            save_datatree(dt, bdir / f"attempt-{t}.nc")
+    write_json(stage / "summary.json", summary)
+    return {"summary": summary, "episode": episode, "model": model}
