@@ -30,7 +30,7 @@ test: .venv/.synced
 	.venv/bin/python -m pytest -n $(JOBS) -m "not slow"
 
 test-slow: .venv/.synced
-	.venv/bin/python -m pytest -n $(JOBS) -m slow
+	.venv/bin/python -m pytest -n $(JOBS) -m slow || [ $$? -eq 5 ]  # 5: none collected
 
 test-all: .venv/.synced
 	.venv/bin/python -m pytest -n $(JOBS)
