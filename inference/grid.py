@@ -1,0 +1,321 @@
+"""Dense-grid reference posterior ``P(O | G_1:t, T_1:t)`` over the pose ``(x0, y0, theta0)``.
+
+The grid evaluates the *same* joint NumPyro model every engine uses (``models.log_joint_fn``,
+vmapped, chunked with ``lax.map`` so memory stays bounded) on a cell-centred lattice and
+normalises with ``logsumexp``.  It is the reference the other engines are compared with.
+
+Choice of bounds and resolution (documented rule, all automatic):
+
+1. **Coarse pass** over ``prior mean +- 6 prior sd`` per axis (``COARSE_POINTS`` per axis).
+   Mass outside that box is below ``2e-9`` per axis under the prior, and the likelihood of the
+   paper's models never increases without bound outside it.
+2. **Refinement passes**: the new box is the bounding box of every cell whose log-weight is
+   within ``MASS_LOG_CUT`` (= 40 nats, a cell weight ratio of 4e-18) of the largest, widened
+   by two cells per side; with at most ``max_points`` cells that drops less than ``1e-9`` of the
+   mass.  The new spacing per axis is ``width / RESOLUTION`` where ``width`` is the
+   *conditional* posterior sd along that axis (the sd within a lattice line, averaged over
+   lines by their mass).  The conditional sd, not the marginal one, is what matters: after a
+   grasp at ``theta = 0`` the posterior is a thin ridge in ``(x0, y0)`` tilted by ``theta0``,
+   narrow across and long along, and the lattice must resolve the narrow direction.  A lattice
+   that under-resolves a feature puts its mass in one cell per line, so the estimated width
+   collapses and the next pass refines further (at most 8x per pass).
+3. Stop when the lattice spacing is within 1.25x of the requested spacing on every axis, or
+   after ``MAX_PASSES``.  If the requested lattice exceeds ``max_points``, all spacings grow by
+   the same factor and ``GridPosterior.resolution_limited`` is set.
+
+Quadrature is the midpoint rule: cell weight ``p(O_cell, T) * cell volume``.  For smooth
+unimodal bumps the lattice sum converges much faster than the spacing (Poisson summation: the
+error of a Gaussian of sd ``s`` at spacing ``h`` is ``~ exp(-2 pi^2 s^2 / h^2)``), so 2 cells
+per conditional sd already give moments to ~1e-8 relative; ``tests/test_grid.py`` checks that
+halving the spacing moves the moments by less than stated amounts.
+
+Pose-only: models with more than three latent sites (``unknown-size``) raise ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from inference.belief import Belief
+from models.grasp_model import GraspModel, latent_sites, log_joint_fn
+from models.observations import Observations
+from models.scenario import Scenario
+
+__all__ = ["GridPosterior", "grid_posterior", "GridEngine", "GRID_SITES"]
+
+GRID_SITES = ("x0", "y0", "theta0")
+COARSE_POINTS = 48  # per axis in the first pass (110k cells)
+RESOLUTION = 2.0  # cells per conditional posterior sd in the final lattice (see the module doc)
+MASS_LOG_CUT = 40.0  # nats below the largest cell that still count as mass
+MAX_PASSES = 6
+MAX_POINTS = 2**22  # 4.2M cells, ~6 s per pass on 2 CPU cores
+_CHUNK = 2**15  # points per vmapped chunk
+_BLOCK = 16  # chunks per jitted call (lax.map over chunks); one compile for every lattice
+
+
+class GridPosterior(NamedTuple):
+    """A normalised posterior on a cell-centred lattice over ``(x0, y0, theta0)``.
+
+    ``log_weights`` are cell probabilities (sum of ``exp`` is one); ``marginals`` are
+    densities (integrate to one with the axis spacing); ``log_evidence`` is
+    ``log sum_cells p(O_cell, T) * cell_volume`` (midpoint rule).
+    """
+
+    axes: dict  # site -> (n_i,) cell centres
+    log_weights: np.ndarray  # (n_x, n_y, n_theta)
+    marginals: dict  # site -> (n_i,) density
+    mean: dict
+    sd: dict
+    mass_theta0_positive: float
+    log_evidence: float
+    spacing: tuple  # (3,) cell size per axis
+    bounds: tuple  # ((lo, hi),) * 3 lattice edges
+    passes: int
+    resolution_limited: bool
+
+    @property
+    def n_points(self) -> int:
+        return int(np.prod(self.log_weights.shape))
+
+    def sample(self, rng_key, n: int) -> dict:
+        """``n`` draws: a cell by its weight, then uniform within the cell (piecewise-constant density)."""
+        k_cell, k_jit = jax.random.split(rng_key)
+        lw = jnp.asarray(self.log_weights.reshape(-1))
+        idx = np.asarray(jax.random.categorical(k_cell, lw, shape=(n,)))
+        ijk = np.unravel_index(idx, self.log_weights.shape)
+        u = np.asarray(jax.random.uniform(k_jit, (n, 3), minval=-0.5, maxval=0.5))
+        return {
+            s: jnp.asarray(self.axes[s][ijk[i]] + u[:, i] * self.spacing[i], jnp.float32)
+            for i, s in enumerate(GRID_SITES)
+        }
+
+    def summary(self) -> dict:
+        return {
+            "mean": dict(self.mean), "sd": dict(self.sd),
+            "mass_theta0_positive": self.mass_theta0_positive, "log_evidence": self.log_evidence,
+            "n_points": self.n_points, "spacing": self.spacing, "passes": self.passes,
+            "resolution_limited": self.resolution_limited,
+        }
+
+
+def _check_model(model: GraspModel, scenario: Scenario):
+    sites = latent_sites(model, scenario)
+    if tuple(sites) != GRID_SITES:
+        raise ValueError(
+            f"model: the grid supports pose-only models with latent sites {GRID_SITES}; "
+            f"model {model.name!r} has {tuple(sites)} (use SMC, NUTS or the particle filter)"
+        )
+
+
+@functools.lru_cache(maxsize=16)
+def _block_fn(model: GraspModel, scenario: Scenario):
+    """Jitted ``(lo, h, dims, start, obs) -> (BLOCK*CHUNK,)`` log-joint values of lattice cells.
+
+    Lattice origin, spacing and shape are *values*, so every pass and every measurement reuses
+    one compiled function.
+    """
+    f = jax.vmap(log_joint_fn(model, scenario), in_axes=(0, None))
+
+    @jax.jit
+    def block(lo, h, dims, start, obs):
+        def chunk(c):
+            flat = start + c * _CHUNK + jnp.arange(_CHUNK)
+            k = flat % dims[2]
+            j = (flat // dims[2]) % dims[1]
+            i = flat // (dims[1] * dims[2])
+            idx = jnp.stack([i, j, k], -1).astype(lo.dtype)
+            x = lo + (idx + 0.5) * h
+            lp = f({s: x[:, n] for n, s in enumerate(GRID_SITES)}, obs)
+            # NaN (never expected) counts as zero density, reported by the caller
+            return jnp.where(jnp.isnan(lp), -jnp.inf, lp)
+
+        return jax.lax.map(chunk, jnp.arange(_BLOCK)).reshape(-1)
+
+    return block
+
+
+def _evaluate(model, scenario, obs, lo, h, dims) -> np.ndarray:
+    block = _block_fn(model, scenario)
+    total = int(np.prod(dims))
+    per = _BLOCK * _CHUNK
+    lo_j, h_j = jnp.asarray(lo, jnp.float32), jnp.asarray(h, jnp.float32)
+    dims_j = jnp.asarray(dims, jnp.int32)
+    out = [np.asarray(block(lo_j, h_j, dims_j, jnp.int32(s), obs)) for s in range(0, total, per)]
+    return np.concatenate(out)[:total].astype(np.float64).reshape(dims)
+
+
+def _conditional_sd(w: np.ndarray, centres, axis: int) -> float:
+    """Mass-weighted average over lattice lines along ``axis`` of the within-line variance (sqrt)."""
+    x = np.moveaxis(w, axis, -1)
+    c = centres[axis]
+    m = x.sum(-1)
+    ok = m > 0
+    mu = (x * c).sum(-1)[ok] / m[ok]
+    var = (x * c**2).sum(-1)[ok] / m[ok] - mu**2
+    return float(np.sqrt(max(np.sum(m[ok] * np.maximum(var, 0.0)) / m[ok].sum(), 0.0)))
+
+
+def _weights(lp):
+    top = np.max(lp)
+    if not np.isfinite(top):
+        raise FloatingPointError("grid: every lattice cell has zero density (check the measurements)")
+    return lp - top, top
+
+
+def grid_posterior(model: GraspModel, scenario: Scenario, obs: Observations, *, spacing=None,
+                   bounds=None, max_points: int = MAX_POINTS,
+                   resolution: float = RESOLUTION) -> GridPosterior:
+    """Reference posterior of ``model`` given ``obs`` on an adaptively chosen lattice.
+
+    Parameters
+    ----------
+    spacing : (3,) floats, optional
+        Fix the cell size per axis (skips the adaptive resolution rule).
+    bounds : ((lo, hi),) * 3, optional
+        Fix the lattice box (skips the mass-locating passes).
+    max_points : int
+        Cap on the number of cells of one pass.
+    resolution : float
+        Cells per conditional posterior sd of the final lattice.
+    """
+    _check_model(model, scenario)
+    mu = np.asarray(scenario.prior.mean, float)
+    sd0 = np.asarray(scenario.prior.sigma_init, float)
+    lo, hi = (mu - 6 * sd0, mu + 6 * sd0) if bounds is None else map(np.asarray, zip(*bounds))
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    if np.any(hi <= lo):
+        raise ValueError(f"bounds: each (lo, hi) needs hi > lo, got {bounds!r}")
+    if spacing is not None:
+        spacing = np.asarray(spacing, float)
+        if spacing.shape != (3,) or np.any(spacing <= 0):
+            raise ValueError(f"spacing: expected 3 positive values, got {spacing!r}")
+    box0 = (lo.copy(), hi.copy())
+
+    def lattice(lo, hi, h):
+        dims = np.maximum(np.ceil((hi - lo) / h - 1e-9).astype(int), 1)
+        return dims, (hi - lo) / dims
+
+    if spacing is not None and bounds is not None:
+        dims, h = lattice(lo, hi, spacing)
+        passes, limited = 1, False
+        lp = _evaluate(model, scenario, obs, lo, h, dims)
+    else:
+        h = (hi - lo) / COARSE_POINTS if spacing is None else spacing
+        limited = False
+        for passes in range(1, MAX_PASSES + 1):
+            dims, h = lattice(lo, hi, h)
+            if np.prod(dims, dtype=float) > max_points:
+                h = h * (np.prod(dims, dtype=float) / max_points) ** (1 / 3) * 1.001
+                dims, h = lattice(lo, hi, h)
+                limited = True
+            lp = _evaluate(model, scenario, obs, lo, h, dims)
+            rel, _ = _weights(lp)
+            centres = [lo[a] + (np.arange(dims[a]) + 0.5) * h[a] for a in range(3)]
+            keep = rel > -MASS_LOG_CUT
+            new_lo, new_hi = lo.copy(), hi.copy()
+            if bounds is None:
+                for a in range(3):
+                    other = tuple(b for b in range(3) if b != a)
+                    idx = np.nonzero(keep.any(axis=other))[0]
+                    new_lo[a] = max(lo[a] + (idx[0] - 2) * h[a], box0[0][a])
+                    new_hi[a] = min(lo[a] + (idx[-1] + 3) * h[a], box0[1][a])
+            if spacing is not None:
+                want = h
+            else:
+                w = np.exp(rel)
+                cond = np.array([_conditional_sd(w, centres, a) for a in range(3)])
+                want = np.maximum(cond / resolution, h / 8)
+            tiny = 1e-9 * (box0[1] - box0[0])
+            contained = np.all(new_lo >= lo - tiny) and np.all(new_hi <= hi + tiny)
+            # a pass that would shrink the box by 2x or more is worth doing
+            worth_shrinking = np.prod((new_hi - new_lo) / (hi - lo)) < 0.5
+            if contained and not worth_shrinking and (np.all(h <= 1.25 * want) or limited):
+                break
+            lo, hi, h = new_lo, new_hi, np.minimum(want, (new_hi - new_lo) / 8)
+            limited = False
+    return _summarise(lp, lo, h, dims, passes, limited)
+
+
+def _summarise(lp, lo, h, dims, passes, limited) -> GridPosterior:
+    rel, top = _weights(lp)
+    w = np.exp(rel)
+    z = w.sum()
+    log_w = rel - np.log(z)
+    p = w / z
+    axes = {s: lo[a] + (np.arange(dims[a]) + 0.5) * h[a] for a, s in enumerate(GRID_SITES)}
+    marg, mean, sd = {}, {}, {}
+    for a, s in enumerate(GRID_SITES):
+        other = tuple(b for b in range(3) if b != a)
+        pm = p.sum(axis=other)
+        marg[s] = pm / h[a]
+        mean[s] = float(np.sum(pm * axes[s]))
+        sd[s] = float(np.sqrt(max(np.sum(pm * axes[s] ** 2) - mean[s] ** 2, 0.0)))
+    th = axes["theta0"]
+    # the cell straddling 0 contributes its positive half (midpoint rule, linear split)
+    frac = np.clip((th + h[2] / 2) / h[2], 0.0, 1.0)
+    mass_pos = float(np.sum(marg["theta0"] * h[2] * frac))
+    log_ev = float(top + np.log(z) + np.sum(np.log(h)))
+    return GridPosterior(
+        axes=axes, log_weights=log_w, marginals=marg, mean=mean, sd=sd,
+        mass_theta0_positive=mass_pos, log_evidence=log_ev, spacing=tuple(float(x) for x in h),
+        bounds=tuple((float(lo[a]), float(lo[a] + dims[a] * h[a])) for a in range(3)),
+        passes=passes, resolution_limited=bool(limited),
+    )
+
+
+class GridState(NamedTuple):
+    posterior: GridPosterior | None
+    particles: dict  # site -> (n,) draws from the grid
+    log_evidence: float
+
+
+class GridEngine:
+    """The grid reference as an :class:`inference.belief.Engine` (eager, not jittable).
+
+    ``belief`` is ``n_samples`` draws from the lattice posterior (one chain, equal weights) with
+    the grid's log-evidence.
+    """
+
+    name = "grid"
+    jittable = False
+
+    def __init__(self, model: GraspModel, scenario: Scenario, n_samples: int | None = None,
+                 **grid_kwargs):
+        _check_model(model, scenario)
+        self.model, self.scenario = model, scenario
+        self.n_samples = int(n_samples or scenario.filter.n_particles)
+        self.grid_kwargs = grid_kwargs
+
+    def init(self, rng_key) -> GridState:
+        mu = jnp.asarray(self.scenario.prior.mean)
+        sd = jnp.asarray(self.scenario.prior.sigma_init)
+        x = mu + sd * jax.random.normal(rng_key, (self.n_samples, 3))
+        return GridState(None, {s: x[:, i] for i, s in enumerate(GRID_SITES)}, 0.0)
+
+    def update(self, rng_key, state: GridState, obs: Observations):
+        post = grid_posterior(self.model, self.scenario, obs, **self.grid_kwargs)
+        draws = post.sample(rng_key, self.n_samples)
+        info = {"n_points": post.n_points, "passes": post.passes,
+                "resolution_limited": post.resolution_limited, "spacing": post.spacing,
+                "log_evidence": post.log_evidence}
+        return GridState(post, draws, post.log_evidence), info
+
+    def belief(self, state: GridState) -> Belief:
+        n = self.n_samples
+        return Belief(
+            particles={k: v[None] for k, v in state.particles.items()},
+            log_weights=jnp.full((1, n), -math.log(n)),
+            log_evidence=jnp.full((1,), state.log_evidence, jnp.float32),
+            has_evidence=state.posterior is not None,
+            collapsed=jnp.zeros((1,), bool),
+        )
+
+    def sample_stats(self, state: GridState, info) -> dict:
+        return {"n_points": (("chain",), np.asarray([info["n_points"]])),
+                "log_evidence": (("chain",), np.asarray([info["log_evidence"]]))}
