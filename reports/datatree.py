@@ -1,0 +1,331 @@
+"""Beliefs of every engine as ArviZ 1.x ``xarray.DataTree`` objects.
+
+One DataTree per engine and attempt, with ArviZ's group names and named dims:
+
+``posterior`` (chain, draw)
+    honest, equally weighted draws of ``O``: MCMC draws as they are, weighted particle sets
+    resampled (multinomial, i.i.d. from the weighted particle measure) so that ArviZ statistics
+    (ESS, R-hat, HDI) see draws rather than weighted points.
+``particles`` (chain, particle)
+    the raw particles with their ``log_weight``, plus per-chain ``collapsed`` / ``log_evidence``.
+``sample_stats``
+    the engine's own statistics (``engine.sample_stats(state, info)``), the Kish ESS of the
+    stored weights and, for NUTS, what ``arviz_base.from_numpyro`` finds.
+``observed_data`` / ``constant_data`` (attempt, finger) / (attempt, pose)
+    the tactile readings ``T_1:t`` and the grasps ``G_1:t``.
+``log_likelihood`` (chain, draw, attempt, finger)
+    pointwise ``log p(T_t | G_t, O)`` of the posterior draws, from the NumPyro model itself
+    (``numpyro.infer.util.log_likelihood`` on :func:`models.joint_model`).
+``prior`` / ``prior_predictive`` / ``posterior_predictive``
+    through ``numpyro.infer.Predictive`` on the same model.
+
+Independent replicates of the particle filter and SMC are the chains.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.metadata
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+from numpyro.infer import Predictive
+from numpyro.infer.util import log_likelihood as numpyro_log_likelihood
+
+from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
+from models import Observations, Scenario, get_model, joint_model, latent_sites
+
+__all__ = [
+    "belief_to_datatree",
+    "resample_equal_weights",
+    "trim_observations",
+    "package_versions",
+    "POSE_DIMS",
+]
+
+POSE_DIMS = ("x", "y", "theta")
+_VERSIONED = ("probgrasp", "jax", "numpyro", "blackjax", "arviz-base", "arviz-stats", "arviz-plots",
+              "xarray", "numpy")
+_TACTILE_SITES = ("distance", "touched")
+
+
+@functools.cache
+def package_versions() -> dict[str, str]:
+    """Installed versions of the packages a result depends on (for the DataTree attributes)."""
+    out = {}
+    for name in _VERSIONED:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def resample_equal_weights(rng_key, log_weights, num_draws: int | None = None):
+    """Indices ``(C, num_draws)``: i.i.d. multinomial draws from each chain's weighted particles.
+
+    Multinomial rather than systematic resampling so consecutive draws are independent
+    (systematic indices are sorted, which ArviZ's autocorrelation-based ESS would misread).
+    """
+    lw = normalise_log_weights(jnp.asarray(log_weights))
+    c, d = lw.shape
+    num_draws = d if num_draws is None else num_draws
+    keys = jax.random.split(rng_key, c)
+    return jax.vmap(lambda k, l: jax.random.categorical(k, l, shape=(num_draws,)))(keys, lw)
+
+
+def _is_uniform(log_weights) -> bool:
+    lw = np.asarray(normalise_log_weights(jnp.asarray(log_weights)))
+    return bool(np.allclose(lw, lw[:, :1], atol=1e-6))
+
+
+def trim_observations(obs: Observations, attempt: int | None = None) -> Observations:
+    """The first ``n`` attempts only (capacity ``n``), ``n = min(count, attempt)``."""
+    n = int(obs.count) if attempt is None else min(int(obs.count), int(attempt))
+    return Observations(*(None if f is None else jnp.asarray(f)[:n] for f in obs))
+
+
+def _coords_attempt(n):
+    return {"attempt": np.arange(1, n + 1), "finger": np.array([1, 2]), "pose": list(POSE_DIMS)}
+
+
+def _dataset(variables: dict, coords: dict, attrs: dict | None = None) -> xr.Dataset:
+    """A Dataset from ``name -> (dims, array)``, keeping only the coords its dims use."""
+    used = {d for dims, _ in variables.values() for d in dims}
+    ds = xr.Dataset(
+        {k: (dims, np.asarray(v)) for k, (dims, v) in variables.items()},
+        coords={k: v for k, v in coords.items() if k in used},
+    )
+    ds.attrs.update(attrs or {})
+    return ds
+
+
+def _sample_coords(c, d):
+    return {"chain": np.arange(c), "draw": np.arange(d)}
+
+
+def _site_dataset(samples: dict, sites, c, d, coords) -> xr.Dataset:
+    """``site -> (C*D, ...)`` flat samples as a (chain, draw, ...) Dataset."""
+    variables = {}
+    for k in sites:
+        v = np.asarray(samples[k])
+        v = v.reshape((c, d) + v.shape[1:])
+        extra = {0: (), 1: ("attempt",), 2: ("attempt", "finger")}[v.ndim - 2]
+        variables[k] = (("chain", "draw") + extra, v)
+    return _dataset(variables, {**_sample_coords(c, d), **coords})
+
+
+def _trim(samples: dict, n: int) -> dict:
+    """Keep the first ``n`` attempt slots of per-attempt sites (axis 1 of ``(S, A, ...)``)."""
+    return {k: (np.asarray(v)[:, :n] if np.ndim(v) >= 2 else np.asarray(v)) for k, v in samples.items()}
+
+
+def _predictive_obs(obs: Observations) -> Observations:
+    # readings and outcomes unobserved: the model simulates them at the recorded grasps
+    return obs._replace(distance=None, touched=None, outcome=None)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _pointwise_log_likelihood(model, scenario, post, obs):
+    return numpyro_log_likelihood(joint_model, post, model, scenario, obs, parallel=True)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _posterior_predictive(model, scenario, key, post, obs):
+    pred = Predictive(joint_model, posterior_samples=post, return_sites=list(_TACTILE_SITES),
+                      parallel=True)
+    return pred(key, model, scenario, _predictive_obs(obs))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _prior_predictive(model, scenario, n_prior, key, obs):
+    pred = Predictive(joint_model, num_samples=n_prior, parallel=True)
+    return pred(key, model, scenario, _predictive_obs(obs))
+
+
+def _as_attr(v):
+    if isinstance(v, bool | np.bool_):
+        return int(v)
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def belief_to_datatree(
+    belief: Belief,
+    *,
+    engine: str,
+    scenario: Scenario,
+    obs: Observations,
+    attempt: int,
+    seed: int,
+    sample_stats: dict | None = None,
+    model=None,
+    rng_key=None,
+    mcmc=None,
+    plan=None,
+    n_prior: int = 500,
+    extra_attrs: dict[str, Any] | None = None,
+) -> xr.DataTree:
+    """One engine's belief after ``attempt`` attempts as an ArviZ 1.x DataTree.
+
+    Parameters
+    ----------
+    belief : Belief
+        The engine's belief, leading shape ``(C, D)``; chains are independent replicates.
+    engine : str
+        Engine name (``pf-paper``, ``nuts`` ...), stored as an attribute.
+    scenario : Scenario
+        Stored as TOML text (``scenario.to_toml()``) in the attributes.
+    obs : Observations
+        The measurement history; only the first ``attempt`` attempts are used.
+    attempt : int
+        Number of attempts this belief has seen (0 = prior).
+    seed : int
+        The run's seed (attribute; also seeds resampling and predictive draws by default).
+    sample_stats : dict, optional
+        ``engine.sample_stats(state, info)``: ``name -> (dims, array)``.
+    model : GraspModel, optional
+        Defaults to ``get_model(scenario.model)``.
+    rng_key : jax.Array, optional
+        Key for resampling and predictive draws; default ``fold_in(PRNGKey(seed), attempt)``.
+    mcmc : numpyro.infer.MCMC, optional
+        For NUTS: the posterior (and NUTS sample stats) come from ``arviz_base.from_numpyro``.
+    plan : PlanResult, optional
+        The planner's result for the next grasp (``candidates`` (M, 3), ``candidate_p`` (M,),
+        ``grasp``, ``p_stable``): stored in a ``planner`` group (paper Fig. 4d).
+    n_prior : int
+        Number of prior / prior-predictive draws (one chain).
+    extra_attrs : dict, optional
+        More root attributes (numbers or strings).
+    """
+    model = get_model(scenario.model) if model is None else model
+    sites = latent_sites(model, scenario)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), attempt) if rng_key is None else rng_key
+    k_resample, k_prior, k_pred = jax.random.split(key, 3)
+    c, d = belief.shape
+    lw = np.asarray(normalise_log_weights(jnp.asarray(belief.log_weights)))
+    missing = [s for s in sites if s not in belief.particles]
+    if missing:
+        raise ValueError(f"belief.particles: missing sites {missing} of model {model.name!r}")
+
+    # posterior: honest equally weighted draws
+    groups: dict[str, xr.Dataset] = {}
+    sstats: dict[str, tuple] = {}
+    if mcmc is not None:
+        import arviz_base as azb
+
+        nuts_dt = azb.from_numpyro(mcmc)
+        post = nuts_dt["posterior"].to_dataset()[list(sites)]
+        groups["posterior"] = post.drop_attrs()
+        if "sample_stats" in nuts_dt.children:
+            for name, da in nuts_dt["sample_stats"].to_dataset().data_vars.items():
+                sstats[name] = (da.dims, da.values)
+        pc, pd_ = post.sizes["chain"], post.sizes["draw"]
+        flat_post = {s: post[s].values.reshape(pc * pd_) for s in sites}
+    else:
+        if _is_uniform(lw):
+            draws = {s: np.asarray(belief.particles[s]) for s in sites}
+        else:
+            idx = np.asarray(resample_equal_weights(k_resample, lw))
+            draws = {s: np.take_along_axis(np.asarray(belief.particles[s]), idx, 1) for s in sites}
+        pc, pd_ = c, d
+        groups["posterior"] = _dataset(
+            {s: (("chain", "draw"), draws[s]) for s in sites}, _sample_coords(c, d)
+        )
+        flat_post = {s: draws[s].reshape(c * d) for s in sites}
+
+    # particles: the raw weighted set
+    groups["particles"] = _dataset(
+        {
+            **{s: (("chain", "particle"), np.asarray(belief.particles[s])) for s in sites},
+            "log_weight": (("chain", "particle"), lw),
+            "collapsed": (("chain",), np.asarray(belief.collapsed, bool).reshape(c)),
+            "log_evidence": (("chain",), np.asarray(belief.log_evidence, float).reshape(c)),
+        },
+        {"chain": np.arange(c), "particle": np.arange(d)},
+    )
+
+    # sample_stats: engine's own + Kish ESS of the stored weights
+    for name, (dims, value) in (sample_stats or {}).items():
+        sstats.setdefault(name, (tuple(dims), np.asarray(value)))
+    sstats.setdefault("ess", (("chain",), np.asarray(ess_from_log_weights(jnp.asarray(lw)))))
+    sstats.setdefault("collapsed", (("chain",), np.asarray(belief.collapsed, bool).reshape(c)))
+    if belief.has_evidence:
+        sstats.setdefault("log_evidence", (("chain",), np.asarray(belief.log_evidence).reshape(c)))
+    stat_coords = {"chain": np.arange(pc), "draw": np.arange(pd_)}
+    for dims, value in sstats.values():
+        for dim, n in zip(dims, np.shape(value), strict=False):
+            if dim not in stat_coords:
+                stat_coords[dim] = np.arange(n)
+    groups["sample_stats"] = _dataset(sstats, stat_coords)
+
+    # data: the attempts made so far
+    t_obs = trim_observations(obs, attempt)
+    n = t_obs.capacity
+    # the model sees the full fixed-capacity buffer (masked), so one compilation serves every
+    # attempt; outputs are trimmed to the n attempts made
+    full_obs = obs.upto(n)
+    coords = _coords_attempt(n)
+    groups["constant_data"] = _dataset(
+        {
+            "grasp": (("attempt", "pose"), np.asarray(t_obs.grasp, float).reshape(n, 3)),
+            "true_pose": (("pose",), np.asarray(scenario.object.true_pose, float)),
+        },
+        coords,
+    )
+    if n > 0:
+        observed = {
+            "distance": (("attempt", "finger"), np.asarray(t_obs.distance, float)),
+            "touched": (("attempt", "finger"), np.asarray(t_obs.touched, bool)),
+        }
+        if bool(np.any(t_obs.outcome_mask)):
+            observed["stable"] = (("attempt",), np.where(t_obs.outcome_mask, t_obs.outcome, np.nan))
+        groups["observed_data"] = _dataset(observed, coords)
+
+        # log_likelihood: pointwise, from the NumPyro model
+        post_j = {s: jnp.asarray(v) for s, v in flat_post.items()}
+        ll = _trim(_pointwise_log_likelihood(model, scenario, post_j, full_obs), n)
+        keep = [k for k in ll if k in _TACTILE_SITES or (k == "stable" and "stable" in observed)]
+        groups["log_likelihood"] = _site_dataset(ll, keep, pc, pd_, coords)
+        pp = _trim(_posterior_predictive(model, scenario, k_pred, post_j, full_obs), n)
+        groups["posterior_predictive"] = _site_dataset(pp, _TACTILE_SITES, pc, pd_, coords)
+
+    prior = _trim(_prior_predictive(model, scenario, n_prior, k_prior, full_obs), n)
+    groups["prior"] = _site_dataset(prior, sites, 1, n_prior, coords)
+    if n > 0:
+        groups["prior_predictive"] = _site_dataset(prior, _TACTILE_SITES, 1, n_prior, coords)
+
+    if plan is not None:
+        cand = np.asarray(plan.candidates, float).reshape(-1, 3)
+        groups["planner"] = _dataset(
+            {
+                "candidates": (("candidate", "pose"), cand),
+                "candidate_p": (("candidate",), np.asarray(plan.candidate_p, float).reshape(-1)),
+                "grasp": (("pose",), np.asarray(plan.grasp, float).reshape(3)),
+                "p_stable": ((), np.asarray(plan.p_stable, float)),
+                "iterations": ((), np.asarray(plan.iterations, int)),
+            },
+            {"candidate": np.arange(cand.shape[0]), "pose": list(POSE_DIMS)},
+        )
+
+    attrs = {
+        "engine": engine,
+        "scenario": scenario.to_toml(),
+        "scenario_name": scenario.name,
+        "model": model.name,
+        "seed": int(seed),
+        "attempt": int(attempt),
+        "sites": list(sites),
+        "has_evidence": int(bool(belief.has_evidence)),
+        "log_evidence": float(np.mean(np.asarray(belief.log_evidence))),
+        "weighted": int(not _is_uniform(lw)),
+        **{f"version_{k}": v for k, v in package_versions().items()},
+    }
+    attrs.update({k: _as_attr(v) for k, v in (extra_attrs or {}).items()})
+    dt = xr.DataTree.from_dict(groups)
+    dt.attrs.update(attrs)
+    return dt

@@ -1,0 +1,181 @@
+"""Convergence diagnostics of one belief DataTree (arviz-stats), with warning flags.
+
+:func:`diagnose` returns the ``arviz_stats.summary`` table of the posterior draws (mean, sd,
+equal-tailed interval, R-hat, bulk / tail ESS, MCSE) and a list of :class:`Flag` s:
+
+``r_hat``            rank-normalised split R-hat > ``RHAT_MAX`` = 1.01 (Vehtari et al. 2021).
+``ess``              bulk or tail ESS < ``ESS_MIN`` = 400 (100 per chain for 4 chains, the same
+                     paper's advice), or the Kish ESS of the engine's weights below it.
+``divergences``      any NUTS divergent transition (``sample_stats.diverging``).
+``weight_collapse``  the engine reported a collapse (``collapsed``) or the Kish ESS of its
+                     weights fell below ``COLLAPSE_FRACTION`` = 1 % of the particles (at least
+                     ``COLLAPSE_MIN`` = 5): a handful of particles carry the whole belief.
+``smc_acceptance``   in some tempering step the mean MCMC acceptance is < ``SMC_ACCEPT_MIN`` =
+                     0.05: the move step no longer moves particles, so resampling duplicates
+                     pile up and the population degenerates (the paper's SMC has no such step;
+                     0.05 is well below the 0.2-0.4 random-walk targets an adapted kernel reaches).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import arviz_stats as azs
+import numpy as np
+import pandas as pd
+import xarray as xr
+
+__all__ = [
+    "Flag",
+    "DiagnosticsResult",
+    "diagnose",
+    "diagnose_run",
+    "summary_table",
+    "RHAT_MAX",
+    "ESS_MIN",
+    "COLLAPSE_FRACTION",
+    "COLLAPSE_MIN",
+    "SMC_ACCEPT_MIN",
+    "CI_PROB",
+    "CI_KIND",
+]
+
+RHAT_MAX = 1.01
+ESS_MIN = 400
+COLLAPSE_FRACTION = 0.01
+COLLAPSE_MIN = 5
+SMC_ACCEPT_MIN = 0.05
+CI_PROB = 0.94
+CI_KIND = "eti"  # equal-tailed: well defined for the two-mode theta0 posteriors of the paper
+_ACCEPT_NAMES = ("acceptance_rate", "acceptance", "accept_prob", "acceptance_rates")
+
+
+class Flag(NamedTuple):
+    """One warning: ``code`` (see module doc), a human-readable ``message``, the ``site`` or None."""
+
+    code: str
+    message: str
+    site: str | None = None
+
+
+class DiagnosticsResult(NamedTuple):
+    """``summary``: one row per latent site; ``flags``; ``stats``: engine-level numbers."""
+
+    engine: str
+    attempt: int
+    summary: pd.DataFrame
+    flags: list
+    stats: dict
+
+    @property
+    def ok(self) -> bool:
+        return not self.flags
+
+    def codes(self) -> set[str]:
+        return {f.code for f in self.flags}
+
+
+def _sites(dt: xr.DataTree) -> list[str]:
+    sites = dt.attrs.get("sites")
+    if sites is None:
+        return list(dt["posterior"].data_vars)
+    return [str(s) for s in np.atleast_1d(sites)]
+
+
+def _stats_ds(dt: xr.DataTree) -> xr.Dataset | None:
+    return dt["sample_stats"].to_dataset() if "sample_stats" in dt.children else None
+
+
+def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIND) -> DiagnosticsResult:
+    """Summary table and flags for one engine's belief DataTree (``reports.datatree`` layout)."""
+    if "posterior" not in dt.children:
+        raise ValueError("datatree: no 'posterior' group")
+    sites = _sites(dt)
+    table = azs.summary(dt, var_names=sites, ci_prob=ci_prob, ci_kind=ci_kind, round_to="none")
+    table = pd.DataFrame(table)
+    flags: list[Flag] = []
+    stats: dict = {"n_chains": int(dt["posterior"].sizes["chain"]),
+                   "n_draws": int(dt["posterior"].sizes["draw"])}
+
+    for site, row in table.iterrows():
+        if np.isfinite(row["r_hat"]) and row["r_hat"] > RHAT_MAX:
+            flags.append(Flag("r_hat", f"{site}: R-hat {row['r_hat']:.3f} > {RHAT_MAX}", site))
+        low = min(row["ess_bulk"], row["ess_tail"])
+        if not np.isfinite(low) or low < ESS_MIN:
+            flags.append(Flag("ess", f"{site}: ESS bulk {row['ess_bulk']:.0f} / tail "
+                              f"{row['ess_tail']:.0f} < {ESS_MIN}", site))
+
+    ss = _stats_ds(dt)
+    parts = dt["particles"].to_dataset() if "particles" in dt.children else None
+    n_particles = int(parts.sizes["particle"]) if parts is not None else stats["n_draws"]
+    kish = []
+    if ss is not None and "ess" in ss:
+        kish.append(float(np.nanmin(ss["ess"].values)))
+    if parts is not None and "log_weight" in parts:
+        lw = parts["log_weight"].values
+        kish.append(float(np.min(1.0 / np.sum(np.exp(2 * lw), axis=-1))))
+    if kish:
+        stats["min_kish_ess"] = min(kish)
+        if min(kish) < ESS_MIN:
+            flags.append(Flag("ess", f"Kish ESS of the weights {min(kish):.0f} < {ESS_MIN}"))
+
+    collapsed = False
+    for ds in (ss, parts):
+        if ds is not None and "collapsed" in ds:
+            collapsed |= bool(np.any(ds["collapsed"].values))
+    floor = max(COLLAPSE_MIN, COLLAPSE_FRACTION * n_particles)
+    if collapsed or (kish and min(kish) < floor):
+        why = "engine reported a collapse" if collapsed else f"Kish ESS {min(kish):.1f} < {floor:g}"
+        flags.append(Flag("weight_collapse", f"weight collapse: {why}"))
+    stats["collapsed"] = collapsed
+
+    if ss is not None and "diverging" in ss:
+        n_div = int(np.sum(ss["diverging"].values))
+        stats["divergences"] = n_div
+        if n_div > 0:
+            flags.append(Flag("divergences", f"{n_div} divergent transitions"))
+
+    engine = str(dt.attrs.get("engine", ""))
+    if ss is not None:
+        for name in _ACCEPT_NAMES:
+            if name not in ss:
+                continue
+            da = ss[name]
+            if not (engine.startswith("smc") or "step" in da.dims):
+                continue
+            per_step = da.mean([d for d in da.dims if d != "step"]) if "step" in da.dims else da.mean()
+            low = float(np.nanmin(np.atleast_1d(per_step.values)))
+            stats["min_smc_acceptance"] = low
+            if low < SMC_ACCEPT_MIN:
+                flags.append(Flag("smc_acceptance",
+                                  f"SMC acceptance {low:.3f} < {SMC_ACCEPT_MIN} in some tempering step"))
+            break
+
+    return DiagnosticsResult(engine, int(dt.attrs.get("attempt", -1)), table, flags, stats)
+
+
+def diagnose_run(run_dir) -> list[DiagnosticsResult]:
+    """:func:`diagnose` for every ``beliefs/<engine>/attempt-<t>.nc`` of a run directory."""
+    from reports.io import load_datatree
+
+    out = []
+    for path in sorted(Path(run_dir, "beliefs").glob("*/attempt-*.nc"), key=_belief_key):
+        res = diagnose(load_datatree(path))
+        out.append(res._replace(engine=res.engine or path.parent.name, attempt=_belief_key(path)[1]))
+    return out
+
+
+def _belief_key(path: Path):
+    return (path.parent.name, int(path.stem.split("-", 1)[1]))
+
+
+def summary_table(results) -> pd.DataFrame:
+    """Long table: one row per (engine, attempt, site) with the summary columns and flag codes."""
+    rows = []
+    for r in results:
+        for site, row in r.summary.iterrows():
+            codes = sorted({f.code for f in r.flags if f.site in (None, site)})
+            rows.append({"engine": r.engine, "attempt": r.attempt, "site": site, **row.to_dict(),
+                         "flags": ", ".join(codes)})
+    return pd.DataFrame(rows)

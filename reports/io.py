@@ -1,0 +1,71 @@
+"""Atomic writes (temporary file in the same directory, then ``os.replace``) and DataTree I/O.
+
+A reader never sees a half-written file: a crash leaves the old file (or none) in place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+import xarray as xr
+
+__all__ = ["atomic_write_text", "atomic_write_bytes", "save_datatree", "load_datatree",
+           "atomic_path"]
+
+NETCDF_ENGINE = "h5netcdf"
+
+
+@contextlib.contextmanager
+def atomic_path(path, suffix: str | None = None):
+    """Yield a temporary path next to ``path``; on success it replaces ``path`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or ".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    return Path(path)
+
+
+def atomic_write_text(path, text: str) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically; returns the path."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def save_datatree(dt: xr.DataTree, path) -> Path:
+    """Write a DataTree to netCDF-4 (h5netcdf engine) atomically; returns the path."""
+    with atomic_path(path, suffix=".nc") as tmp:
+        dt.to_netcdf(tmp, engine=NETCDF_ENGINE)
+    return Path(path)
+
+
+def load_datatree(path) -> xr.DataTree:
+    """Read a DataTree written by :func:`save_datatree`, fully into memory (file closed).
+
+    Raises ``FileNotFoundError`` / ``ValueError`` naming the file when it is missing or corrupt.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such DataTree file")
+    try:
+        with xr.open_datatree(path, engine=NETCDF_ENGINE) as dt:
+            return dt.load()
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{path}: not a readable netCDF DataTree ({type(e).__name__}: {e})") from e
