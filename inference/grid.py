@@ -51,7 +51,7 @@ __all__ = ["GridPosterior", "grid_posterior", "GridEngine", "GRID_SITES"]
 
 GRID_SITES = ("x0", "y0", "theta0")
 COARSE_POINTS = 48  # per axis in the first pass (110k cells)
-RESOLUTION = 2.0  # cells per conditional posterior sd in the final lattice (see the module doc)
+RESOLUTION = 3.0  # cells per conditional posterior sd in the final lattice (see the module doc)
 MASS_LOG_CUT = 40.0  # nats below the largest cell that still count as mass
 MAX_PASSES = 6
 MAX_POINTS = 2**22  # 4.2M cells, ~6 s per pass on 2 CPU cores
@@ -150,15 +150,19 @@ def _evaluate(model, scenario, obs, lo, h, dims) -> np.ndarray:
     return np.concatenate(out)[:total].astype(np.float64).reshape(dims)
 
 
-def _conditional_sd(w: np.ndarray, centres, axis: int) -> float:
-    """Mass-weighted average over lattice lines along ``axis`` of the within-line variance (sqrt)."""
+def _line_width(w: np.ndarray, h: float, axis: int) -> float:
+    """Entropy width of the posterior along ``axis`` within lattice lines, averaged by line mass.
+
+    A Gaussian line of sd ``s`` has entropy ``log(s sqrt(2 pi e))``, so ``exp(H) / sqrt(2 pi e)``
+    is its sd; unlike the within-line variance it is not inflated by two separated modes on one
+    line (two equal modes read as 2x one mode's sd, not as their distance).
+    """
     x = np.moveaxis(w, axis, -1)
-    c = centres[axis]
     m = x.sum(-1)
     ok = m > 0
-    mu = (x * c).sum(-1)[ok] / m[ok]
-    var = (x * c**2).sum(-1)[ok] / m[ok] - mu**2
-    return float(np.sqrt(max(np.sum(m[ok] * np.maximum(var, 0.0)) / m[ok].sum(), 0.0)))
+    p = x[ok] / m[ok][:, None]
+    ent = -np.sum(np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0), -1)
+    return float(h * np.sum(m[ok] * np.exp(ent)) / m[ok].sum() / math.sqrt(2 * math.pi * math.e))
 
 
 def _weights(lp):
@@ -187,8 +191,13 @@ def grid_posterior(model: GraspModel, scenario: Scenario, obs: Observations, *, 
     _check_model(model, scenario)
     mu = np.asarray(scenario.prior.mean, float)
     sd0 = np.asarray(scenario.prior.sigma_init, float)
-    lo, hi = (mu - 6 * sd0, mu + 6 * sd0) if bounds is None else map(np.asarray, zip(*bounds))
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    if bounds is None:
+        lo, hi = mu - 6 * sd0, mu + 6 * sd0
+    else:
+        b = np.asarray(bounds, float)
+        if b.shape != (3, 2):
+            raise ValueError(f"bounds: expected ((lo, hi),) * 3, got {bounds!r}")
+        lo, hi = b[:, 0], b[:, 1]
     if np.any(hi <= lo):
         raise ValueError(f"bounds: each (lo, hi) needs hi > lo, got {bounds!r}")
     if spacing is not None:
@@ -207,8 +216,9 @@ def grid_posterior(model: GraspModel, scenario: Scenario, obs: Observations, *, 
         lp = _evaluate(model, scenario, obs, lo, h, dims)
     else:
         h = (hi - lo) / COARSE_POINTS if spacing is None else spacing
-        limited = False
-        for passes in range(1, MAX_PASSES + 1):
+        limited, passes = False, 0
+        while passes < MAX_PASSES:
+            passes += 1
             dims, h = lattice(lo, hi, h)
             if np.prod(dims, dtype=float) > max_points:
                 h = h * (np.prod(dims, dtype=float) / max_points) ** (1 / 3) * 1.001
@@ -216,7 +226,6 @@ def grid_posterior(model: GraspModel, scenario: Scenario, obs: Observations, *, 
                 limited = True
             lp = _evaluate(model, scenario, obs, lo, h, dims)
             rel, _ = _weights(lp)
-            centres = [lo[a] + (np.arange(dims[a]) + 0.5) * h[a] for a in range(3)]
             keep = rel > -MASS_LOG_CUT
             new_lo, new_hi = lo.copy(), hi.copy()
             if bounds is None:
@@ -229,7 +238,7 @@ def grid_posterior(model: GraspModel, scenario: Scenario, obs: Observations, *, 
                 want = h
             else:
                 w = np.exp(rel)
-                cond = np.array([_conditional_sd(w, centres, a) for a in range(3)])
+                cond = np.array([_line_width(w, h[a], a) for a in range(3)])
                 want = np.maximum(cond / resolution, h / 8)
             tiny = 1e-9 * (box0[1] - box0[0])
             contained = np.all(new_lo >= lo - tiny) and np.all(new_hi <= hi + tiny)
