@@ -1,0 +1,116 @@
+"""NumPyro NUTS over the joint model, as an :class:`inference.belief.Engine` (eager).
+
+Each update runs ``scenario.nuts.chains`` chains of NUTS (warm-up + kept draws) on the joint
+NumPyro model given the whole history ``obs``.  ``obs`` is the model's only argument and the MCMC
+object is built once with ``jit_model_args=True``, so a new attempt re-runs the compiled sampler
+with new data instead of recompiling.  Chains run in parallel on host devices when there are
+enough (``chain_method="parallel"``; the process must set ``XLA_FLAGS=
+--xla_force_host_platform_device_count=K`` before JAX starts, as ``inference/__init__.py`` and
+``tests/conftest.py`` do), otherwise vectorised.
+
+Failure is reported, never hidden: ``info`` carries divergences, split R-hat and bulk ESS per
+site, and a ``converged`` flag (no divergences, R-hat < 1.05).  NUTS is a local sampler: with a
+precise sensor its chains lock into one ``theta0`` mode each, which shows up as R-hat >> 1 and as
+per-chain mode masses of 0 or 1 (``info["chain_mass_theta0_positive"]``).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
+from numpyro.infer import MCMC, NUTS, Predictive, init_to_sample
+
+from inference.belief import Belief
+from models.grasp_model import GraspModel, joint_model, latent_sites
+from models.observations import Observations
+from models.scenario import Scenario
+
+__all__ = ["NUTSEngine", "NUTSState", "EXTRA_FIELDS", "RHAT_MAX"]
+
+EXTRA_FIELDS = ("diverging", "energy", "num_steps", "accept_prob", "adapt_state.step_size")
+RHAT_MAX = 1.05  # split R-hat above this flags non-convergence (Vehtari et al. 2021 use 1.01
+# for final results; 1.05 keeps 4 x 500 draws of a well-mixed chain from tripping it by chance)
+
+
+class NUTSState(NamedTuple):
+    draws: dict  # site -> (chains, samples)
+    extra: dict | None  # numpyro extra fields, (chains, samples)
+
+
+class NUTSEngine:
+    """NUTS (``numpyro.infer.MCMC``) on ``joint_model(model, scenario, obs)``."""
+
+    name = "nuts"
+    jittable = False
+
+    def __init__(self, model: GraspModel, scenario: Scenario, chains: int | None = None,
+                 warmup: int | None = None, samples: int | None = None,
+                 chain_method: str | None = None):
+        self.model, self.scenario = model, scenario
+        cfg = scenario.nuts
+        self.chains = int(chains or cfg.chains)
+        self.warmup = int(warmup or cfg.warmup)
+        self.samples = int(samples or cfg.samples)
+        if chain_method is None:
+            chain_method = "parallel" if jax.local_device_count() >= self.chains else "vectorized"
+        self.chain_method = chain_method
+        self.sites = latent_sites(model, scenario)
+        kernel = NUTS(functools.partial(joint_model, model, scenario),
+                      target_accept_prob=cfg.target_accept, init_strategy=init_to_sample)
+        self.mcmc = MCMC(kernel, num_warmup=self.warmup, num_samples=self.samples,
+                         num_chains=self.chains, chain_method=chain_method,
+                         jit_model_args=True, progress_bar=False)
+
+    def init(self, rng_key) -> NUTSState:
+        """Prior draws in the ``(chains, samples)`` layout (the belief before any attempt)."""
+        draws = Predictive(self.model.object_prior, num_samples=self.chains * self.samples)(
+            rng_key, self.scenario)
+        return NUTSState({s: draws[s].reshape(self.chains, self.samples) for s in self.sites}, None)
+
+    def update(self, rng_key, state: NUTSState, obs: Observations):
+        """Run warm-up + sampling on the whole history (state is not needed: NUTS restarts)."""
+        self.mcmc.run(rng_key, obs, extra_fields=EXTRA_FIELDS)
+        draws = self.mcmc.get_samples(group_by_chain=True)
+        extra = self.mcmc.get_extra_fields(group_by_chain=True)
+        draws = {s: draws[s] for s in self.sites}
+        return NUTSState(draws, extra), self.diagnostics(draws, extra)
+
+    def diagnostics(self, draws: dict, extra: dict) -> dict:
+        """Divergences, acceptance, step size, R-hat/ESS per site and a convergence verdict."""
+        x = {s: np.asarray(v, np.float64) for s, v in draws.items()}
+        rhat = {s: float(split_gelman_rubin(v)) if self.chains > 1 else float("nan")
+                for s, v in x.items()}
+        ess = {s: float(effective_sample_size(v)) for s, v in x.items()}
+        div = np.asarray(extra["diverging"]).sum(-1)
+        finite_rhat = [r for r in rhat.values() if np.isfinite(r)]
+        converged = bool(div.sum() == 0 and all(r < RHAT_MAX for r in finite_rhat))
+        info = {
+            "divergences": div.astype(int),  # (chains,)
+            "accept_prob": np.asarray(extra["accept_prob"]).mean(-1),
+            "step_size": np.asarray(extra["adapt_state.step_size"])[:, -1],
+            "num_steps": np.asarray(extra["num_steps"]).mean(-1),
+            "r_hat": rhat, "ess_bulk": ess, "converged": converged,
+        }
+        if "theta0" in x:
+            info["chain_mass_theta0_positive"] = (x["theta0"] > 0).mean(-1)
+        return info
+
+    def belief(self, state: NUTSState) -> Belief:
+        return Belief.from_draws({s: jnp.asarray(v) for s, v in state.draws.items()})
+
+    def sample_stats(self, state: NUTSState, info) -> dict:
+        if state.extra is None:
+            return {}
+        e = state.extra
+        return {
+            "diverging": (("chain", "draw"), np.asarray(e["diverging"])),
+            "energy": (("chain", "draw"), np.asarray(e["energy"])),
+            "n_steps": (("chain", "draw"), np.asarray(e["num_steps"])),
+            "acceptance_rate": (("chain", "draw"), np.asarray(e["accept_prob"])),
+            "step_size": (("chain", "draw"), np.asarray(e["adapt_state.step_size"])),
+        }
