@@ -141,9 +141,8 @@ def _posterior_predictive(model, scenario, key, post, obs):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _prior_predictive(model, scenario, n_prior, key, obs):
-    pred = Predictive(joint_model, num_samples=n_prior, parallel=True)
-    return pred(key, model, scenario, _predictive_obs(obs))
+def _prior_draws(model, scenario, n_prior, key):
+    return Predictive(model.object_prior, num_samples=n_prior, parallel=True)(key, scenario)
 
 
 def _as_attr(v):
@@ -167,7 +166,7 @@ def belief_to_datatree(
     rng_key=None,
     mcmc=None,
     plan=None,
-    n_prior: int = 500,
+    n_prior: int | None = None,
     extra_attrs: dict[str, Any] | None = None,
 ) -> xr.DataTree:
     """One engine's belief after ``attempt`` attempts as an ArviZ 1.x DataTree.
@@ -197,8 +196,8 @@ def belief_to_datatree(
     plan : PlanResult, optional
         The planner's result for the next grasp (``candidates`` (M, 3), ``candidate_p`` (M,),
         ``grasp``, ``p_stable``): stored in a ``planner`` group (paper Fig. 4d).
-    n_prior : int
-        Number of prior / prior-predictive draws (one chain).
+    n_prior : int, optional
+        Number of prior / prior-predictive draws (one chain); default: as many as posterior draws.
     extra_attrs : dict, optional
         More root attributes (numbers or strings).
     """
@@ -252,7 +251,8 @@ def belief_to_datatree(
     # sample_stats: engine's own + Kish ESS of the stored weights
     for name, (dims, value) in (sample_stats or {}).items():
         sstats.setdefault(name, (tuple(dims), np.asarray(value)))
-    sstats.setdefault("ess", (("chain",), np.asarray(ess_from_log_weights(jnp.asarray(lw)))))
+    if not _is_uniform(lw):  # Kish ESS means something only for weighted sets
+        sstats.setdefault("ess", (("chain",), np.asarray(ess_from_log_weights(jnp.asarray(lw)))))
     sstats.setdefault("collapsed", (("chain",), np.asarray(belief.collapsed, bool).reshape(c)))
     if belief.has_evidence:
         sstats.setdefault("log_evidence", (("chain",), np.asarray(belief.log_evidence).reshape(c)))
@@ -294,10 +294,14 @@ def belief_to_datatree(
         pp = _trim(_posterior_predictive(model, scenario, k_pred, post_j, full_obs), n)
         groups["posterior_predictive"] = _site_dataset(pp, _TACTILE_SITES, pc, pd_, coords)
 
-    prior = _trim(_prior_predictive(model, scenario, n_prior, k_prior, full_obs), n)
+    # prior draws: as many as posterior draws, so the predictive shares one compilation
+    n_prior = pc * pd_ if n_prior is None else int(n_prior)
+    k_prior, k_prior_pred = jax.random.split(k_prior)
+    prior = _prior_draws(model, scenario, n_prior, k_prior)
     groups["prior"] = _site_dataset(prior, sites, 1, n_prior, coords)
     if n > 0:
-        groups["prior_predictive"] = _site_dataset(prior, _TACTILE_SITES, 1, n_prior, coords)
+        prior_pp = _trim(_posterior_predictive(model, scenario, k_prior_pred, prior, full_obs), n)
+        groups["prior_predictive"] = _site_dataset(prior_pp, _TACTILE_SITES, 1, n_prior, coords)
 
     if plan is not None:
         cand = np.asarray(plan.candidates, float).reshape(-1, 3)

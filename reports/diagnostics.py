@@ -112,7 +112,7 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
     kish = []
     if ss is not None and "ess" in ss:
         kish.append(float(np.nanmin(ss["ess"].values)))
-    if parts is not None and "log_weight" in parts:
+    if parts is not None and "log_weight" in parts and int(dt.attrs.get("weighted", 1)):
         lw = parts["log_weight"].values
         kish.append(float(np.min(1.0 / np.sum(np.exp(2 * lw), axis=-1))))
     if kish:

@@ -1,0 +1,265 @@
+"""The run report: one self-contained ``report.html`` plus a Markdown twin ``report.md``.
+
+:func:`build_report` reads only the run directory (``scenario.toml``, ``summary.json``,
+optional ``comparison.json``, ``beliefs/<engine>/attempt-<t>.nc``, ``figures/*.png``), makes
+any missing figure from the saved DataTrees, and writes both files atomically. The HTML embeds
+its images as base64 data URIs, inline CSS, no scripts from anywhere else: it opens offline
+in any browser. A missing or corrupt input raises :class:`RunDirError` naming the file.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from pathlib import Path
+
+import jinja2
+
+from models import Scenario, ScenarioError
+from reports import diagnostics as diag
+from reports.io import atomic_write_text
+
+__all__ = ["RunDirError", "build_report", "load_run", "SUMMARY_KEYS"]
+
+SUMMARY_KEYS = ("scenario_name", "engine", "seed", "n_attempts", "stable", "truly_stable", "sites",
+                "attempts")
+_ATTEMPT_KEYS = ("attempt", "grasp", "distance", "touched")
+_DIAG_COLUMNS = ("mean", "sd", "lb", "ub", "r_hat", "ess_bulk", "ess_tail", "mcse_mean")
+
+
+class RunDirError(ValueError):
+    """The run directory lacks a file the report needs, or one is corrupt (message names it)."""
+
+
+def _read_json(path: Path, required: bool):
+    if not path.is_file():
+        if required:
+            raise RunDirError(f"{path}: missing (not a probgrasp run directory?)")
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RunDirError(f"{path}: corrupt JSON ({e})") from None
+
+
+def load_run(run_dir) -> dict:
+    """Validate a run directory and read its small files: scenario, summary, comparison."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunDirError(f"{run_dir}: run directory does not exist")
+    toml_path = run_dir / "scenario.toml"
+    if not toml_path.is_file():
+        raise RunDirError(f"{toml_path}: missing")
+    try:
+        scenario = Scenario.from_toml(toml_path.read_text())
+    except (ScenarioError, OSError, UnicodeDecodeError) as e:
+        raise RunDirError(f"{toml_path}: corrupt scenario ({e})") from None
+    summary = _read_json(run_dir / "summary.json", True)
+    if not isinstance(summary, dict):
+        raise RunDirError(f"{run_dir / 'summary.json'}: expected a JSON object")
+    missing = [k for k in SUMMARY_KEYS if k not in summary]
+    if missing:
+        raise RunDirError(f"{run_dir / 'summary.json'}: missing keys {', '.join(missing)}")
+    for i, a in enumerate(summary["attempts"]):
+        gone = [k for k in _ATTEMPT_KEYS if k not in a]
+        if gone:
+            raise RunDirError(f"{run_dir / 'summary.json'}: attempts[{i}] lacks {', '.join(gone)}")
+    comparison = _read_json(run_dir / "comparison.json", False)
+    if comparison is not None and not isinstance(comparison, list):
+        raise RunDirError(f"{run_dir / 'comparison.json'}: expected a JSON list of records")
+    beliefs = run_dir / "beliefs"
+    if not beliefs.is_dir() or not any(beliefs.glob("*/attempt-*.nc")):
+        raise RunDirError(f"{beliefs}: missing (no beliefs/<engine>/attempt-<t>.nc files)")
+    return {"run_dir": run_dir, "scenario": scenario, "summary": summary, "comparison": comparison}
+
+
+# --- formatting -----------------------------------------------------------------------------
+
+
+def _num(v, digits=3) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    if math.isnan(f):
+        return "nan"
+    if math.isinf(f):
+        return "inf" if f > 0 else "-inf"
+    if f != 0 and (abs(f) >= 1e5 or abs(f) < 10 ** -digits):
+        return f"{f:.{digits - 1}e}"
+    txt = f"{f:.{digits}f}"
+    return txt.rstrip("0").rstrip(".") if "." in txt else txt
+
+
+def _vec(v, digits=3) -> str:
+    return "(" + ", ".join(_num(x, digits) for x in v) + ")"
+
+
+def _touch(a) -> str:
+    return ", ".join(f"{_num(d)} ({'touch' if t else 'miss'})" for d, t in
+                     zip(a["distance"], a["touched"], strict=False))
+
+
+def _attempt_rows(summary) -> list[dict]:
+    rows = []
+    for a in summary["attempts"]:
+        mean, sd = a.get("belief_mean") or {}, a.get("belief_sd") or {}
+        rows.append({
+            "attempt": a["attempt"], "grasp_txt": _vec(a["grasp"]),
+            "planned_txt": _num(a.get("planned_p_stable")), "touch_txt": _touch(a),
+            "belief_txt": {s: f"{_num(mean.get(s))} ± {_num(sd.get(s))}" for s in summary["sites"]},
+            "mass_txt": _num(a.get("mass_theta0_positive")), "p_txt": _num(a.get("p_stable")),
+            "ess_txt": _num(a.get("ess"), 1), "collapsed": bool(a.get("collapsed", False)),
+            "true_outcome": bool(a.get("true_outcome", False)),
+        })
+    return rows
+
+
+def _scenario_facts(sc: Scenario):
+    return [
+        ("model", sc.model), ("object", f"{sc.object.shape} {sc.object.length:g} x {sc.object.width:g}"),
+        ("true pose", _vec(sc.object.true_pose)), ("prior sd", _vec(sc.prior.sigma_init)),
+        ("contact noise sd", _num(sc.sensor.noise_sd)), ("touch error", _num(sc.sensor.contact_error)),
+        ("stability widths", _vec(sc.stability.widths)), ("P(S) threshold", _num(sc.stability.threshold)),
+        ("filter particles", sc.filter.n_particles), ("planner particles", sc.planner.n_particles),
+        ("max attempts", sc.loop.max_attempts),
+        ("finger width / opening", f"{sc.gripper.finger_width:g} / {sc.gripper.max_opening:g}"),
+    ]
+
+
+def _diagnostics(run_dir: Path) -> list[dict]:
+    try:
+        results = diag.diagnose_run(run_dir)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        raise RunDirError(f"{run_dir / 'beliefs'}: {e}") from None
+    engines: dict[str, dict] = {}
+    for r in results:
+        eng = engines.setdefault(r.engine, {"name": r.engine, "rows": [], "flags": [], "n_flags": 0})
+        table = r.summary
+        lb = next((c for c in table.columns if c.endswith("_lb")), None)
+        ub = next((c for c in table.columns if c.endswith("_ub")), None)
+        eng["columns"] = [{"lb": lb or "lb", "ub": ub or "ub"}.get(c, c) for c in _DIAG_COLUMNS]
+        for site, row in table.iterrows():
+            values = []
+            for c in _DIAG_COLUMNS:
+                key = {"lb": lb, "ub": ub}.get(c, c)
+                v = row.get(key) if key else None
+                values.append(_num(v, 0) if c.startswith("ess") else _num(v))
+            eng["rows"].append({"attempt": r.attempt, "site": site, "cells": values})
+        if r.flags:
+            eng["flags"].append(f"attempt {r.attempt}: " + "; ".join(f.message for f in r.flags))
+        eng["n_flags"] += len(r.flags)
+    return list(engines.values())
+
+
+_KEYS = ("scenario", "mode", "engine", "attempt")
+
+
+def _comparison(records) -> dict | None:
+    if not records:
+        return None
+    keys = [k for k in _KEYS if any(k in r for r in records)]
+    metrics: list[str] = []
+    table: dict[tuple, dict] = {}
+    for i, r in enumerate(records):
+        if not isinstance(r, dict) or "metric" not in r or "value" not in r:
+            raise RunDirError(f"comparison.json: record {i} lacks 'metric' or 'value'")
+        key = tuple(r.get(k, "") for k in keys)
+        if r["metric"] not in metrics:
+            metrics.append(r["metric"])
+        table.setdefault(key, {})[r["metric"]] = r["value"]
+    rows = [[str(v) for v in key] + [_num(vals.get(m)) for m in metrics]
+            for key, vals in sorted(table.items(), key=lambda kv: tuple(str(x) for x in kv[0]))]
+    return {"columns": keys + metrics, "rows": rows, "n_keys": len(keys)}
+
+
+def _env():
+    return jinja2.Environment(
+        loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
+        autoescape=jinja2.select_autoescape(["html", "j2"]), undefined=jinja2.StrictUndefined,
+        trim_blocks=True, lstrip_blocks=True,
+    )
+
+
+def _markdown(ctx, figures) -> str:
+    s = ctx["s"]
+    out = ["# Probabilistic sensor-based grasping: run report", "",
+           f"scenario **{s['scenario_name']}**, engine **{s['engine']}**, seed {s['seed']}, "
+           f"{s['n_attempts']} attempts; believed stable: {_num(bool(s['stable']))}; "
+           f"truly stable: {_num(bool(s['truly_stable']))}; diagnostic flags: {ctx['n_flags']}", "",
+           "## Scenario", "", ctx["scenario"].description, ""]
+    out += [f"- **{k}**: {v}" for k, v in ctx["scenario_facts"]]
+    sites = ctx["sites"]
+    out += ["", "## Episode timeline", "",
+            "| attempt | grasp (x, y, θ) | planned P(S) | d1, d2 (touch) | "
+            + " | ".join(f"{x} mean ± sd" for x in sites) + " | mass θ0>0 | P(S) next | ESS | true outcome |",
+            "|" + "---|" * (8 + len(sites))]
+    for a in ctx["attempts"]:
+        out.append(f"| {a['attempt']} | {a['grasp_txt']} | {a['planned_txt']} | {a['touch_txt']} | "
+                   + " | ".join(a["belief_txt"][x] for x in sites)
+                   + f" | {a['mass_txt']} | {a['p_txt']} | {a['ess_txt']}"
+                   + (" (collapsed)" if a["collapsed"] else "")
+                   + f" | {'stable' if a['true_outcome'] else 'unstable'} |")
+    out += ["", "## Diagnostics per engine", ""]
+    for eng in ctx["diagnostics"]:
+        out += [f"### {eng['name']} ({eng['n_flags']} flags)", "",
+                "| attempt | site | " + " | ".join(eng["columns"]) + " |",
+                "|" + "---|" * (2 + len(eng["columns"]))]
+        out += [f"| {r['attempt']} | {r['site']} | " + " | ".join(r["cells"]) + " |" for r in eng["rows"]]
+        out += [""] + [f"- ⚠ {f}" for f in eng["flags"]] + [""]
+    comp = ctx["comparison"]
+    if comp:
+        out += ["## Engine comparison", "", "| " + " | ".join(comp["columns"]) + " |",
+                "|" + "---|" * len(comp["columns"])]
+        out += ["| " + " | ".join(r) + " |" for r in comp["rows"]] + [""]
+    out += ["## Figures", ""]
+    for f in figures:
+        out += [f"![{f.name}](figures/{f.path.name})", "", f"*{f.name}.* {f.caption}", ""]
+    return "\n".join(out) + "\n"
+
+
+def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
+    """Write ``report.html`` (self-contained) and ``report.md`` into ``run_dir``.
+
+    Returns ``(html_path, md_path)``; raises :class:`RunDirError` when the run directory is
+    missing a file or one is corrupt.
+    """
+    from reports.figures import generate_run_figures
+
+    run = load_run(run_dir)
+    run_dir, s, sc = run["run_dir"], run["summary"], run["scenario"]
+    diagnostics = _diagnostics(run_dir)
+    try:
+        figures = generate_run_figures(run_dir, force=force_figures)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        raise RunDirError(f"{run_dir}: cannot make the figures ({e})") from None
+    embedded = []
+    for f in figures:
+        data = f.path.read_bytes()
+        if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+            raise RunDirError(f"{f.path}: corrupt PNG")
+        embedded.append({"name": f.name, "caption": f.caption, "data": base64.b64encode(data).decode()})
+    fb = s.get("final_belief") or {}
+    ctx = {
+        "s": s, "scenario": sc, "scenario_toml": sc.to_toml(), "scenario_facts": _scenario_facts(sc),
+        "sites": list(s["sites"]), "attempts": _attempt_rows(s),
+        "final_txt": {x: f"{_num((fb.get('mean') or {}).get(x))} ± {_num((fb.get('sd') or {}).get(x))}"
+                      for x in s["sites"]},
+        "true_pose_txt": _vec(s.get("true_pose", sc.object.true_pose)),
+        "timings": ", ".join(f"{k} {_num(v, 2)}" for k, v in (s.get("timings") or {}).items()),
+        "diagnostics": diagnostics, "n_flags": sum(e["n_flags"] for e in diagnostics),
+        "comparison": _comparison(run["comparison"]), "figures": embedded,
+        "versions": s.get("versions") or {},
+        "ci_label": f"{int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()}",
+        "thresholds": {"rhat": diag.RHAT_MAX, "ess": diag.ESS_MIN,
+                       "collapse": f"{diag.COLLAPSE_FRACTION:.0%}", "smc": diag.SMC_ACCEPT_MIN},
+    }
+    html = _env().get_template("report.html.j2").render(**ctx)
+    html_path = atomic_write_text(run_dir / "report.html", html)
+    md_path = atomic_write_text(run_dir / "report.md", _markdown(ctx, figures))
+    return html_path, md_path
