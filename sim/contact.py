@@ -8,16 +8,28 @@ in the strip.
 
 Beyond the paper (which excluded them) corners, short sides and misses are handled:
 
-* the maximum of a linear function over (polygon ∩ strip) is attained at a polygon vertex inside
-  the strip or where an edge crosses a strip boundary, so those candidates are enumerated;
 * a finger **misses** when the strip does not meet the object, or when the object lies wholly
   beyond the centre line for that finger (the finger runs its full stroke to the centre).  A miss
   reads distance ``0.0`` (end of stroke), finite, never NaN;
 * a grasp is **invalid** when a finger's start position (``max_opening`` from ``c``) already lies
   inside the object (``d > max_opening``); its distance is clipped to ``max_opening``.
 
-The candidates are written as a Python loop over the (static) vertices with elementwise
-``jnp`` operations only, so XLA fuses the whole evaluation into one pass over the batch.
+Two evaluation paths give the same answer (both are checked against a brute-force oracle in
+``tests/test_contact.py``):
+
+* :class:`~sim.shapes.Rectangle`: a closed form.  In the gripper frame the upper boundary of
+  the rectangle is ``U(s) = t_top + min(k1/|sin phi|, -k2/|cos phi|) * (s - s_top)`` (two edges
+  through the top vertex), concave, so ``d1 = U(clip(s_top, strip ∩ shadow))``; the rectangle's
+  central symmetry gives ``d2`` by negating the object centre.  Written relative to the top vertex
+  so nothing cancels when an edge is nearly parallel to the closing axis.
+* :class:`~sim.shapes.ConvexPolygon`: the maximum of a linear function over (polygon ∩ strip)
+  is attained at a vertex inside the strip or where an edge crosses a strip boundary; the
+  candidates are enumerated with a Python loop over the static vertices.
+
+Performance (``python -m sim.bench_contact``): XLA:CPU fuses producers into every consumer, so
+without care the trigonometry and the whole chain would be recomputed for each of the three
+outputs and each finger.  ``optimization_barrier`` materialises ``cos``/``sin`` of the angles and
+the raw ``(..., 2)`` distances once; the three outputs are then cheap passes over that array.
 Gradients are finite everywhere (guarded divisions, finite sentinels).
 """
 
@@ -28,11 +40,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from sim.shapes import ParallelJawGripper
+from sim.shapes import ConvexPolygon, ParallelJawGripper, Rectangle
 
-__all__ = ["Contact", "contact", "contact_distances", "long_side_distances"]
+__all__ = ["Contact", "contact", "contact_distances", "long_side_distances", "raw_distances"]
 
 _BIG = 1e6
+_MISS = -1.0  # raw sentinel of a finger whose strip does not meet the object (any value <= 0)
+_EPS = 1e-12  # guards |sin|, |cos| in divisions; 1/_EPS^2 stays finite in float32
 
 
 class Contact(NamedTuple):
@@ -41,6 +55,92 @@ class Contact(NamedTuple):
     distance: jax.Array  # contact distance from the gripper centre, 0 on a miss
     touched: jax.Array  # bool, the finger stopped on the object
     valid: jax.Array  # bool, the finger did not start inside the object
+
+
+def _frame(grasp, pose):
+    """Object centre in the gripper frame ``(s0, t0)`` and ``cos/sin`` of ``phi = theta - theta0``.
+
+    Two trig calls per angle; ``phi``'s are formed from them by the angle-difference identities
+    (a broadcast grasp's trig is then computed once, not once per pose).
+    """
+    tg = jnp.deg2rad(grasp[..., 2])
+    to = jnp.deg2rad(pose[..., 2])
+    # materialise the trig: otherwise each fused consumer (two fingers, three outputs) redoes it
+    cg, sg, co, so = jax.lax.optimization_barrier((jnp.cos(tg), jnp.sin(tg), jnp.cos(to), jnp.sin(to)))
+    cp = cg * co + sg * so
+    sp = sg * co - cg * so
+    dx = pose[..., 0] - grasp[..., 0]
+    dy = pose[..., 1] - grasp[..., 1]
+    s0 = cg * dx + sg * dy
+    t0 = cg * dy - sg * dx
+    return s0, t0, cp, sp
+
+
+def _rectangle_raw(shape: Rectangle, half_w, s0, t0, cp, sp, dtype):
+    a = jnp.asarray(shape.length, dtype) / 2
+    b = jnp.asarray(shape.width, dtype) / 2
+    acp, asp = jnp.abs(cp), jnp.abs(sp)
+    reach = a * acp + b * asp  # half-extent of the rectangle's shadow on the finger line
+    # the top vertex (max t) is (x, y) = (-a sgn(sp), b sgn(cp)) in the object frame
+    k1 = jnp.where(sp >= 0, cp, -cp)  # sgn(sp) cos(phi)
+    k2 = jnp.where(cp >= 0, sp, -sp)  # sgn(cp) sin(phi)
+    s_top = b * k2 - a * k1  # relative to the object centre
+    t_top = a * asp + b * acp
+    slope1 = k1 / jnp.maximum(asp, _EPS)  # edge x = -a sgn(sp), steep when phi ~ 0
+    slope2 = -k2 / jnp.maximum(acp, _EPS)  # edge y = b sgn(cp)
+
+    def finger(s_c, t_c):
+        # s_c, t_c: object centre in this finger's frame; strip |s| <= w/2 is |s_c + r| <= w/2
+        r = jnp.clip(s_top, jnp.maximum(-half_w - s_c, -reach), jnp.minimum(half_w - s_c, reach))
+        delta = r - s_top
+        d = t_c + t_top + jnp.minimum(slope1 * delta, slope2 * delta)
+        return jnp.where(jnp.abs(s_c) <= half_w + reach, d, _MISS)
+
+    # finger 2 sees the centrally symmetric rectangle from the other side: negate the centre
+    return jnp.stack([finger(s0, t0), finger(-s0, -t0)], -1)
+
+
+def _polygon_raw(shape, half_w, s0, t0, cp, sp, dtype):
+    verts = jnp.asarray(shape.vertices(), dtype)
+    k = verts.shape[0]
+    # vertex coordinates in the gripper frame: s along the finger line v, t along closing axis u
+    ss = [s0 + cp * verts[i, 0] + sp * verts[i, 1] for i in range(k)]
+    ts = [t0 - sp * verts[i, 0] + cp * verts[i, 1] for i in range(k)]
+    tmax = jnp.full(jnp.shape(s0), -_BIG, dtype)
+    tmin = jnp.full(jnp.shape(s0), _BIG, dtype)
+    for i in range(k):
+        si, ti = ss[i], ts[i]
+        inside = jnp.abs(si) <= half_w
+        tmax = jnp.where(inside, jnp.maximum(tmax, ti), tmax)
+        tmin = jnp.where(inside, jnp.minimum(tmin, ti), tmin)
+        sj, tj = ss[(i + 1) % k], ts[(i + 1) % k]
+        ds = sj - si
+        for bound in (half_w, -half_w):
+            crosses = (si - bound) * (sj - bound) < 0
+            safe_ds = jnp.where(crosses, ds, 1.0)
+            tb = ti + (bound - si) / safe_ds * (tj - ti)
+            tmax = jnp.where(crosses, jnp.maximum(tmax, tb), tmax)
+            tmin = jnp.where(crosses, jnp.minimum(tmin, tb), tmin)
+    meets = tmax > -_BIG / 2
+    return jnp.stack([jnp.where(meets, tmax, _MISS), jnp.where(meets, -tmin, _MISS)], -1)
+
+
+def raw_distances(shape, gripper: ParallelJawGripper, grasp, pose):
+    """Unclipped ``(d1, d2)`` ``(..., 2)``; ``<= 0`` for a finger that meets nothing before the centre.
+
+    ``> max_opening`` means the finger started inside the object.  Prefer :func:`contact`.
+    """
+    grasp = jnp.asarray(grasp)
+    pose = jnp.asarray(pose)
+    dtype = jnp.result_type(grasp, pose, float)
+    grasp, pose = grasp.astype(dtype), pose.astype(dtype)
+    half_w = jnp.asarray(gripper.finger_width, dtype) / 2
+    frame = _frame(grasp, pose)
+    if isinstance(shape, Rectangle):
+        return _rectangle_raw(shape, half_w, *frame, dtype)
+    if isinstance(shape, ConvexPolygon):
+        return _polygon_raw(shape, half_w, *frame, dtype)
+    raise TypeError(f"shape: expected Rectangle or ConvexPolygon, got {type(shape).__name__}")
 
 
 def contact(shape, gripper: ParallelJawGripper, grasp, pose) -> Contact:
@@ -52,54 +152,16 @@ def contact(shape, gripper: ParallelJawGripper, grasp, pose) -> Contact:
     gripper : ParallelJawGripper
     grasp, pose : array_like, shape ``(..., 3)``
         ``(x, y, theta_deg)``; leading axes broadcast against each other.
+
+    Returns
+    -------
+    Contact
+        ``distance`` (0 on a miss, clipped to ``max_opening``), ``touched``, ``valid``.
     """
-    grasp = jnp.asarray(grasp)
-    pose = jnp.asarray(pose)
-    dtype = jnp.result_type(grasp, pose, float)
-    # Gripper centre and axes in the object frame (work relative to the object: fewer ops).
-    to = jnp.deg2rad(pose[..., 2])
-    co, so = jnp.cos(to), jnp.sin(to)
-    dx = grasp[..., 0] - pose[..., 0]
-    dy = grasp[..., 1] - pose[..., 1]
-    cx = co * dx + so * dy
-    cy = -so * dx + co * dy
-    phi = jnp.deg2rad(grasp[..., 2] - pose[..., 2])
-    cp, sp = jnp.cos(phi), jnp.sin(phi)
-    half_w = jnp.asarray(gripper.finger_width, dtype) / 2
-    verts = shape.vertices()
-    k = verts.shape[0]
-
-    # Vertex coordinates in the gripper frame: s along the finger line v, t along closing axis u.
-    s_list, t_list = [], []
-    for i in range(k):
-        px = verts[i, 0] - cx
-        py = verts[i, 1] - cy
-        s_list.append(cp * px + sp * py)
-        t_list.append(-sp * px + cp * py)
-
-    tmax = jnp.full(jnp.shape(cx), -_BIG, dtype)
-    tmin = jnp.full(jnp.shape(cx), _BIG, dtype)
-    for i in range(k):
-        si, ti = s_list[i], t_list[i]
-        inside = jnp.abs(si) <= half_w
-        tmax = jnp.where(inside, jnp.maximum(tmax, ti), tmax)
-        tmin = jnp.where(inside, jnp.minimum(tmin, ti), tmin)
-        sj, tj = s_list[(i + 1) % k], t_list[(i + 1) % k]
-        ds = sj - si
-        for bound in (half_w, -half_w):
-            crosses = (si - bound) * (sj - bound) < 0
-            safe_ds = jnp.where(crosses, ds, 1.0)
-            tb = ti + (bound - si) / safe_ds * (tj - ti)
-            tmax = jnp.where(crosses, jnp.maximum(tmax, tb), tmax)
-            tmin = jnp.where(crosses, jnp.minimum(tmin, tb), tmin)
-
-    meets = tmax > -_BIG / 2
-    raw = jnp.stack([tmax, -tmin], -1)  # finger 1 along +u, finger 2 along -u
-    touched = meets[..., None] & (raw > 0)
-    opening = jnp.asarray(gripper.max_opening, dtype)
-    valid = ~touched | (raw <= opening)
-    distance = jnp.where(touched, jnp.minimum(raw, opening), 0.0)
-    return Contact(distance.astype(dtype), touched, valid)
+    # one materialised (..., 2) array; the three outputs are cheap elementwise passes over it
+    raw = jax.lax.optimization_barrier(raw_distances(shape, gripper, grasp, pose))
+    opening = jnp.asarray(gripper.max_opening, raw.dtype)
+    return Contact(jnp.clip(raw, 0.0, opening), raw > 0, raw <= opening)
 
 
 def contact_distances(shape, gripper: ParallelJawGripper, grasp, pose):
