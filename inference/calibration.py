@@ -265,6 +265,17 @@ def _replication(key, engine, model, scenario, grasps, num_draws, how, simulator
     return ranks, jnp.any(belief.collapsed), ess
 
 
+@functools.lru_cache(maxsize=16)
+def _compiled_replications(engine, model, scenario, num_draws, how, simulator):
+    """``jit(vmap)`` over replication keys; grasps are an argument, so a new sequence of the same
+    length (or a second call) reuses the compiled function.  Keyed on the engine object."""
+
+    def one(key, grasps):
+        return _replication(key, engine, model, scenario, grasps, num_draws, how, simulator)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+
+
 def run_sbc(engine_name_or_factory, model, scenario: Scenario, *, replications: int = 200,
             num_draws: int = 99, grasps=None, rng_key=None, alpha: float = 0.01,
             draws: str = "auto", simulator: str = "auto", chunk_size: int | None = None,
@@ -312,25 +323,24 @@ def run_sbc(engine_name_or_factory, model, scenario: Scenario, *, replications: 
     seed = int(jax.random.randint(rng_key, (), 0, 2**31 - 1))
     keys = jax.random.split(rng_key, replications)
     g = jnp.asarray(grasps, jnp.float32)
-    one = functools.partial(_replication, engine=engine, model=model, scenario=scenario, grasps=g,
-                            num_draws=num_draws, how=how, simulator=simulator)
     t0 = time.perf_counter()
     out = []
     if engine.jittable:
         chunk = min(replications, chunk_size or 250)
-        batched = jax.jit(jax.vmap(lambda k: one(k)))
+        batched = _compiled_replications(engine, model, scenario, num_draws, how, simulator)
         for start in range(0, replications, chunk):
             ks = keys[start:start + chunk]
             n = ks.shape[0]
             if n < chunk:  # pad so the last chunk reuses the compiled function
                 ks = jnp.concatenate([ks, jnp.repeat(ks[-1:], chunk - n, 0)])
-            r, c, e = jax.device_get(batched(ks))
+            r, c, e = jax.device_get(batched(ks, g))
             out.append((r[:n], c[:n], e[:n]))
             if progress is not None:
                 progress(min(start + chunk, replications), replications)
     else:
         for i in range(replications):
-            r, c, e = jax.device_get(one(keys[i]))
+            r, c, e = jax.device_get(_replication(keys[i], engine, model, scenario, g, num_draws, how,
+                                                  simulator))
             out.append((np.asarray(r)[None], np.asarray(c)[None], np.asarray(e)[None]))
             if progress is not None:
                 progress(i + 1, replications)

@@ -1,0 +1,215 @@
+"""Simulation-based calibration: the uniformity test itself, and the engines under it.
+
+Statistical tolerances are stated where they are used.  The engine checks are deterministic
+(fixed seeds) but can fail: a miscalibrated engine gives non-uniform ranks whatever the seed.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from inference.belief import Belief
+from inference.calibration import (
+    DEFAULT_GRASPS,
+    MiscalibratedEngine,
+    SBCResult,
+    ecdf_uniformity_test,
+    plot_sbc,
+    rank_histogram,
+    ranks_of_truth,
+    run_sbc,
+    sbc_records,
+    simulate_dataset,
+)
+from models import Scenario, get_model
+
+MODEL = get_model("paper")
+# Fewer particles than the paper's 2000 keep the default suite fast; SBC at R = 200 cannot see
+# the extra Monte Carlo error of N = 500 in a correct resample-move filter or tempered SMC (the
+# slow tests repeat the check at the paper's N = 2000, R = 500, one and two attempts).
+SCENARIO = Scenario().replace(**{"filter.n_particles": 500, "smc.n_particles": 500})
+R, L = 200, 99
+ALPHA = 0.01  # per coordinate; 3 coordinates -> family-wise false alarm <= 3% (Bonferroni)
+
+
+def _pf(mode):
+    from inference.particle_filter import ParticleFilterEngine
+
+    return ParticleFilterEngine(MODEL, SCENARIO, mode=mode)
+
+
+def _smc():
+    smc = pytest.importorskip("inference.smc")
+    return smc.SMCEngine(MODEL, SCENARIO)
+
+
+# --- the uniformity test -------------------------------------------------------------------
+
+
+def test_false_alarm_rate_matches_alpha():
+    # 2000 independent sets of truly uniform ranks (seed unrelated to the band's own simulation).
+    # Rejections ~ Binomial(2000, <= alpha): at alpha = 0.05 the sd is 9.7 counts, so 3.5 sd above
+    # the nominal rate is 0.067; the discrete ECDF makes the test conservative, never liberal,
+    # but it must not be uselessly so (>= 0.02, i.e. at least 40% of the nominal rate).
+    rng = np.random.default_rng(123)
+    ranks = rng.integers(0, L + 1, size=(R, 2000))
+    p = ecdf_uniformity_test(ranks, L, alpha=0.05)["p_value"]
+    rate = np.mean(p <= 0.05)
+    assert 0.02 <= rate <= 0.067, rate
+    rate01 = np.mean(p <= 0.01)
+    assert rate01 <= 0.01 + 3.5 * np.sqrt(0.01 * 0.99 / 2000), rate01
+
+
+def test_band_contains_the_ecdf_exactly_when_the_test_passes():
+    rng = np.random.default_rng(5)
+    ranks = np.concatenate([rng.integers(0, L + 1, (R, 30)),  # uniform
+                            np.minimum(L, rng.geometric(0.03, (R, 30)))], 1)  # skewed
+    t = ecdf_uniformity_test(ranks, L, alpha=ALPHA)
+    inside = np.all((t["ecdf"] >= t["lower"] - 1e-12) & (t["ecdf"] <= t["upper"] + 1e-12), 1)
+    np.testing.assert_array_equal(inside, t["p_value"] > ALPHA)
+    assert not inside[30:].any()  # geometric ranks pile up at 0: far outside the band
+
+
+def test_ranks_match_a_brute_force_count():
+    key = jax.random.PRNGKey(0)
+    draws = jax.random.normal(key, (50,))
+    for truth in (-3.0, -0.1, 0.0, 0.4, 5.0):
+        brute = sum(float(d) < truth for d in np.asarray(draws))
+        assert int(ranks_of_truth(key, draws, jnp.asarray(truth))) == brute
+    tied = jnp.asarray([0.0, 1.0, 1.0, 1.0, 2.0])  # ties with the truth: rank uniform in 1..4
+    rs = jax.vmap(lambda k: ranks_of_truth(k, tied, jnp.asarray(1.0)))(jax.random.split(key, 4000))
+    counts = np.bincount(np.asarray(rs), minlength=5)
+    assert counts[0] == 0 and counts[4] > 0 and stats.chisquare(counts[1:]).pvalue > 1e-3
+
+
+def test_rank_histogram_bins_cover_every_rank_once():
+    ranks = np.arange(L + 1).repeat(3)
+    edges, counts, expected = rank_histogram(ranks, L)
+    assert edges[0] == 0 and edges[-1] == L + 1 and counts.sum() == ranks.size
+    np.testing.assert_array_equal(counts, expected)
+
+
+def test_sim_and_model_simulators_agree():
+    # sim.sense and the NumPyro tactile model are independent implementations of the same
+    # generative process (up to sim's clip at 0, which a touching finger at d* ~ 1 never hits).
+    # Two-sample KS on 2000 draws: p > 1e-3 fails a correct pair 0.1% of the time.
+    keys = jax.random.split(jax.random.PRNGKey(3), 2000)
+    g = jnp.asarray(DEFAULT_GRASPS["two"])
+    out = {}
+    for how in ("sim", "model"):
+        out[how] = jax.jit(jax.vmap(lambda k, how=how: simulate_dataset(k, MODEL, SCENARIO, g, how)))(keys)
+    for site in ("x0", "y0", "theta0"):
+        a, b = np.asarray(out["sim"][0][site]), np.asarray(out["model"][0][site])
+        assert stats.ks_2samp(a, b).pvalue > 1e-3
+    for t in range(2):
+        for f in range(2):
+            a = np.asarray(out["sim"][1][:, t, f])
+            b = np.asarray(out["model"][1][:, t, f])
+            assert stats.ks_2samp(a, b).pvalue > 1e-3
+    # touch flags: both miss-rates are Binomial(4000, ~eps); equal within 4 binomial sd
+    ta, tb = (np.mean(~np.asarray(out[h][2])) for h in ("sim", "model"))
+    assert abs(ta - tb) < 4 * np.sqrt(2 * 0.02 / 4000) + 1e-9
+
+
+# --- engines under SBC ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def pf_bayes():
+    return _pf("bayes")
+
+
+@pytest.fixture(scope="module")
+def sbc_pf_bayes(pf_bayes):
+    return run_sbc(pf_bayes, MODEL, SCENARIO, replications=R, num_draws=L,
+                   rng_key=jax.random.PRNGKey(11), alpha=ALPHA)
+
+
+def test_bayes_filter_is_calibrated(sbc_pf_bayes):
+    res = sbc_pf_bayes
+    assert res.ranks.shape == (R, 3) and res.ranks.min() >= 0 and res.ranks.max() <= L
+    assert res.all_passed, res.p_values
+
+
+class PriorDrawsEngine:
+    """Ignores every measurement: its belief is N prior draws.
+
+    Its marginal SBC ranks are uniform for *every* site (the data-averaged posterior is the
+    prior): SBC cannot see a belief that ignores the data, which is why the engines are also
+    checked against the grid posterior.  For x0 it is the exact posterior (x0 is unobservable
+    from grasps at x = 0), a cheap calibrated baseline to miscalibrate on purpose."""
+
+    name = "prior-draws"
+    jittable = True
+
+    def init(self, rng_key):
+        keys = jax.random.split(rng_key, 3)
+        sd = SCENARIO.prior.sigma_init
+        return {s: sd[i] * jax.random.normal(keys[i], (500,)) for i, s in enumerate(("x0", "y0", "theta0"))}
+
+    def update(self, rng_key, state, obs):
+        return state, {}
+
+    def belief(self, state):
+        return Belief.from_weighted(state, jnp.zeros(500), 0.0, False, has_evidence=False)
+
+
+@pytest.fixture(scope="module")
+def prior_engine():
+    return PriorDrawsEngine()
+
+
+def test_sbc_has_power_against_an_overconfident_belief(prior_engine):
+    # Halving the sd of the exact x0 belief must be caught: a truth ~ N(0, s^2) falls below the
+    # 1% quantile of draws ~ N(0, s^2/4) with probability Phi(-2.33 / 2) = 12%, so the ECDF at
+    # z = 0.01 is ~0.12 (and 0.88 at z = 0.99) against a band edge near 0.05 at R = 100.
+    bad = MiscalibratedEngine(prior_engine, sd_factor=0.5)
+    res = run_sbc(bad, MODEL, SCENARIO, replications=100, num_draws=L, rng_key=jax.random.PRNGKey(21),
+                  alpha=ALPHA)
+    assert not res.passed["x0"], res.p_values
+
+
+def test_smc_is_calibrated():
+    # R = 100 keeps the default suite short (the tempered SMC is the costliest engine under
+    # vmap); the slow tests repeat it at R = 500 and the paper's N.
+    res = run_sbc(_smc(), MODEL, SCENARIO, replications=100, num_draws=L,
+                  rng_key=jax.random.PRNGKey(12), alpha=ALPHA)
+    assert res.all_passed, res.p_values
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("attempts", ["one", "two"])
+@pytest.mark.parametrize("engine", ["pf-bayes", "smc"])
+def test_engines_are_calibrated_at_paper_size(engine, attempts):
+    sc = Scenario()  # the paper's N = 2000
+    if engine == "smc":
+        e = pytest.importorskip("inference.smc").SMCEngine(MODEL, sc)
+    else:
+        from inference.particle_filter import ParticleFilterEngine
+
+        e = ParticleFilterEngine(MODEL, sc, mode="bayes")
+    res = run_sbc(e, MODEL, sc, replications=500, num_draws=L, grasps=DEFAULT_GRASPS[attempts],
+                  rng_key=jax.random.PRNGKey(13), alpha=ALPHA)
+    assert res.all_passed, res.p_values
+
+
+def test_result_round_trips_through_json_and_plots(sbc_pf_bayes, tmp_path):
+    d = json.loads(json.dumps(sbc_pf_bayes.to_dict()))
+    back = SBCResult.from_dict(d)
+    np.testing.assert_array_equal(back.ranks, sbc_pf_bayes.ranks)
+    assert back.passed == sbc_pf_bayes.passed and back.sites == ("x0", "y0", "theta0")
+    assert sum(d["histograms"]["y0"]["counts"]) == R
+    assert [r["site"] for r in sbc_records(back)] == ["x0", "y0", "theta0"]
+    path = plot_sbc(d, tmp_path / "sbc.png")
+    assert path.stat().st_size > 10_000
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="grasps"):
+        run_sbc(lambda m, s: None, MODEL, SCENARIO, replications=10, grasps=[[np.nan, 0, 0]])
+    with pytest.raises(ValueError, match="ranks"):
+        ecdf_uniformity_test(np.array([0, 5, 200]), 99)
