@@ -14,15 +14,17 @@ from models.grasp_model import (
     stability_model,
     stability_prob_fn,
     tactile_model,
+    touch_and_distance,
 )
 from models.observations import MeasurementError, Observations
+from models.predictive import posterior_predictive, prior_predictive
 from models.registry import available_models, get_model, register
 from models.scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = [
     "PAPER_MODEL", "GraspModel", "ObjectState", "joint_model", "latent_sites", "log_joint",
     "log_joint_fn", "object_from_params", "object_prior", "stability_log_prob",
-    "stability_model", "stability_prob_fn", "tactile_model", "MeasurementError",
+    "stability_model", "stability_prob_fn", "tactile_model", "touch_and_distance", "MeasurementError",
     "Observations", "available_models", "get_model", "register", "Scenario", "ScenarioError",
-    "load_scenario",
+    "load_scenario", "prior_predictive", "posterior_predictive",
 ]

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from models.grasp_model import PAPER_MODEL, ObjectState, _touch_and_distance, object_prior
+from models.grasp_model import PAPER_MODEL, ObjectState, object_prior, touch_and_distance
 from models.scenario import Scenario
 from sim.geometry import relative_pose
 from sim.shapes import Rectangle
@@ -31,7 +31,7 @@ __all__ = [
 def student_t_tactile_model(scenario: Scenario, obj: ObjectState, obs):
     """``P(T|G,O)`` with ``d ~ StudentT(df, d*, noise_sd)``: one bad contact cannot veto a pose."""
     s = scenario.sensor
-    return _touch_and_distance(
+    return touch_and_distance(
         scenario, obj, obs, lambda d_star: dist.StudentT(s.student_df, d_star, s.noise_sd)
     )
 

@@ -42,6 +42,7 @@ __all__ = [
     "GraspModel",
     "object_prior",
     "tactile_model",
+    "touch_and_distance",
     "stability_model",
     "gaussian_stability_prob",
     "joint_model",
@@ -76,8 +77,12 @@ def object_prior(scenario: Scenario) -> ObjectState:
     return ObjectState(jnp.stack([x0, y0, theta0], -1), scenario.shape)
 
 
-def _touch_and_distance(scenario, obj, obs, distance_dist):
-    """Shared body of the tactile models: touch flags and scored distances in the plates."""
+def touch_and_distance(scenario, obj, obs, distance_dist):
+    """Shared body of the tactile models: touch flags and scored distances in the plates.
+
+    ``distance_dist(d_star) -> Distribution`` is the only part a new tactile model changes:
+    ``d_star`` is the simulated contact distance ``(A, 2)`` (0 for a geometric miss).
+    """
     c = contact(obj.shape, scenario.gripper_model, obs.grasp, obj.pose[..., None, :])
     eps = scenario.sensor.contact_error
     p_touch = jnp.where(c.touched, 1.0 - eps, eps)
@@ -94,6 +99,9 @@ def _touch_and_distance(scenario, obj, obs, distance_dist):
     return d, touched
 
 
+_touch_and_distance = touch_and_distance  # the name alternatives.py imports
+
+
 def _maybe(x, dtype):
     return None if x is None else jnp.asarray(x, dtype)
 
@@ -101,7 +109,7 @@ def _maybe(x, dtype):
 def tactile_model(scenario: Scenario, obj: ObjectState, obs: Observations):
     """``P(T|G,O)``: ``d ~ Normal(d*(G,O), noise_sd)`` per touching finger (Fig. 3a)."""
     sd = scenario.sensor.noise_sd
-    return _touch_and_distance(scenario, obj, obs, lambda d_star: dist.Normal(d_star, sd))
+    return touch_and_distance(scenario, obj, obs, lambda d_star: dist.Normal(d_star, sd))
 
 
 def gaussian_stability_prob(scenario: Scenario, obj: ObjectState, grasp):

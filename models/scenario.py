@@ -63,8 +63,9 @@ class ObjectSpec:
 @dataclass(frozen=True)
 class GripperSpec:
     finger_width: float = _f(
-        1.0, check="pos", doc="finger width l_finger; not given by the paper. 1.0 makes |phi| "
-        "visible in d1 + d2 through the (w/2)|tan phi| term"
+        2.0, check="pos", doc="finger width l_finger; not given by the paper. d1 + d2 reads |phi| "
+        "through w|tan phi|: 2.0 puts the two theta0 modes after the first grasp near +-15 (with "
+        "1.0 the prior pulled them to ~+-10)"
     )
     max_opening: float = _f(
         4.0, check="pos", doc="finger start distance from the centre; not given by the paper. "
@@ -85,7 +86,7 @@ class PriorSpec:
 class SensorSpec:
     noise_sd: float = _f(
         0.05, check="pos", doc="sd of the contact-distance noise (Fig. 3a; not given by the "
-        "paper). 0.05 separates the theta0 = 0 and |theta0| = 15 hypotheses by ~5 sd"
+        "paper). 0.05 separates the theta0 = 0 and |theta0| = 15 hypotheses by ~8 sd in d1 + d2"
     )
     contact_error: float = _f(
         0.01, check="prob_open", doc="probability that the touch flag is wrong (a contact "
@@ -181,8 +182,18 @@ class Scenario:
 
     def __post_init__(self):
         _validate(self, "")
-        if self.object.shape == "polygon" and len(self.object.vertices) < 3:
-            raise ScenarioError("object.vertices: a polygon needs at least 3 vertices")
+        for i, v in enumerate(self.object.vertices):
+            if not isinstance(v, tuple) or len(v) != 2:
+                raise ScenarioError(f"object.vertices[{i}]: expected [x, y], got {v!r}")
+        if self.object.shape == "polygon":
+            if len(self.object.vertices) < 3:
+                raise ScenarioError("object.vertices: a polygon needs at least 3 vertices")
+            from sim.shapes import ConvexPolygon
+
+            try:
+                ConvexPolygon(self.object.vertices)
+            except ValueError as e:
+                raise ScenarioError(f"object.vertices: {str(e).split(': ', 1)[-1]}") from None
         from models.registry import available_models
 
         if self.model not in available_models():
@@ -190,7 +201,7 @@ class Scenario:
                 f"model: unknown model {self.model!r}; available: {', '.join(available_models())}"
             )
         for i, g in enumerate(self.offline_grasps):
-            if len(g) != 3:
+            if not isinstance(g, tuple) or len(g) != 3:
                 raise ScenarioError(f"offline_grasps[{i}]: expected [x, y, theta], got {g!r}")
 
     # -- derived objects -------------------------------------------------------------
@@ -225,16 +236,19 @@ class Scenario:
         Path(path).write_text(self.to_toml())
 
     @classmethod
-    def from_dict(cls, data: dict) -> Scenario:
-        return _from_plain(cls, data, "")
+    def from_dict(cls, data: dict, *, partial: bool = True) -> Scenario:
+        """Build from plain data; ``partial=False`` requires every field (no silent defaults)."""
+        return _from_plain(cls, data, "", partial)
 
     @classmethod
-    def from_toml(cls, text: str) -> Scenario:
+    def from_toml(cls, text: str, *, partial: bool = False) -> Scenario:
+        """Parse a scenario file.  Every field must be present unless ``partial``: a truncated
+        file then fails naming the first missing field instead of loading defaults."""
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
-            raise ScenarioError(f"scenario file is not valid TOML: {e}") from None
-        return cls.from_dict(data)
+            raise ScenarioError(f"scenario file is not valid TOML (truncated?): {e}") from None
+        return cls.from_dict(data, partial=partial)
 
     def replace(self, **changes) -> Scenario:
         """Copy with changes; nested values by dotted name: ``replace(**{"sensor.noise_sd": 0.01})``."""
@@ -260,7 +274,7 @@ def _to_plain(obj):
     return obj
 
 
-def _from_plain(cls, data, prefix):
+def _from_plain(cls, data, prefix, partial=True):
     if not isinstance(data, dict):
         raise ScenarioError(f"{prefix.rstrip('.') or 'scenario'}: expected a table")
     hints = typing.get_type_hints(cls)
@@ -271,10 +285,15 @@ def _from_plain(cls, data, prefix):
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name not in data:
+            if not partial:
+                raise ScenarioError(
+                    f"{prefix}{f.name}: missing (a scenario file lists every field; is it truncated? "
+                    "start from a copy of models/scenarios/paper.toml)"
+                )
             continue
         value, name, hint = data[f.name], prefix + f.name, hints[f.name]
         if dataclasses.is_dataclass(hint):
-            kwargs[f.name] = _from_plain(hint, value, name + ".")
+            kwargs[f.name] = _from_plain(hint, value, name + ".", partial)
         else:
             kwargs[f.name] = _coerce(value, hint, name)
     try:
@@ -322,6 +341,8 @@ def _validate(obj, prefix):
         values = value if isinstance(value, tuple) else (value,)
         if isinstance(value, tuple) and n is not None and len(value) != n:
             raise ScenarioError(f"{name}: expected {n} values, got {len(value)}")
+        if n is not None and any(isinstance(v, tuple) for v in value):
+            raise ScenarioError(f"{name}: expected {n} numbers, got {list(value)!r}")
         for v in values:
             _check_one(v, check, name)
 

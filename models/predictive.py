@@ -1,0 +1,91 @@
+"""Prior and posterior predictive draws of the tactile readings ``T`` (NumPyro ``Predictive``).
+
+Both functions run :func:`models.joint_model` with the readings left *unobserved*, so NumPyro
+samples them: per attempt slot and finger, ``touched ~ Bernoulli(1 - eps or eps)`` and
+``distance ~ noise(d*)``.
+
+What comes back for a finger that reports a miss (``touched == False``): the tactile model
+masks its ``distance`` out of the likelihood, but ``Predictive`` still *samples* that site, so
+``distance`` holds a draw from the noise model around ``d*`` (``d* = 0`` for a geometric miss),
+which can be negative.  The extra key ``"reading"`` applies the sensor's convention
+(``sim.sense``): the distance where the finger touched, clipped at 0, and exactly 0 where it
+missed; compare ``reading`` with real or simulated measurements.  Slots that are not attempts
+(``mask`` false) are sampled too; ignore them with the observations' ``mask``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax.numpy as jnp
+import numpy as np
+from numpyro.infer import Predictive
+
+from models.grasp_model import GraspModel, joint_model, latent_sites
+from models.observations import Observations
+from models.scenario import Scenario
+
+__all__ = ["prior_predictive", "posterior_predictive", "PREDICTIVE_SITES"]
+
+PREDICTIVE_SITES = ("touched", "distance", "d_star")
+
+
+def _grasps_only(obs_or_grasps) -> Observations:
+    """Observations with the grasps and mask kept and every reading unobserved (``None``)."""
+    if isinstance(obs_or_grasps, Observations):
+        obs = obs_or_grasps
+    else:
+        grasp = jnp.asarray(obs_or_grasps)
+        if grasp.ndim == 1:
+            grasp = grasp[None]
+        if grasp.ndim != 2 or grasp.shape[-1] != 3 or not np.all(np.isfinite(np.asarray(grasp))):
+            raise ValueError(f"grasps: expected a finite (t, 3) array of (x, y, theta), got {grasp.shape}")
+        obs = Observations.empty(grasp.shape[0])._replace(grasp=grasp, mask=jnp.ones(grasp.shape[0], bool))
+    return obs._replace(distance=None, touched=None, outcome=None, outcome_mask=None)
+
+
+def _finish(draws: dict) -> dict:
+    out = dict(draws)
+    touched = jnp.asarray(out["touched"]) > 0.5
+    out["touched"] = touched
+    out["reading"] = jnp.where(touched, jnp.maximum(out["distance"], 0.0), 0.0)
+    return out
+
+
+def prior_predictive(model: GraspModel, scenario: Scenario, obs_grasps_or_obs, rng_key,
+                     num_samples: int) -> dict:
+    """Draws of ``(O, T)`` from the prior and the tactile model at the given grasps.
+
+    Parameters
+    ----------
+    obs_grasps_or_obs : Observations or array ``(t, 3)``
+        The grasps ``G_1:t``; the readings of an ``Observations`` are ignored.
+
+    Returns
+    -------
+    dict
+        ``touched`` (bool), ``distance``, ``reading``, ``d_star`` of shape ``(num_samples, A, 2)``
+        and the latent sites ``(num_samples,)``.
+    """
+    obs = _grasps_only(obs_grasps_or_obs)
+    sites = (*latent_sites(model, scenario), *PREDICTIVE_SITES)
+    pred = Predictive(functools.partial(joint_model, model, scenario), num_samples=num_samples,
+                      return_sites=list(sites))
+    return _finish(pred(rng_key, obs))
+
+
+def posterior_predictive(model: GraspModel, scenario: Scenario, obs, posterior_samples: dict,
+                         rng_key) -> dict:
+    """Draws of ``T`` at the grasps of ``obs``, one per posterior sample of ``O``.
+
+    ``posterior_samples`` maps each latent site (``models.latent_sites``) to an ``(N,)`` array
+    of equally weighted draws (resample a weighted particle belief first).  Returns ``touched``,
+    ``distance``, ``reading``, ``d_star`` of shape ``(N, A, 2)``.
+    """
+    missing = [s for s in latent_sites(model, scenario) if s not in posterior_samples]
+    if missing:
+        raise ValueError(f"posterior_samples: missing latent site(s) {', '.join(missing)}")
+    pred = Predictive(functools.partial(joint_model, model, scenario),
+                      posterior_samples={k: jnp.asarray(v) for k, v in posterior_samples.items()},
+                      return_sites=list(PREDICTIVE_SITES))
+    return _finish(pred(rng_key, _grasps_only(obs)))
