@@ -86,8 +86,9 @@ class GridPosterior(NamedTuple):
     def sample(self, rng_key, n: int) -> dict:
         """``n`` draws: a cell by its weight, then uniform within the cell (piecewise-constant density)."""
         k_cell, k_jit = jax.random.split(rng_key)
-        lw = jnp.asarray(self.log_weights.reshape(-1))
-        idx = np.asarray(jax.random.categorical(k_cell, lw, shape=(n,)))
+        cdf = np.cumsum(np.exp(self.log_weights.reshape(-1)))
+        u = np.asarray(jax.random.uniform(k_cell, (n,)), np.float64) * cdf[-1]
+        idx = np.minimum(np.searchsorted(cdf, u, side="right"), cdf.size - 1)
         ijk = np.unravel_index(idx, self.log_weights.shape)
         u = np.asarray(jax.random.uniform(k_jit, (n, 3), minval=-0.5, maxval=0.5))
         return {
@@ -293,6 +294,7 @@ class GridEngine:
 
     name = "grid"
     jittable = False
+    has_evidence = True
 
     def __init__(self, model: GraspModel, scenario: Scenario, n_samples: int | None = None,
                  **grid_kwargs):
@@ -321,7 +323,7 @@ class GridEngine:
             particles={k: v[None] for k, v in state.particles.items()},
             log_weights=jnp.full((1, n), -math.log(n)),
             log_evidence=jnp.full((1,), state.log_evidence, jnp.float32),
-            has_evidence=state.posterior is not None,
+            has_evidence=True,  # before any attempt log p() = 0, which is exact
             collapsed=jnp.zeros((1,), bool),
         )
 

@@ -47,6 +47,7 @@ class NUTSEngine:
 
     name = "nuts"
     jittable = False
+    has_evidence = False
 
     def __init__(self, model: GraspModel, scenario: Scenario, chains: int | None = None,
                  warmup: int | None = None, samples: int | None = None,

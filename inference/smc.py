@@ -75,6 +75,7 @@ class SMCEngine:
 
     name = "smc"
     jittable = True
+    has_evidence = True
 
     def __init__(self, model: GraspModel, scenario: Scenario, kernel: str | None = None,
                  n_particles: int | None = None, mcmc_steps: int | None = None):

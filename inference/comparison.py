@@ -1,0 +1,438 @@
+"""Engine comparison: offline (one recorded attempt sequence vs the grid) and closed loop.
+
+Offline (:func:`compare_offline`): one sequence of attempts ``(G_t, T_t)`` simulated at the
+scenario's true pose (:func:`offline_sequence`) is fed to every engine; after each attempt the
+engine's belief is compared with the grid reference posterior (``inference.grid``): per-site
+mean and sd error, mass of the ``theta0 > 0`` mode, energy distance to grid samples (sites
+standardised by the grid sd), log-evidence error (engines that estimate it), ESS, R-hat across
+chains (NUTS) or across independent replicates (PF and SMC run ``replicates`` times with
+different keys; each replicate is resampled to equal weights and treated as a chain), and wall
+time split into compile and run.  Models with more than three latent sites have no grid: their
+grid metrics are recorded with ``value = None`` and the absolute moments let engines be
+compared with each other.
+
+Closed loop (:func:`compare_closed_loop`): each engine drives ``inference.loop`` over many seeds
+(``run_episodes`` for jittable engines): attempts until stable, share of episodes whose final
+grasp is truly stable, final pose error.
+
+Records: ``{"scenario", "engine", "attempt", "metric", "value", "mode", "versions"}`` (plus
+``"site"`` where a metric is per site).  ``progress(description, completed, total)`` is called
+as work completes (the CLI shows a progress bar).
+
+Also here: :data:`LINEAR_GAUSSIAN_MODEL`, a grasp model whose contact distances are linear in
+the pose, with its exact posterior and evidence (:func:`linear_gaussian_posterior`): a problem
+with a closed-form answer for checking every engine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from importlib import metadata
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+from numpyro import handlers
+
+from inference.belief import Belief, belief_summary, flat_particles
+from inference.engines import make_engine
+from models.grasp_model import PAPER_MODEL, ObjectState, latent_sites
+from models.observations import Observations
+from models.registry import get_model
+from models.scenario import Scenario, load_scenario
+
+__all__ = [
+    "DEFAULT_OFFLINE_GRASPS", "offline_sequence", "compare_offline", "compare_closed_loop",
+    "energy_distance", "versions", "LINEAR_GAUSSIAN_MODEL", "LINEAR_H", "linear_gaussian_posterior",
+]
+
+# G = 0, then the paper's corrective grasp (Sec. IV: (0.07, -0.32, -14.3) after the first attempt)
+DEFAULT_OFFLINE_GRASPS = ((0.0, 0.0, 0.0), (0.07, -0.32, -14.3))
+ENERGY_DRAWS = 1000  # draws per side of the energy distance (pairwise cost 1000^2)
+
+
+def versions() -> str:
+    """Short version string of the numerical stack, stored with every record."""
+    names = ("jax", "numpyro", "blackjax", "arviz-stats", "numpy")
+    out = []
+    for n in names:
+        try:
+            out.append(f"{n}={metadata.version(n)}")
+        except metadata.PackageNotFoundError:  # pragma: no cover
+            out.append(f"{n}=?")
+    return " ".join(out)
+
+
+# --- the recorded sequence ------------------------------------------------------------------
+
+
+def offline_sequence(scenario: Scenario, rng_key) -> Observations:
+    """Attempts at ``scenario.offline_grasps`` (default :data:`DEFAULT_OFFLINE_GRASPS`).
+
+    Each is sensed at the true pose with ``sim.sense`` (noise and touch-flag errors included).
+    """
+    grasps = scenario.offline_grasps or DEFAULT_OFFLINE_GRASPS
+    cap = max(scenario.loop.max_attempts, len(grasps))
+    obs = Observations.empty(cap)
+    pose = jnp.asarray(scenario.object.true_pose)
+    from sim import sense
+
+    for t, g in enumerate(grasps):
+        g = jnp.asarray(g, pose.dtype)
+        d, touched = sense(jax.random.fold_in(rng_key, t), scenario.shape, scenario.gripper_model,
+                           g, pose, scenario.sensor.noise_sd, scenario.sensor.contact_error)
+        obs = obs.append(g, d, touched)
+    return obs
+
+
+# --- metrics ---------------------------------------------------------------------------------
+
+
+def energy_distance(x, y):
+    """Energy distance ``2 E|X-Y| - E|X-X'| - E|Y-Y'|`` between samples ``(n, d)`` and ``(m, d)``."""
+    x, y = jnp.asarray(x), jnp.asarray(y)
+
+    def mean_dist(a, b):
+        return jnp.mean(jnp.sqrt(jnp.sum(jnp.square(a[:, None] - b[None]), -1) + 1e-12))
+
+    return float(2 * mean_dist(x, y) - mean_dist(x, x) - mean_dist(y, y))
+
+
+def _equal_weight_draws(rng_key, belief: Belief, n: int):
+    """``(C, n)`` equally weighted draws per chain (systematic resampling of each row)."""
+    c, d = belief.shape
+    keys = jax.random.split(rng_key, c)
+
+    def one(key, lw):
+        u = (jax.random.uniform(key) + jnp.arange(n)) / n
+        return jnp.clip(jnp.searchsorted(jnp.cumsum(jnp.exp(lw)), u), 0, d - 1)
+
+    idx = jax.vmap(one)(keys, belief.log_weights)
+    return {s: jnp.take_along_axis(v, idx, 1) for s, v in belief.particles.items()}
+
+
+def _stack_beliefs(beliefs: list[Belief]) -> Belief:
+    return Belief(
+        particles={k: jnp.concatenate([b.particles[k] for b in beliefs]) for k in beliefs[0].particles},
+        log_weights=jnp.concatenate([b.log_weights for b in beliefs]),
+        log_evidence=jnp.concatenate([b.log_evidence for b in beliefs]),
+        has_evidence=beliefs[0].has_evidence,
+        collapsed=jnp.concatenate([b.collapsed for b in beliefs]),
+    )
+
+
+def _belief_metrics(rng_key, belief: Belief, sites, ref, ref_draws):
+    """Records ``(metric, value, site)`` of one belief against the grid reference (or None)."""
+    from arviz_stats.base import array_stats
+
+    out = []
+    summ = belief_summary(belief)
+    for s in sites:
+        out.append(("mean", float(summ["mean"][s]), s))
+        out.append(("sd", float(summ["sd"][s]), s))
+        if ref is not None:
+            out.append(("mean_error", float(summ["mean"][s]) - ref.mean[s], s))
+            out.append(("sd_error", float(summ["sd"][s]) - ref.sd[s], s))
+        else:
+            out += [("mean_error", None, s), ("sd_error", None, s)]
+    if "theta0" in sites:
+        m = float(summ["mass_theta0_positive"])
+        out.append(("mass_theta0_positive", m, None))
+        out.append(("mass_error_theta0_positive",
+                    None if ref is None else m - ref.mass_theta0_positive, None))
+        w = jnp.exp(belief.log_weights)
+        per_chain = np.asarray(jnp.sum(w * (belief.particles["theta0"] > 0), -1))
+        for k, v in enumerate(per_chain):
+            out.append((f"chain{k}_mass_theta0_positive", float(v), None))
+        out.append(("chain_mass_theta0_positive_min", float(per_chain.min()), None))
+        out.append(("chain_mass_theta0_positive_max", float(per_chain.max()), None))
+    c, d = belief.shape
+    draws = _equal_weight_draws(rng_key, belief, min(d, 1000))
+    if c > 1:
+        for s in sites:
+            x = np.asarray(draws[s], np.float64)
+            out.append(("rhat", float(array_stats.rhat(x, chain_axis=0, draw_axis=1)), s))
+    ess = (float(jnp.mean(jnp.exp(-jax.scipy.special.logsumexp(2 * belief.log_weights, -1))) * c)
+           if not _uniform(belief) else
+           float(min(array_stats.ess(np.asarray(draws[s], np.float64), chain_axis=0, draw_axis=1)
+                     for s in sites)))
+    out.append(("ess", ess, None))
+    if ref_draws is not None:
+        scale = np.asarray([ref.sd[s] for s in sites])
+        m = ENERGY_DRAWS
+        pooled = _equal_weight_draws(jax.random.fold_in(rng_key, 1), _pool(belief), m)
+        x = np.stack([np.asarray(pooled[s][0]) for s in sites], -1) / scale
+        y = np.stack([np.asarray(ref_draws[s][:m]) for s in sites], -1) / scale
+        out.append(("energy_distance", energy_distance(x, y), None))
+    else:
+        out.append(("energy_distance", None, None))
+    if belief.has_evidence:
+        le = np.asarray(belief.log_evidence, np.float64)
+        out.append(("log_evidence", float(le.mean()), None))
+        out.append(("log_evidence_sd", float(le.std()), None))
+        out.append(("log_evidence_error", None if ref is None else float(le.mean()) - ref.log_evidence,
+                    None))
+    out.append(("collapsed", float(jnp.any(belief.collapsed)), None))
+    return out
+
+
+def _uniform(belief: Belief) -> bool:
+    lw = np.asarray(belief.log_weights)
+    return bool(np.allclose(lw, lw[:, :1]))
+
+
+def _pool(belief: Belief) -> Belief:
+    parts, lw = flat_particles(belief)
+    return Belief(particles={k: v[None] for k, v in parts.items()}, log_weights=lw[None],
+                  log_evidence=belief.log_evidence[:1], has_evidence=belief.has_evidence,
+                  collapsed=belief.collapsed[:1])
+
+
+# --- offline ---------------------------------------------------------------------------------
+
+
+def _scenario_and_model(scenario):
+    scenario = load_scenario(scenario)
+    return scenario, get_model(scenario.model)
+
+
+def _replicated(engine, replicates):
+    """``init``/``update`` vmapped over replicate keys and jitted (jittable engines)."""
+    init = jax.jit(jax.vmap(engine.init))
+    update = jax.jit(jax.vmap(engine.update, in_axes=(0, 0, None)))
+    return init, update
+
+
+def _belief_rows(engine, states, replicates) -> Belief:
+    rows = [engine.belief(jax.tree.map(lambda x, r=r: x[r], states)) for r in range(replicates)]
+    return _stack_beliefs(rows)
+
+
+def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, progress=None,
+                    engine_overrides: dict | None = None) -> list[dict]:
+    """Feed one recorded attempt sequence to every engine and score it against the grid.
+
+    Parameters
+    ----------
+    scenario : Scenario or name
+    engines : list of names from ``inference.engines.ENGINE_NAMES``
+    replicates : int
+        Independent runs of each particle engine (PF, SMC), used as chains for R-hat.
+    engine_overrides : dict name -> kwargs, optional
+        Passed to ``make_engine`` (e.g. ``{"smc": {"n_particles": 500}}``).
+    """
+    scenario, model = _scenario_and_model(scenario)
+    overrides = engine_overrides or {}
+    sites = latent_sites(model, scenario)
+    key = jax.random.key(seed)
+    obs = offline_sequence(scenario, jax.random.fold_in(key, 0))
+    n_att = int(obs.count)
+    tag = {"scenario": scenario.name, "mode": "offline", "versions": versions()}
+    records: list[dict] = []
+    total = n_att * (len(engines) + 1)
+    done = 0
+
+    def tick(what):
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(what, done, total)
+
+    def rec(engine, attempt, metric, value, site=None):
+        r = dict(tag, engine=engine, attempt=attempt, metric=metric,
+                 value=None if value is None else float(value))
+        if site is not None:
+            r["site"] = site
+        records.append(r)
+
+    # reference posteriors
+    refs, ref_draws = [None] * (n_att + 1), [None] * (n_att + 1)
+    has_grid = tuple(sites) == ("x0", "y0", "theta0")
+    for t in range(1, n_att + 1):
+        if has_grid:
+            from inference.grid import grid_posterior
+
+            t0 = time.perf_counter()
+            refs[t] = grid_posterior(model, scenario, obs.upto(t))
+            wall = time.perf_counter() - t0
+            ref_draws[t] = refs[t].sample(jax.random.fold_in(key, 1000 + t), ENERGY_DRAWS)
+            rec("grid", t, "run_s", wall)
+            rec("grid", t, "log_evidence", refs[t].log_evidence)
+            rec("grid", t, "n_points", refs[t].n_points)
+            rec("grid", t, "mass_theta0_positive", refs[t].mass_theta0_positive)
+            for s in sites:
+                rec("grid", t, "mean", refs[t].mean[s], s)
+                rec("grid", t, "sd", refs[t].sd[s], s)
+        tick(f"{scenario.name}: grid attempt {t}")
+
+    for name in engines:
+        if name == "grid":
+            for t in range(1, n_att + 1):
+                tick(f"{scenario.name}: grid (reference) attempt {t}")
+            continue
+        engine = make_engine(name, model, scenario, **overrides.get(name, {}))
+        ekey = jax.random.fold_in(key, hash(name) % 2**31)
+        if engine.jittable:
+            keys = jax.random.split(ekey, replicates)
+            init, update = _replicated(engine, replicates)
+            states = init(keys)
+            for t in range(1, n_att + 1):
+                o = obs.upto(t)
+                ukeys = jax.vmap(lambda k, t=t: jax.random.fold_in(k, t))(keys)
+                compile_s = 0.0
+                if t == 1:
+                    t0 = time.perf_counter()
+                    update = update.lower(ukeys, states, o).compile()
+                    compile_s = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                states, info = update(ukeys, states, o)
+                jax.block_until_ready(states)
+                run_s = time.perf_counter() - t0
+                belief = _belief_rows(engine, states, replicates)
+                _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
+                            jax.random.fold_in(ekey, 77 + t))
+                if name == "smc":
+                    rec(name, t, "tempering_steps", float(np.mean(np.asarray(info.n_steps))))
+                    rec(name, t, "acceptance_rate",
+                        float(np.mean(np.asarray(info.acceptance)[:, 0])))
+                tick(f"{scenario.name}: {name} attempt {t}")
+        else:
+            state = engine.init(ekey)
+            for t in range(1, n_att + 1):
+                o = obs.upto(t)
+                k = jax.random.fold_in(ekey, t)
+                t0 = time.perf_counter()
+                state, info = engine.update(k, state, o)
+                first = time.perf_counter() - t0
+                compile_s, run_s = 0.0, first
+                if t == 1:
+                    # the first call compiles: run it again to split compile from run time
+                    t0 = time.perf_counter()
+                    state, info = engine.update(k, state, o)
+                    run_s = time.perf_counter() - t0
+                    compile_s = max(first - run_s, 0.0)
+                belief = engine.belief(state)
+                _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
+                            jax.random.fold_in(ekey, 77 + t))
+                if isinstance(info, dict) and "divergences" in info:
+                    rec(name, t, "divergences", float(np.sum(info["divergences"])))
+                    rec(name, t, "converged", float(info["converged"]))
+                    rec(name, t, "step_size", float(np.mean(info["step_size"])))
+                tick(f"{scenario.name}: {name} attempt {t}")
+    return records
+
+
+def _record_all(rec, name, t, belief, sites, ref, ref_draws, compile_s, run_s, key):
+    for metric, value, site in _belief_metrics(key, belief, sites, ref, ref_draws):
+        rec(name, t, metric, value, site)
+    rec(name, t, "compile_s", compile_s)
+    rec(name, t, "run_s", run_s)
+
+
+# --- closed loop -----------------------------------------------------------------------------
+
+
+def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=None,
+                        engine_overrides: dict | None = None) -> list[dict]:
+    """Each engine drives the closed loop (``inference.loop``) once per seed.
+
+    Records per engine (``attempt = 0``): ``mean_attempts``, ``share_stable`` (stopped on
+    ``P(S) > threshold``), ``share_truly_stable`` (ground truth of the final grasp),
+    ``final_pose_error`` per site (mean absolute), ``wall_s``.
+    """
+    from inference.loop import find_stable_grasp, run_episodes
+
+    scenario, model = _scenario_and_model(scenario)
+    overrides = engine_overrides or {}
+    sites = latent_sites(model, scenario)
+    seeds = list(seeds)
+    tag = {"scenario": scenario.name, "mode": "closed-loop", "versions": versions()}
+    records: list[dict] = []
+    for i, name in enumerate(engines):
+        engine = make_engine(name, model, scenario, **overrides.get(name, {}))
+        t0 = time.perf_counter()
+        if engine.jittable:
+            keys = jnp.stack([jax.random.key(s) for s in seeds])
+            ep = run_episodes(keys, engine, model, scenario, batch_size=1)
+            n_att, stable = np.asarray(ep.n_attempts), np.asarray(ep.stable)
+            truly, err = np.asarray(ep.truly_stable), np.asarray(ep.final_pose_error)
+        else:
+            eps = []
+            for j, s in enumerate(seeds):
+                eps.append(find_stable_grasp(jax.random.key(s), engine, model, scenario,
+                                             keep_beliefs=False))
+                if progress is not None:
+                    progress(f"{scenario.name}: closed loop {name} seed {s}",
+                             i * len(seeds) + j + 1, len(engines) * len(seeds))
+            n_att = np.asarray([e.n_attempts for e in eps])
+            stable = np.asarray([e.stable for e in eps])
+            truly = np.asarray([e.truly_stable for e in eps])
+            err = np.stack([np.asarray(e.final_pose_error) for e in eps])
+        wall = time.perf_counter() - t0
+
+        def rec(metric, value, site=None, name=name):
+            r = dict(tag, engine=name, attempt=0, metric=metric, value=float(value))
+            if site is not None:
+                r["site"] = site
+            records.append(r)
+
+        rec("episodes", len(seeds))
+        rec("mean_attempts", n_att.mean())
+        rec("share_stable", stable.mean())
+        rec("share_truly_stable", truly.mean())
+        for k, s in enumerate(sites[: err.shape[-1]]):
+            rec("final_pose_error", np.abs(err[:, k]).mean(), s)
+        rec("wall_s", wall)
+        if progress is not None:
+            progress(f"{scenario.name}: closed loop {name}", (i + 1) * len(seeds),
+                     len(engines) * len(seeds))
+    return records
+
+
+# --- a problem with a closed-form answer -------------------------------------------------------
+
+# d* = 1 + H (O - G): finger distances linear in the pose offset (x0 enters through a tilt, so
+# the posterior is a tilted ridge in (x0, y0) like the paper's; theta0 in degrees)
+LINEAR_H = ((0.3, -1.0, 0.03), (-0.3, 1.0, 0.03))
+
+
+def _linear_tactile_model(scenario: Scenario, obj: ObjectState, obs: Observations):
+    """``d ~ Normal(1 + H (O - G), noise_sd)`` per attempt and finger (no touch flags)."""
+    h = jnp.asarray(LINEAR_H)
+    d_star = 1.0 + (obj.pose[..., None, :] - obs.grasp) @ h.T
+    with numpyro.plate("attempt", obs.mask.shape[-1], dim=-2), numpyro.plate("finger", 2, dim=-1):
+        with handlers.mask(mask=obs.mask[..., None]):
+            numpyro.sample("distance", dist.Normal(d_star, scenario.sensor.noise_sd),
+                           obs=obs.distance)
+
+
+LINEAR_GAUSSIAN_MODEL = dataclasses.replace(
+    PAPER_MODEL, name="linear-gaussian",
+    description="Test oracle: contact distances linear in the pose, Gaussian noise and prior.",
+    tactile_model=_linear_tactile_model,
+)
+
+
+def linear_gaussian_posterior(scenario: Scenario, obs: Observations):
+    """Exact posterior ``(mean (3,), cov (3, 3), log_evidence)`` of :data:`LINEAR_GAUSSIAN_MODEL`."""
+    h = np.asarray(LINEAR_H, np.float64)
+    mu0 = np.asarray(scenario.prior.mean, np.float64)
+    s0 = np.diag(np.square(scenario.prior.sigma_init))
+    r = scenario.sensor.noise_sd**2
+    mask = np.asarray(obs.mask)
+    g = np.asarray(obs.grasp, np.float64)[mask]
+    y = (np.asarray(obs.distance, np.float64)[mask] - 1.0 + g @ h.T).reshape(-1)
+    hs = np.tile(h, (int(mask.sum()), 1))
+    if hs.shape[0] == 0:
+        return mu0, s0, 0.0
+    cov_y = hs @ s0 @ hs.T + r * np.eye(hs.shape[0])
+    gain = s0 @ hs.T @ np.linalg.inv(cov_y)
+    mean = mu0 + gain @ (y - hs @ mu0)
+    cov = s0 - gain @ hs @ s0
+    res = y - hs @ mu0
+    _, logdet = np.linalg.slogdet(2 * np.pi * cov_y)
+    log_ev = -0.5 * (logdet + res @ np.linalg.solve(cov_y, res))
+    return mean, cov, float(log_ev)
