@@ -55,7 +55,8 @@ def _flag_count(flags: str) -> int | None:
     return None
 
 
-def configure(cache_dir: str | os.PathLike | None = None, host_devices: int | None = None) -> JaxSettings:
+def configure(cache_dir: str | os.PathLike | None = None, host_devices: int | None = None, *,
+              cache: bool = True) -> JaxSettings:
     """Set the host device count (if not already set) and enable the persistent cache.
 
     Parameters
@@ -66,6 +67,8 @@ def configure(cache_dir: str | os.PathLike | None = None, host_devices: int | No
         Number of XLA host (CPU) devices; default ``os.cpu_count()``.  Ignored when
         ``XLA_FLAGS`` already carries ``--xla_force_host_platform_device_count`` (the user's
         choice wins), and without effect once ``jax`` has been imported (a warning says so).
+    cache : bool
+        ``False`` leaves the persistent cache off (e.g. to measure cold compile times).
 
     Returns
     -------
@@ -91,6 +94,7 @@ def configure(cache_dir: str | os.PathLike | None = None, host_devices: int | No
         existing = count if flag_set else None
 
     path = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    path = path if cache else None
     import jax
 
     if path is not None:

@@ -1,0 +1,98 @@
+"""Timing helpers and the figure record of the benchmark suite (no JAX import at module level)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+__all__ = ["Figure", "stats", "repeat", "compile_and_time", "fit_slope"]
+
+
+@dataclass
+class Figure:
+    """One measured figure: median and spread over repeats, compile time kept apart.
+
+    ``target`` is ``(op, value)`` with ``op`` in ``"<="``/``">="``; ``status`` is PASS, MISSED,
+    INFO (no target), UNAVAILABLE (the engine is not there yet) or ERROR.
+    """
+
+    group: str
+    name: str
+    unit: str
+    median: float | None = None
+    q25: float | None = None
+    q75: float | None = None
+    min: float | None = None
+    max: float | None = None
+    n: int = 0
+    compile_s: float | None = None
+    target: tuple | None = None
+    status: str = "INFO"
+    note: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def judge(self) -> Figure:
+        if self.status in ("UNAVAILABLE", "ERROR"):
+            return self
+        if self.target is None or self.median is None or not math.isfinite(self.median):
+            self.status = "INFO" if self.target is None else "MISSED"
+            return self
+        op, value = self.target
+        ok = self.median <= value if op == "<=" else self.median >= value
+        self.status = "PASS" if ok else "MISSED"
+        return self
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["target"] = None if self.target is None else {"op": self.target[0], "value": self.target[1]}
+        return d
+
+
+def stats(samples) -> dict:
+    """Median, quartiles, min, max and count of a list of numbers."""
+    a = np.asarray(samples, float)
+    if a.size == 0:
+        return {"median": None, "q25": None, "q75": None, "min": None, "max": None, "n": 0}
+    q25, med, q75 = np.percentile(a, [25, 50, 75])
+    return {"median": float(med), "q25": float(q25), "q75": float(q75), "min": float(a.min()),
+            "max": float(a.max()), "n": int(a.size)}
+
+
+def repeat(fn, repeats: int, *, warmup: int = 1, min_total_s: float = 0.0, max_repeats: int | None = None):
+    """Wall times (s) of ``fn()`` (which must block until its result is ready).
+
+    Runs ``warmup`` untimed calls, then at least ``repeats`` timed ones and more while the total is
+    below ``min_total_s`` (short calls get more samples), up to ``max_repeats``.
+    """
+    for _ in range(warmup):
+        fn()
+    times = []
+    cap = max_repeats or max(repeats, 1000)
+    while len(times) < repeats or (sum(times) < min_total_s and len(times) < cap):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def compile_and_time(jitted, args, repeats: int, **kw):
+    """``(compile_s, run_times, compiled)``: ``lower(...).compile()`` timed apart from the calls."""
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+
+    def call():
+        jax.block_until_ready(compiled(*args))
+
+    return compile_s, repeat(call, repeats, **kw), compiled
+
+
+def fit_slope(ns, ts) -> float:
+    """Least-squares ``k`` in ``t ~ c N^k`` (log-log)."""
+    x, y = np.log(np.asarray(ns, float)), np.log(np.asarray(ts, float))
+    return float(np.polyfit(x, y, 1)[0])
