@@ -1,0 +1,126 @@
+"""Grid reference posterior: closed-form oracle, discretisation error, pose-only guard."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
+from inference.grid import GridEngine, grid_posterior
+from models import Observations, Scenario, get_model, load_scenario
+from sim import sense
+
+
+def linear_obs(scenario, grasps=((0.0, 0.0, 0.0), (0.1, -0.2, -10.0)), seed=0):
+    """Attempts of the linear-Gaussian model, sensed at the scenario's true pose."""
+    h = np.asarray([[0.3, -1.0, 0.03], [-0.3, 1.0, 0.03]])
+    pose = np.asarray(scenario.object.true_pose)
+    rng = np.random.default_rng(seed)
+    obs = Observations.empty(scenario.loop.max_attempts)
+    for g in grasps:
+        d = 1.0 + h @ (pose - np.asarray(g)) + scenario.sensor.noise_sd * rng.standard_normal(2)
+        obs = obs.append(np.asarray(g), d, np.ones(2, bool))
+    return obs
+
+
+def paper_first_grasp(scenario, seed=1):
+    """The paper's first grasp G = 0, sensed at the true pose."""
+    d, t = sense(jax.random.key(seed), scenario.shape, scenario.gripper_model, jnp.zeros(3),
+                 jnp.asarray(scenario.object.true_pose), scenario.sensor.noise_sd, 0.0)
+    return Observations.empty(scenario.loop.max_attempts).append(jnp.zeros(3), d, t)
+
+
+@pytest.fixture(scope="module")
+def linear_case():
+    sc = Scenario()
+    obs = linear_obs(sc)
+    return sc, obs, grid_posterior(LINEAR_GAUSSIAN_MODEL, sc, obs)
+
+
+def test_grid_matches_linear_gaussian_closed_form(linear_case):
+    sc, obs, gp = linear_case
+    mean, cov, log_ev = linear_gaussian_posterior(sc, obs)
+    sd = np.sqrt(np.diag(cov))
+    for i, s in enumerate(("x0", "y0", "theta0")):
+        # midpoint rule at >= 2 cells per conditional sd: error ~exp(-2 pi^2 * 4) relative, so
+        # 1e-3 sd leaves room only for float32 round-off of the log-density
+        assert abs(gp.mean[s] - mean[i]) < 1e-3 * sd[i], s
+        assert abs(gp.sd[s] / sd[i] - 1) < 1e-3, s
+    assert abs(gp.log_evidence - log_ev) < 1e-3
+    # marginals are densities
+    for s in ("x0", "y0", "theta0"):
+        h = gp.axes[s][1] - gp.axes[s][0]
+        assert abs(np.sum(gp.marginals[s]) * h - 1) < 1e-6
+
+
+def test_grid_samples_follow_the_posterior(linear_case):
+    sc, obs, gp = linear_case
+    mean, cov, _ = linear_gaussian_posterior(sc, obs)
+    draws = gp.sample(jax.random.key(0), 20000)
+    x = np.stack([np.asarray(draws[s]) for s in ("x0", "y0", "theta0")], -1)
+    sd = np.sqrt(np.diag(cov))
+    # MC standard error of a mean of 20000 iid draws is sd/141; 5 se
+    assert np.all(np.abs(x.mean(0) - mean) < 5 * sd / np.sqrt(20000))
+    assert np.all(np.abs(x.std(0) / sd - 1) < 0.03)
+
+
+def test_grid_halving_spacing_linear(linear_case):
+    sc, obs, gp = linear_case
+    fine = grid_posterior(LINEAR_GAUSSIAN_MODEL, sc, obs, spacing=[h / 2 for h in gp.spacing],
+                          bounds=gp.bounds)
+    for s in ("x0", "y0", "theta0"):
+        # the discretisation bound we claim: moments move < 1e-3 sd when the spacing halves
+        assert abs(fine.mean[s] - gp.mean[s]) < 1e-3 * gp.sd[s]
+        assert abs(fine.sd[s] / gp.sd[s] - 1) < 1e-3
+    assert abs(fine.log_evidence - gp.log_evidence) < 1e-3
+
+
+def test_grid_rejects_models_beyond_pose():
+    sc = load_scenario("unknown-size")
+    with pytest.raises(ValueError, match="pose-only"):
+        grid_posterior(get_model("unknown-size"), sc, Observations.empty(6))
+    with pytest.raises(ValueError, match="pose-only"):
+        GridEngine(get_model("unknown-size"), sc)
+
+
+def test_grid_bad_arguments():
+    sc = Scenario()
+    with pytest.raises(ValueError, match="bounds"):
+        grid_posterior(get_model("paper"), sc, Observations.empty(6), bounds=((1, 0),) * 3)
+    with pytest.raises(ValueError, match="spacing"):
+        grid_posterior(get_model("paper"), sc, Observations.empty(6), spacing=(0.1, -1, 1))
+
+
+def test_grid_engine_protocol(linear_case):
+    sc, obs, gp = linear_case
+    eng = GridEngine(LINEAR_GAUSSIAN_MODEL, sc, n_samples=4000)
+    st = eng.init(jax.random.key(0))
+    b0 = eng.belief(st)
+    assert b0.shape == (1, 4000) and b0.has_evidence
+    st, info = eng.update(jax.random.key(1), st, obs)
+    b = eng.belief(st)
+    assert abs(float(b.log_evidence[0]) - gp.log_evidence) < 1e-6
+    m = float(jnp.mean(b.particles["y0"]))
+    assert abs(m - gp.mean["y0"]) < 5 * gp.sd["y0"] / np.sqrt(4000)  # 5 MC se
+    assert set(eng.sample_stats(st, info)) >= {"n_points", "log_evidence"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper", "precise-sensor"])
+def test_grid_halving_spacing_on_the_tilted_ridge(name):
+    """After a grasp at theta = 0 the posterior is a thin ridge in (x0, y0) tilted by theta0."""
+    sc = load_scenario(name)
+    model = get_model("paper")
+    obs = paper_first_grasp(sc)
+    gp = grid_posterior(model, sc, obs)
+    fine = grid_posterior(model, sc, obs, spacing=[h / 2 for h in gp.spacing], bounds=gp.bounds)
+    for s in ("x0", "y0", "theta0"):
+        # stated discretisation bound: < 1e-3 sd on means, < 1e-3 relative on sds
+        assert abs(fine.mean[s] - gp.mean[s]) < 1e-3 * gp.sd[s], s
+        assert abs(fine.sd[s] / gp.sd[s] - 1) < 1e-3, s
+    assert abs(fine.mass_theta0_positive - gp.mass_theta0_positive) < 1e-4
+    assert abs(fine.log_evidence - gp.log_evidence) < 1e-3
+    # the box keeps the mass: the lattice edges carry (numerically) nothing
+    w = np.exp(gp.log_weights)
+    edge = w[[0, -1]].sum() + w[:, [0, -1]].sum() + w[:, :, [0, -1]].sum()
+    assert edge < 1e-6
