@@ -1,0 +1,517 @@
+"""Hand-written particle filter over the NumPyro grasp model (paper Alg. 1, lines 7-12).
+
+The filter weighs particles with the log-density of the *same* NumPyro model every engine uses
+(``models.log_joint_fn`` vmapped over particles): the log-likelihood of attempt ``t`` is
+``log_joint(params, obs_t) - log_joint(params, obs_t with no attempt)`` on a one-slot slice of
+the history, i.e. ``log P(T_t | G_t, O)`` (plus an observed outcome ``S_t`` where recorded).
+Particles are a dict ``site -> (N,)`` over every latent site of ``model.object_prior``; the
+initial set is drawn from that prior with ``numpyro.infer.Predictive`` (Alg. 1 line 1).
+
+Two modes
+---------
+``"paper"`` (faithful to Alg. 1)
+    For the newest attempt repeat: weigh ``w ∝ p(d|d*)`` (line 9), resample (line 10), jitter
+    with ``N(0, sigma_1^2)`` (line 11), until converged (line 7) or ``filter.max_iterations``.
+    *Convergence* (our definition; the paper gives none): the weighted particle mean of every
+    site moves between successive iterations by less than
+    ``filter.convergence_tol * jitter_sd + 2 * mc_se``, where ``mc_se = sd / sqrt(ESS)`` is the
+    Monte-Carlo standard error of that mean.  The second term is the noise floor of a finite
+    cloud: without it an unobservable axis (``x0``, sd 0.3) would never move by less than
+    ``0.1 * 0.02`` at N = 2000 and the loop would always hit the cap.  Repeated weighing with
+    the same measurement sharpens the cloud beyond the Bayesian posterior (the likelihood is
+    applied once per iteration); this is the paper's algorithm, not a Bayes filter.
+``"bayes"`` (statistically correct resample-move SMC)
+    Weigh once by the newest attempt's log-likelihood increment, resample when
+    ``ESS < filter.ess_threshold * N``, then ``filter.rejuvenation_steps`` random-walk
+    Metropolis moves targeting ``log_joint(params, obs)`` (prior x every likelihood so far).
+    The proposal covariance is the weighted particle covariance scaled by ``2.38^2 / d``.
+
+Jitter scales: ``filter.sigma_1`` for the pose sites ``x0, y0, theta0``; for any other latent
+site (``length``, ``width`` of the unknown-size model) ``0.1 x`` its prior sd, estimated once
+from 4096 prior draws when the engine is built.
+
+Weight collapse
+---------------
+A measurement *collapses* the weights when every particle gives it (numerically) zero
+likelihood: the log-sum-exp of the incremental weights is not finite, or the largest
+log-likelihood increment is below :data:`LOG_LIK_FLOOR` (``-100`` nats: every particle is more
+than ~10 noise sd away on both fingers).  Recovery: the new likelihood is tempered, ``l ->
+beta * l`` with the largest ``beta`` in ``(0, 1]`` that keeps the ESS at least
+:data:`COLLAPSE_ESS_FRACTION` of its value before the update (bisection); when no particle has
+a finite likelihood the measurement is ignored (``beta = 0``).  In paper mode a collapsed
+measurement is applied once (one weigh-resample-jitter pass, no repetition until convergence).  The exponent is kept in the
+state and the Bayes-mode MCMC target uses the same tempered likelihood, so weights and moves
+stay consistent.  ``collapsed`` is set in state and info; weights are never NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import logsumexp
+from numpyro.infer import Predictive
+from numpyro.infer.util import log_density
+
+from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
+from inference.resampling import get_resampler
+from models import latent_sites, log_joint_fn
+from models.observations import Observations
+
+__all__ = [
+    "PFState",
+    "PFInfo",
+    "ParticleFilterEngine",
+    "LOG_LIK_FLOOR",
+    "COLLAPSE_ESS_FRACTION",
+    "POSE_SITES",
+    "jitter_scales",
+    "attempt_slice",
+    "attempt_log_likelihood",
+    "prior_log_density_fn",
+]
+
+POSE_SITES = ("x0", "y0", "theta0")
+LOG_LIK_FLOOR = -100.0
+COLLAPSE_ESS_FRACTION = 0.5
+_BISECTION_STEPS = 30
+
+
+class PFState(NamedTuple):
+    """Particle-filter state (no PRNG key)."""
+
+    particles: dict  # site -> (N,)
+    log_weights: jax.Array  # (N,) normalised
+    log_evidence: jax.Array  # () running log p(T_1:t) estimate (Bayes mode; paper: first weighings)
+    collapsed: jax.Array  # () bool: the last update saw weight collapse (and recovered)
+    n_assimilated: jax.Array  # () int32: attempts of the history already in the belief
+    exponents: jax.Array  # (A,) likelihood exponent per attempt (1, or < 1 after a collapse)
+
+
+class PFInfo(NamedTuple):
+    """What one update did (for the newest attempt when several were assimilated)."""
+
+    log_evidence_increment: jax.Array  # () log p(T_t | T_1:t-1) estimate (sum if several)
+    ess_before: jax.Array  # () ESS after weighing, before resampling
+    ess_after: jax.Array  # () ESS at the end of the update
+    resampled: jax.Array  # () bool
+    acceptance_rate: jax.Array  # () mean MH acceptance (Bayes mode; 0 in paper mode)
+    collapsed: jax.Array  # () bool
+    temper: jax.Array  # () exponent applied to the newest likelihood
+    iterations: jax.Array  # () int: Alg. 1 inner iterations (paper) / MH steps (bayes)
+    converged: jax.Array  # () bool: Alg. 1 inner loop converged before the cap (bayes: True)
+    max_log_lik: jax.Array  # () largest log-likelihood increment over particles
+    ancestors: jax.Array  # (N,) int32: indices of the last resampling (identity if none)
+
+
+# --- model evaluation ------------------------------------------------------------------------
+
+
+def attempt_slice(obs: Observations, t) -> Observations:
+    """A one-slot history holding only attempt ``t`` of ``obs`` (traced ``t`` allowed)."""
+    return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, t, 1, axis=0), obs)
+
+
+def _empty_like(obs1: Observations) -> Observations:
+    return obs1._replace(mask=jnp.zeros_like(obs1.mask), outcome_mask=jnp.zeros_like(obs1.outcome_mask))
+
+
+def attempt_log_likelihood(log_joint, params, obs: Observations, t, log_prior=None):
+    """``log P(T_t, S_t | G_t, O=params)`` of attempt ``t`` from the model's log-joint.
+
+    ``log_joint(params, obs_t) - log_prior(params)``; ``log_prior`` defaults to the log-joint
+    of an empty history (the same number; passing the prior's own log-density skips one
+    masked contact evaluation).  ``-inf`` (never NaN) where the particle lies outside the
+    prior's support or the model gives no finite density.
+    """
+    obs1 = attempt_slice(obs, t)
+    lp1 = log_joint(params, obs1)
+    lp0 = log_joint(params, _empty_like(obs1)) if log_prior is None else log_prior(params)
+    ll = jnp.where(jnp.isfinite(lp0), lp1 - lp0, -jnp.inf)
+    return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
+
+
+def prior_log_density_fn(model, scenario):
+    """``fn(params) -> log p(O = params)`` of ``model.object_prior`` (no tactile terms)."""
+
+    def fn(params):
+        lp, _ = log_density(model.object_prior, (scenario,), {}, params)
+        return lp
+
+    return fn
+
+
+def _tempered_target(log_joint, params, obs: Observations, exponents, log_prior=None):
+    """``log prior + sum_t beta_t log P(T_t|G_t,O)`` over recorded attempts.
+
+    With every ``beta_t = 1`` this is ``log_joint(params, obs)`` (the attempts are
+    conditionally independent given ``O``); a collapsed attempt enters with its tempered
+    exponent.
+    """
+    cap = obs.capacity
+    lp_prior = (log_joint(params, _empty_like(attempt_slice(obs, 0))) if log_prior is None
+                else log_prior(params))
+    lls = jax.vmap(lambda t: attempt_log_likelihood(log_joint, params, obs, t, lambda _: lp_prior))(
+        jnp.arange(cap))
+    beta = jnp.where(obs.mask, exponents, 0.0)
+    terms = jnp.where(beta > 0, beta * lls, 0.0)
+    out = lp_prior + jnp.sum(terms)
+    return jnp.where(jnp.isnan(out), -jnp.inf, out)
+
+
+def jitter_scales(model, scenario, sites=None) -> dict:
+    """Per-site jitter sd: ``filter.sigma_1`` for poses, ``0.1 x`` prior sd for other sites."""
+    sites = sites or latent_sites(model, scenario)
+    out = {}
+    others = [s for s in sites if s not in POSE_SITES]
+    if others:
+        draws = Predictive(model.object_prior, num_samples=4096)(jax.random.key(12345), scenario)
+        prior_sd = {s: float(np.std(np.asarray(draws[s]))) for s in others}
+    for s in sites:
+        if s in POSE_SITES:
+            out[s] = float(scenario.filter.sigma_1[POSE_SITES.index(s)])
+        else:
+            out[s] = 0.1 * prior_sd[s]
+    return out
+
+
+# --- pieces --------------------------------------------------------------------------------
+
+
+def _stack(params, sites):
+    return jnp.stack([params[s] for s in sites], -1)
+
+
+def _unstack(x, sites):
+    return {s: x[..., i] for i, s in enumerate(sites)}
+
+
+def _weighted_moments(x, log_weights):
+    w = jnp.exp(normalise_log_weights(log_weights))
+    mean = jnp.sum(w[:, None] * x, 0)
+    var = jnp.sum(w[:, None] * jnp.square(x - mean), 0)
+    return mean, jnp.sqrt(jnp.maximum(var, 0.0))
+
+
+def _collapse_exponent(log_weights, ll):
+    """Detect weight collapse for increment ``ll`` and pick the tempering exponent.
+
+    Returns ``(collapsed, beta, ll_clean)``; see the module docstring.
+    """
+    ll = jnp.where(jnp.isnan(ll), -jnp.inf, ll)
+    finite = jnp.isfinite(ll)
+    total = logsumexp(log_weights + ll)
+    max_ll = jnp.max(jnp.where(finite, ll, -jnp.inf))
+    collapsed = ~jnp.isfinite(total) | (max_ll < LOG_LIK_FLOOR)
+    ll_safe = jnp.where(finite, ll, -jnp.inf)
+    ess0 = ess_from_log_weights(jnp.where(jnp.any(finite), jnp.where(finite, log_weights, -jnp.inf),
+                                          log_weights))
+    target = COLLAPSE_ESS_FRACTION * ess0
+
+    def ess_at(beta):
+        return ess_from_log_weights(log_weights + jnp.where(finite, beta * ll_safe, -jnp.inf))
+
+    def bisect(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        ok = ess_at(mid) >= target
+        return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
+    lo, _ = jax.lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros(()), jnp.ones(())))
+    # the smallest positive exponent bisection can return, so a collapsed update still moves
+    lo = jnp.maximum(lo, 2.0 ** -_BISECTION_STEPS)
+    beta = jnp.where(collapsed, jnp.where(jnp.any(finite), lo, 0.0), 1.0)
+    return collapsed, beta, ll_safe
+
+
+def _apply_increment(log_weights, ll, beta):
+    """Tempered incremental weighing; returns ``(new log weights, log-evidence increment)``."""
+    inc = jnp.where(jnp.isfinite(ll), beta * ll, jnp.where(beta > 0, -jnp.inf, 0.0))
+    unnorm = log_weights + inc
+    log_z = logsumexp(unnorm)
+    log_z = jnp.where(jnp.isfinite(log_z), log_z, 0.0)
+    return normalise_log_weights(unnorm), log_z
+
+
+def _resample(resampler, rng_key, particles, log_weights):
+    n = log_weights.shape[0]
+    idx = resampler(rng_key, jnp.exp(normalise_log_weights(log_weights)), n)
+    return jax.tree.map(lambda v: v[idx], particles), idx
+
+
+def _jitter(rng_key, particles, scales, sites):
+    keys = jax.random.split(rng_key, len(sites))
+    return {
+        s: particles[s] + scales[s] * jax.random.normal(k, particles[s].shape, particles[s].dtype)
+        for s, k in zip(sites, keys, strict=True)
+    }
+
+
+_RWMH_SCALES = (1.0, 1.0 / 3.0, 0.1)
+
+
+def _rwmh(rng_key, x, log_weights, logp, target_fn, n_steps, floor_sd):
+    """``n_steps`` random-walk Metropolis moves per particle, proposal ``2.38^2/d`` x cov.
+
+    Each move draws its scale factor uniformly from ``(1, 1/3, 1/10)`` independently of the
+    state (a mixture of symmetric proposals is symmetric, so MH stays exact): the full scale
+    can jump between the ``theta0 = +-15`` modes, the small ones move within a mode, where the
+    pooled covariance of a bimodal cloud is far too wide.
+    """
+    n, d = x.shape
+    w = jnp.exp(normalise_log_weights(log_weights))
+    mean = jnp.sum(w[:, None] * x, 0)
+    xc = x - mean
+    cov = (w[:, None] * xc).T @ xc
+    # floor keeps the Cholesky factor defined when the cloud has collapsed onto one point
+    cov = cov + jnp.diag(jnp.square(floor_sd))
+    chol = jnp.linalg.cholesky((2.38**2 / d) * cov)
+    chol = jnp.where(jnp.all(jnp.isfinite(chol)), chol, jnp.diag(floor_sd))
+    batched_target = jax.vmap(target_fn)
+
+    def body(i, carry):
+        x, logp, acc = carry
+        k_prop, k_acc, k_scale = jax.random.split(jax.random.fold_in(rng_key, i), 3)
+        scale = jnp.asarray(_RWMH_SCALES, x.dtype)[jax.random.randint(k_scale, (n,), 0, 3)]
+        prop = x + scale[:, None] * (jax.random.normal(k_prop, x.shape, x.dtype) @ chol.T)
+        logp_prop = batched_target(prop)
+        log_u = jnp.log(jax.random.uniform(k_acc, (n,), x.dtype))
+        accept = jnp.isfinite(logp_prop) & (log_u < logp_prop - logp)
+        x = jnp.where(accept[:, None], prop, x)
+        logp = jnp.where(accept, logp_prop, logp)
+        return x, logp, acc + jnp.mean(accept)
+
+    x, logp, acc = jax.lax.fori_loop(0, n_steps, body, (x, logp, jnp.zeros((), x.dtype)))
+    return x, logp, acc / max(n_steps, 1)
+
+
+# --- the engine ------------------------------------------------------------------------------
+
+
+class ParticleFilterEngine:
+    """Particle filter engine (``Engine`` protocol), paper (Alg. 1) or Bayes mode.
+
+    Parameters
+    ----------
+    model : GraspModel
+    scenario : Scenario
+    mode : {"paper", "bayes"}
+    n_particles : int, optional
+        Default ``scenario.filter.n_particles``.
+    resampler : str or callable, optional
+        Name in :data:`inference.resampling.RESAMPLERS` or a function
+        ``(rng_key, weights, num_samples) -> indices``; default ``scenario.filter.resampler``.
+    """
+
+    jittable = True
+
+    def __init__(self, model, scenario, mode: str = "paper", n_particles: int | None = None,
+                 resampler=None):
+        if mode not in ("paper", "bayes"):
+            raise ValueError(f"mode: must be 'paper' or 'bayes', got {mode!r}")
+        n = scenario.filter.n_particles if n_particles is None else n_particles
+        if not (isinstance(n, int | np.integer) and n >= 2):
+            raise ValueError(f"n_particles: must be an integer >= 2, got {n!r}")
+        self.model, self.scenario, self.mode, self.n_particles = model, scenario, mode, int(n)
+        self.resampler = get_resampler(scenario.filter.resampler if resampler is None else resampler)
+        self.name = f"pf-{mode}"
+        self.has_evidence = mode == "bayes"  # paper mode re-weighs: no evidence estimate
+        self.sites = latent_sites(model, scenario)
+        self.scales = jitter_scales(model, scenario, self.sites)
+        self._log_joint = log_joint_fn(model, scenario)
+        self._log_prior = prior_log_density_fn(model, scenario)
+        self._capacity = scenario.loop.max_attempts
+
+    # hashing by identity keeps jit caches keyed on this engine object
+    def __repr__(self):
+        return f"ParticleFilterEngine({self.model.name!r}, mode={self.mode!r}, n={self.n_particles})"
+
+    # -- Engine protocol ----------------------------------------------------------------
+    def init(self, rng_key) -> PFState:
+        """Draw ``N`` particles from ``model.object_prior`` (Alg. 1 line 1)."""
+        draws = Predictive(self.model.object_prior, num_samples=self.n_particles)(rng_key, self.scenario)
+        particles = {s: jnp.asarray(draws[s]) for s in self.sites}
+        n = self.n_particles
+        return PFState(
+            particles=particles,
+            log_weights=jnp.full((n,), -math.log(n)),
+            log_evidence=jnp.zeros(()),
+            collapsed=jnp.zeros((), bool),
+            n_assimilated=jnp.zeros((), jnp.int32),
+            exponents=jnp.ones((self._capacity,)),
+        )
+
+    def update(self, rng_key, state: PFState, obs: Observations):
+        """Assimilate every attempt of ``obs`` not yet in the belief (normally the newest)."""
+        exponents = self._fit_exponents(state.exponents, obs.capacity)
+        state = state._replace(exponents=exponents)
+        count = jnp.asarray(obs.count, jnp.int32)
+        info0 = self._blank_info()
+
+        def cond(carry):
+            st, _, _ = carry
+            return st.n_assimilated < count
+
+        def body(carry):
+            st, info, total = carry
+            t = st.n_assimilated
+            key = jax.random.fold_in(rng_key, t)
+            if self.mode == "paper":
+                st, info = self._paper_attempt(key, st, obs, t)
+            else:
+                st, info = self._bayes_attempt(key, st, obs, t)
+            return st._replace(n_assimilated=t + 1), info, total + info.log_evidence_increment
+
+        state, info, total = jax.lax.while_loop(cond, body, (state, info0, jnp.zeros(())))
+        state = state._replace(exponents=self._fit_exponents(state.exponents, self._capacity))
+        return state, info._replace(log_evidence_increment=total)
+
+    def belief(self, state: PFState) -> Belief:
+        return Belief.from_weighted(
+            state.particles, state.log_weights, state.log_evidence, state.collapsed,
+            has_evidence=self.has_evidence,
+        )
+
+    def sample_stats(self, state: PFState, info: PFInfo) -> dict:
+        """ArviZ-style ``sample_stats`` of one update (one chain)."""
+        def one(x, dtype=None):
+            return np.asarray(x, dtype=dtype).reshape(1)
+
+        return {
+            "log_weights": (("chain", "draw"), np.asarray(state.log_weights)[None]),
+            "ancestors": (("chain", "draw"), np.asarray(info.ancestors)[None]),
+            "log_marginal_likelihood": (("chain",), one(state.log_evidence)),
+            "log_evidence_increment": (("chain",), one(info.log_evidence_increment)),
+            "ess_before": (("chain",), one(info.ess_before)),
+            "ess": (("chain",), one(info.ess_after)),
+            "resampled": (("chain",), one(info.resampled, bool)),
+            "acceptance_rate": (("chain",), one(info.acceptance_rate)),
+            "collapsed": (("chain",), one(info.collapsed, bool)),
+            "temper": (("chain",), one(info.temper)),
+            "iterations": (("chain",), one(info.iterations, np.int64)),
+            "converged": (("chain",), one(info.converged, bool)),
+        }
+
+    # -- internals ---------------------------------------------------------------------
+    def _fit_exponents(self, exponents, capacity):
+        a = exponents.shape[0]
+        if a == capacity:
+            return exponents
+        if a > capacity:
+            return exponents[:capacity]
+        return jnp.concatenate([exponents, jnp.ones((capacity - a,), exponents.dtype)])
+
+    def _blank_info(self) -> PFInfo:
+        n = self.n_particles
+        z = jnp.zeros(())
+        return PFInfo(
+            log_evidence_increment=z, ess_before=jnp.full((), float(n)), ess_after=jnp.full((), float(n)),
+            resampled=jnp.zeros((), bool), acceptance_rate=z, collapsed=jnp.zeros((), bool),
+            temper=jnp.ones(()), iterations=jnp.zeros((), jnp.int32), converged=jnp.ones((), bool),
+            max_log_lik=z, ancestors=jnp.arange(n, dtype=jnp.int32),
+        )
+
+    def _loglik(self, particles, obs, t):
+        return jax.vmap(lambda p: attempt_log_likelihood(self._log_joint, p, obs, t, self._log_prior))(
+            particles)
+
+    def _bayes_attempt(self, key, st: PFState, obs, t):
+        """Resample-move SMC step for attempt ``t`` (Bayes mode)."""
+        k_res, k_mh = jax.random.split(key)
+        n = self.n_particles
+        ll = self._loglik(st.particles, obs, t)
+        collapsed, beta, ll = _collapse_exponent(st.log_weights, ll)
+        lw, log_z = _apply_increment(st.log_weights, ll, beta)
+        exponents = st.exponents.at[t].set(beta)
+        ess_before = ess_from_log_weights(lw)
+        do_res = ess_before < self.scenario.filter.ess_threshold * n
+        res_parts, idx = _resample(self.resampler, k_res, st.particles, lw)
+        particles = jax.tree.map(lambda a, b: jnp.where(do_res, a, b), res_parts, st.particles)
+        lw = jnp.where(do_res, jnp.full((n,), -math.log(n)), lw)
+        idx = jnp.where(do_res, idx, jnp.arange(n, dtype=jnp.int32))
+        steps = self.scenario.filter.rejuvenation_steps
+        acc = jnp.zeros(())
+        if steps > 0:
+            obs_t = obs.upto(t + 1)
+
+            def target(x):
+                return _tempered_target(self._log_joint, _unstack(x, self.sites), obs_t, exponents,
+                                        self._log_prior)
+
+            x = _stack(particles, self.sites)
+            logp = jax.vmap(target)(x)
+            floor = jnp.asarray([1e-3 * self.scales[s] for s in self.sites])
+            x, _, acc = _rwmh(k_mh, x, lw, logp, target, steps, floor)
+            particles = _unstack(x, self.sites)
+        info = PFInfo(
+            log_evidence_increment=log_z, ess_before=ess_before, ess_after=ess_from_log_weights(lw),
+            resampled=do_res, acceptance_rate=acc, collapsed=collapsed, temper=beta,
+            iterations=jnp.asarray(steps, jnp.int32), converged=jnp.ones((), bool),
+            max_log_lik=jnp.max(ll), ancestors=idx,
+        )
+        st = st._replace(particles=particles, log_weights=lw, log_evidence=st.log_evidence + log_z,
+                         collapsed=collapsed, exponents=exponents)
+        return st, info
+
+    def _paper_attempt(self, key, st: PFState, obs, t):
+        """Alg. 1 lines 7-12 for attempt ``t``: weigh, resample, jitter until converged."""
+        n = self.n_particles
+        sites = self.sites
+        fs = self.scenario.filter
+        jit_sd = jnp.asarray([self.scales[s] for s in sites])
+        ll0 = self._loglik(st.particles, obs, t)
+        collapsed, beta, ll0 = _collapse_exponent(st.log_weights, ll0)
+
+        def weigh(particles, ll=None):
+            ll = self._loglik(particles, obs, t) if ll is None else ll
+            ll = jnp.where(jnp.isnan(ll), -jnp.inf, ll)
+            lw, log_z = _apply_increment(jnp.full((n,), -math.log(n)), ll, beta)
+            return lw, log_z, ll
+
+        def iterate(k, particles, lw):
+            k_res, k_jit = jax.random.split(jax.random.fold_in(key, k))
+            res, idx = _resample(self.resampler, k_res, particles, lw)
+            return _jitter(k_jit, res, self.scales, sites), idx
+
+        mean_prev, _ = _weighted_moments(_stack(st.particles, sites), st.log_weights)
+        lw, log_z, _ = weigh(st.particles, ll0)
+        ess_first = ess_from_log_weights(lw)
+        mean_k, sd_k = _weighted_moments(_stack(st.particles, sites), lw)
+
+        def converged_test(m_new, m_old, sd, lw):
+            se = sd / jnp.sqrt(ess_from_log_weights(lw))
+            return jnp.all(jnp.abs(m_new - m_old) <= fs.convergence_tol * jit_sd + 2.0 * se)
+
+        conv = converged_test(mean_k, mean_prev, sd_k, lw)
+        particles, idx = iterate(0, st.particles, lw)
+
+        def cond(c):
+            k, _, _, _, conv = c
+            # a collapsed (tempered) measurement is applied once: repeating it would drag the
+            # cloud towards a reading no particle explains
+            return (k < fs.max_iterations) & ~conv & ~collapsed
+
+        def body(c):
+            k, particles, m_old, _, _ = c
+            lw, _, _ = weigh(particles)
+            m_new, sd = _weighted_moments(_stack(particles, sites), lw)
+            conv = converged_test(m_new, m_old, sd, lw)
+            particles, idx = iterate(k, particles, lw)
+            return k + 1, particles, m_new, idx, conv
+
+        k, particles, _, idx, conv = jax.lax.while_loop(
+            cond, body, (jnp.ones((), jnp.int32), particles, mean_k, idx, conv)
+        )
+        lw_final = jnp.full((n,), -math.log(n))
+        info = PFInfo(
+            log_evidence_increment=log_z, ess_before=ess_first, ess_after=jnp.asarray(float(n)),
+            resampled=jnp.ones((), bool), acceptance_rate=jnp.zeros(()), collapsed=collapsed,
+            temper=beta, iterations=k, converged=conv, max_log_lik=jnp.max(ll0), ancestors=idx,
+        )
+        st = st._replace(particles=particles, log_weights=lw_final,
+                         log_evidence=st.log_evidence + log_z, collapsed=collapsed,
+                         exponents=st.exponents.at[t].set(beta))
+        return st, info
