@@ -39,9 +39,10 @@ than ~10 noise sd away on both fingers).  Recovery: the new likelihood is temper
 beta * l`` with the largest ``beta`` in ``(0, 1]`` that keeps the ESS at least
 :data:`COLLAPSE_ESS_FRACTION` of its value before the update (bisection); when no particle has
 a finite likelihood the measurement is ignored (``beta = 0``).  In paper mode a collapsed
-measurement is applied once (one weigh-resample-jitter pass, no repetition until convergence).  The exponent is kept in the
-state and the Bayes-mode MCMC target uses the same tempered likelihood, so weights and moves
-stay consistent.  ``collapsed`` is set in state and info; weights are never NaN.
+measurement is applied once (one weigh-resample-jitter pass, no repetition until convergence).
+The exponent is kept in the state and the Bayes-mode MCMC target uses the same tempered
+likelihood, so weights and moves stay consistent.  ``collapsed`` is set in state and info;
+weights are never NaN.
 """
 
 from __future__ import annotations
