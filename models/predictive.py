@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import Predictive
@@ -52,6 +53,24 @@ def _finish(draws: dict) -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=32)
+def _prior_fn(model: GraspModel, scenario: Scenario, num_samples: int):
+    sites = (*latent_sites(model, scenario), *PREDICTIVE_SITES)
+    pred = Predictive(functools.partial(joint_model, model, scenario), num_samples=num_samples,
+                      return_sites=list(sites))
+    return jax.jit(pred)
+
+
+@functools.lru_cache(maxsize=32)
+def _posterior_fn(model: GraspModel, scenario: Scenario):
+    def run(rng_key, obs, samples):
+        pred = Predictive(functools.partial(joint_model, model, scenario), posterior_samples=samples,
+                          return_sites=list(PREDICTIVE_SITES))
+        return pred(rng_key, obs)
+
+    return jax.jit(run)
+
+
 def prior_predictive(model: GraspModel, scenario: Scenario, obs_grasps_or_obs, rng_key,
                      num_samples: int) -> dict:
     """Draws of ``(O, T)`` from the prior and the tactile model at the given grasps.
@@ -67,11 +86,7 @@ def prior_predictive(model: GraspModel, scenario: Scenario, obs_grasps_or_obs, r
         ``touched`` (bool), ``distance``, ``reading``, ``d_star`` of shape ``(num_samples, A, 2)``
         and the latent sites ``(num_samples,)``.
     """
-    obs = _grasps_only(obs_grasps_or_obs)
-    sites = (*latent_sites(model, scenario), *PREDICTIVE_SITES)
-    pred = Predictive(functools.partial(joint_model, model, scenario), num_samples=num_samples,
-                      return_sites=list(sites))
-    return _finish(pred(rng_key, obs))
+    return _finish(_prior_fn(model, scenario, int(num_samples))(rng_key, _grasps_only(obs_grasps_or_obs)))
 
 
 def posterior_predictive(model: GraspModel, scenario: Scenario, obs, posterior_samples: dict,
@@ -82,10 +97,9 @@ def posterior_predictive(model: GraspModel, scenario: Scenario, obs, posterior_s
     of equally weighted draws (resample a weighted particle belief first).  Returns ``touched``,
     ``distance``, ``reading``, ``d_star`` of shape ``(N, A, 2)``.
     """
-    missing = [s for s in latent_sites(model, scenario) if s not in posterior_samples]
+    sites = latent_sites(model, scenario)
+    missing = [s for s in sites if s not in posterior_samples]
     if missing:
         raise ValueError(f"posterior_samples: missing latent site(s) {', '.join(missing)}")
-    pred = Predictive(functools.partial(joint_model, model, scenario),
-                      posterior_samples={k: jnp.asarray(v) for k, v in posterior_samples.items()},
-                      return_sites=list(PREDICTIVE_SITES))
-    return _finish(pred(rng_key, _grasps_only(obs)))
+    samples = {k: jnp.asarray(posterior_samples[k]) for k in sites}
+    return _finish(_posterior_fn(model, scenario)(rng_key, _grasps_only(obs), samples))
