@@ -48,6 +48,15 @@ class Belief(NamedTuple):
     def shape(self):
         return self.log_weights.shape
 
+    def at(self, index) -> Belief:
+        """One belief out of a stack with an extra leading axis (e.g. ``Episode.beliefs``)."""
+        return self._replace(
+            particles={k: v[index] for k, v in self.particles.items()},
+            log_weights=self.log_weights[index],
+            log_evidence=self.log_evidence[index],
+            collapsed=self.collapsed[index],
+        )
+
     @classmethod
     def from_weighted(cls, particles, log_weights, log_evidence=0.0, collapsed=False,
                       has_evidence=True) -> Belief:

@@ -104,23 +104,62 @@ def demo(
     from probgrasp.rundir import check_destination, staged_run_dir
 
     sc = _load(scenario, seed=seed, particles=particles)
-    (name,) = _engine_names(engine)
     check_destination(out, force=force)
-    from reports.figures import write_demo_figures
-    from reports.html import build_report
-
+    (name,) = _engine_names(engine)
     from probgrasp.demo import run_demo
+    from reports.figures import generate_run_figures
+    from reports.html import build_report
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
         result = run_demo(sc, name, sc.seed, stage, versions=_versions())
         bar.update(task, advance=1, description="figures")
-        write_demo_figures(stage, result["episode"], sc, result["model"], name)
+        generate_run_figures(stage, engine=name)
         bar.update(task, advance=1, description="report")
         build_report(stage)
         bar.update(task, advance=1)
     _print_attempts(result["summary"])
     typer.echo(f"run directory: {out}  (report: {out / 'report.html'})")
+
+
+@app.command()
+def compare(
+    scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
+    engines: str = typer.Option("pf-paper,pf-bayes,smc,nuts,grid", help="comma-separated engines"),
+    seeds: int = typer.Option(16, help="closed-loop episodes per engine (0: offline only)"),
+    replicates: int = typer.Option(4, help="independent runs of PF/SMC (the 'chains' of R-hat)"),
+    seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
+    particles: int = typer.Option(None, help="particle count of PF and SMC"),
+    out: Path = typer.Option("runs/compare", help="run directory to write"),  # noqa: B008
+    force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
+    resume: bool = typer.Option(False, "--resume", help="continue an interrupted run in --out"),
+):
+    """Compare engines against the grid posterior: offline sequence and closed loop."""
+    _setup_jax()
+    from probgrasp.compare import run_compare
+    from probgrasp.rundir import check_destination
+
+    sc = _load(scenario, seed=seed, particles=particles)
+    names = _engine_names(engines)
+    if seeds < 0:
+        raise CLIError(f"--seeds: must be >= 0, got {seeds}")
+    if replicates < 2:
+        raise CLIError(f"--replicates: must be >= 2 (R-hat needs chains), got {replicates}")
+    if force and resume:
+        raise CLIError("--force and --resume: choose one")
+    check_destination(out, force=force, resume=resume)
+    with _progress() as bar:
+        task = bar.add_task(f"{sc.name}: compare", total=None)
+
+        def progress(what, done=None, total=None):
+            bar.update(task, description=what, completed=done, total=total)
+
+        table = run_compare(sc, names, out, seeds=seeds, replicates=replicates, force=force,
+                            resume=resume, progress=progress, versions=_versions())
+    from rich.console import Console
+
+    Console().print(table)
+    typer.echo(f"run directory: {out}  (comparison.json, report: {out / 'report.html'})")
 
 
 def _print_attempts(summary: dict) -> None:
@@ -152,10 +191,10 @@ def _print_attempts(summary: dict) -> None:
 @app.command()
 def report(run_dir: Path = typer.Argument(help="a run directory written by demo/compare")):  # noqa: B008
     """Rebuild report.html and report.md from a saved run directory alone."""
-    from reports.html import build_report
-
     if not run_dir.is_dir():
         raise CLIError(f"RUN_DIR: {run_dir} is not a directory")
+    from reports.html import build_report
+
     html, md = build_report(run_dir)
     typer.echo(f"wrote {html} and {md}")
 
@@ -177,9 +216,9 @@ def _known_errors():
 
     errs = [CLIError, ScenarioError, MeasurementError, RunDirError]
     try:
-        from reports.html import ReportError
+        from reports.html import RunDirError as ReportRunDirError
 
-        errs.append(ReportError)
+        errs.append(ReportRunDirError)
     except ImportError:  # pragma: no cover
         pass
     return tuple(errs)

@@ -7,17 +7,13 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
 from inference.engines import make_engine
 from inference.loop import find_stable_grasp
-
 from models import get_model, latent_sites
 from probgrasp.rundir import write_json
 
 __all__ = ["run_demo", "episode_summary"]
-
-
-def _beliefs_at(beliefs, i):
-    return jax.tree_util.tree_map(lambda x: x[i], beliefs)
 
 
 def episode_summary(episode, scenario, engine_name, seed, sites, timings, versions) -> dict:
@@ -92,10 +88,16 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
         for t in range(n + 1):
             if progress:
                 progress(f"saving belief {t}/{n}")
-            belief = _beliefs_at(episode.beliefs, t)
+            belief = episode.beliefs.at(t)
+            # plans[t] was made from belief t and chose the grasp of attempt t + 1
+            plan = jax.tree_util.tree_map(lambda x, t=t: x[t], episode.plans) if t < n else None
+            stats = None
+            if t >= 1:
+                stats = {"ess": (("chain",), np.asarray(episode.ess[t - 1])[None])}
             dt = belief_to_datatree(
                 belief, engine=engine_name, scenario=scenario, obs=episode.obs.upto(t),
                 attempt=t, seed=seed, model=model, rng_key=jax.random.fold_in(k_report, t),
+                plan=plan, sample_stats=stats,
             )
             save_datatree(dt, bdir / f"attempt-{t}.nc")
     write_json(stage / "summary.json", summary)

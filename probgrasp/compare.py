@@ -1,0 +1,204 @@
+"""``probgrasp compare``: every engine against the grid posterior, resumable.
+
+The work is split into units, one per engine and mode (offline sequence, closed loop); each
+finished unit is written atomically to ``OUT/partial/<mode>-<engine>.json`` (with its beliefs
+under ``OUT/beliefs/<engine>/``), so ``--resume`` after an interruption recomputes only the
+units that had not finished.  ``comparison.json`` and the report are written at the end.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from models import Scenario, get_model, latent_sites
+from probgrasp.rundir import RunDirError, read_json, write_json
+
+__all__ = ["run_compare", "comparison_table"]
+
+COLUMNS = ("mean error (x0, y0, θ0)", "sd error (x0, y0, θ0)", "P(θ0>0) error", "energy dist.",
+           "log Z error", "ESS", "max R-hat", "compile s", "run s")
+
+
+def _prepare(out: Path, scenario: Scenario, *, force: bool, resume: bool) -> None:
+    if force and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "scenario.toml"
+    if resume and saved.exists():
+        try:
+            previous = Scenario.from_toml(saved.read_text())
+        except Exception as e:  # noqa: BLE001 - any unreadable file means we cannot resume
+            raise RunDirError(f"--resume: {saved} is unreadable ({e})") from None
+        if previous != scenario:
+            raise RunDirError(f"--resume: the scenario differs from the one saved in {saved}")
+    else:
+        (out / "scenario.toml").write_text(scenario.to_toml())
+    (out / "partial").mkdir(exist_ok=True)
+
+
+def _save_beliefs(out, name, scenario, model, beliefs, seed):
+    from reports.datatree import belief_to_datatree
+    from reports.io import save_datatree
+
+    bdir = out / "beliefs" / name
+    bdir.mkdir(parents=True, exist_ok=True)
+    for t, (belief, obs, stats) in beliefs.items():
+        dt = belief_to_datatree(belief, engine=name, scenario=scenario, obs=obs, attempt=t,
+                                seed=seed, model=model, sample_stats=stats,
+                                rng_key=jax.random.fold_in(jax.random.key(seed), t))
+        save_datatree(dt, bdir / f"attempt-{t}.nc")
+
+
+def _offline_unit(out, scenario, model, name, replicates, progress):
+    from inference.comparison import compare_offline
+
+    beliefs = {}
+
+    def on_belief(engine, attempt, belief, obs, sample_stats=None):
+        if engine == name:
+            beliefs[attempt] = (belief, obs.upto(attempt), sample_stats)
+
+    records = compare_offline(scenario, [name], replicates=replicates, seed=scenario.seed,
+                              progress=progress, on_belief=on_belief)
+    _save_beliefs(out, name, scenario, model, beliefs, scenario.seed)
+    return records
+
+
+def _closed_unit(scenario, name, seeds, progress):
+    from inference.comparison import compare_closed_loop
+
+    return compare_closed_loop(scenario, [name], seeds=tuple(range(scenario.seed, scenario.seed + seeds)),
+                               progress=progress)
+
+
+def _summary(scenario, model, records, versions) -> dict:
+    """A ``summary.json`` for the report: the offline sequence with the grid's belief."""
+    from inference.comparison import offline_sequence
+
+    sites = list(latent_sites(model, scenario))
+    obs = offline_sequence(scenario, jax.random.fold_in(jax.random.key(scenario.seed), 0))
+    n = int(obs.count)
+
+    def grid_value(t, metric, site=None):
+        for r in records:
+            if (r["engine"] == "grid" and r["attempt"] == t and r["metric"] == metric
+                    and r.get("site") == site and r.get("mode") == "offline"):
+                return r["value"]
+        return None
+
+    attempts = []
+    for t in range(n):
+        attempts.append({
+            "attempt": t + 1,
+            "grasp": np.asarray(obs.grasp[t]).tolist(),
+            "distance": np.asarray(obs.distance[t]).tolist(),
+            "touched": [bool(b) for b in np.asarray(obs.touched[t])],
+            "belief_mean": {s: grid_value(t + 1, "mean", s) for s in sites},
+            "belief_sd": {s: grid_value(t + 1, "sd", s) for s in sites},
+            "mass_theta0_positive": grid_value(t + 1, "mass_theta0_positive"),
+            "p_stable": None, "planned_p_stable": None, "true_outcome": None, "ess": None,
+            "collapsed": False,
+        })
+    return {
+        "scenario_name": scenario.name, "model": scenario.model, "engine": "comparison",
+        "seed": scenario.seed, "versions": versions, "true_pose": list(scenario.object.true_pose),
+        "sites": sites, "n_attempts": n, "max_attempts": scenario.loop.max_attempts,
+        "stable": False, "truly_stable": False, "attempts": attempts,
+        "note": "offline comparison: the attempts are the recorded sequence fed to every engine; "
+                "the belief columns are the grid reference posterior",
+    }
+
+
+def _collect(records):
+    rows: dict = {}
+    for r in records:
+        key = (r.get("mode", "offline"), r["engine"], r["attempt"])
+        row = rows.setdefault(key, {})
+        if "site" in r:
+            row.setdefault(r["metric"], {})[r["site"]] = r["value"]
+        else:
+            row[r["metric"]] = r["value"]
+    return rows
+
+
+def comparison_table(records, title=""):
+    """A rich table: one row per engine and attempt (offline), then the closed-loop rows."""
+    from rich.table import Table
+
+    rows = _collect(records)
+    t = Table(title=title)
+    for col in ("engine", "attempt", *COLUMNS):
+        t.add_column(col)
+    for (mode, engine, attempt), v in rows.items():
+        if mode != "offline" or engine == "grid":
+            continue
+        rhat = v.get("rhat") or {}
+        t.add_row(
+            engine, str(attempt), _vec(v.get("mean_error")), _vec(v.get("sd_error")),
+            _fmt(v.get("mass_error_theta0_positive")), _fmt(v.get("energy_distance")),
+            _fmt(v.get("log_evidence_error")), _fmt(v.get("ess")),
+            _fmt(max(rhat.values())) if rhat and None not in rhat.values() else "—",
+            _fmt(v.get("compile_s")), _fmt(v.get("run_s")),
+        )
+    loop = Table(title="closed loop (each engine drives the grasp loop)")
+    for col in ("engine", "episodes", "mean attempts", "share stable", "share truly stable",
+                "final |error| (x0, y0, θ0)", "wall s"):
+        loop.add_column(col)
+    for (mode, engine, _), v in rows.items():
+        if mode != "closed-loop":
+            continue
+        loop.add_row(engine, _fmt(v.get("episodes")), _fmt(v.get("mean_attempts")),
+                     _fmt(v.get("share_stable")), _fmt(v.get("share_truly_stable")),
+                     _vec(v.get("final_pose_error")), _fmt(v.get("wall_s")))
+    from rich.console import Group
+
+    return Group(t, loop) if loop.row_count else t
+
+
+def _vec(d):
+    if not d:
+        return "—"
+    return ", ".join(_fmt(x) for x in d.values())
+
+
+def _fmt(v):
+    if v is None:
+        return "—"
+    if abs(v) >= 100 or (abs(v) < 1e-3 and v != 0):
+        return f"{v:.3g}"
+    return f"{v:.3f}"
+
+
+def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicates: int,
+                force: bool, resume: bool, progress=None, versions=None):
+    """Run (or resume) the comparison into ``out``; returns the printed table."""
+    from reports.figures import generate_run_figures
+    from reports.html import build_report
+
+    out = Path(out)
+    model = get_model(scenario.model)
+    _prepare(out, scenario, force=force, resume=resume)
+    units = [("offline", n) for n in engines]
+    if seeds > 0:
+        units += [("closed", n) for n in engines if n != "grid"]
+    records: list = []
+    for mode, name in units:
+        path = out / "partial" / f"{mode}-{name}.json"
+        if resume and path.exists():
+            records += read_json(path)
+            continue
+        if mode == "offline":
+            recs = _offline_unit(out, scenario, model, name, replicates, progress)
+        else:
+            recs = _closed_unit(scenario, name, seeds, progress)
+        write_json(path, recs)
+        records += recs
+    write_json(out / "comparison.json", records)
+    write_json(out / "summary.json", _summary(scenario, model, records, versions or {}))
+    generate_run_figures(out, force=True)
+    build_report(out)
+    return comparison_table(records, title=f"{scenario.name}: engines vs the grid posterior")
