@@ -162,6 +162,63 @@ def compare(
     typer.echo(f"run directory: {out}  (comparison.json, report: {out / 'report.html'})")
 
 
+@app.command()
+def calibrate(
+    engine: str = typer.Option(..., help="engine to calibrate: pf-paper, pf-bayes, smc, nuts, grid"),
+    scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
+    replications: int = typer.Option(200, help="SBC replications (prior draw, data, posterior)"),
+    draws: int = typer.Option(99, help="posterior draws per replication (ranks in 0..draws)"),
+    attempts: int = typer.Option(1, help="fixed grasps per replication: 1 (G=0) or 2"),
+    seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
+    particles: int = typer.Option(None, help="particle count of PF and SMC"),
+    out: Path = typer.Option("runs/calibrate", help="run directory to write"),  # noqa: B008
+    force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
+):
+    """Simulation-based calibration (Talts et al. 2018) of one engine: rank ECDF with a 99% band."""
+    _setup_jax()
+    from probgrasp.rundir import check_destination, staged_run_dir, write_json
+
+    sc = _load(scenario, seed=seed, particles=particles)
+    (name,) = _engine_names(engine)
+    if replications < 10:
+        raise CLIError(f"--replications: must be >= 10, got {replications}")
+    if draws < 1:
+        raise CLIError(f"--draws: must be >= 1, got {draws}")
+    if attempts not in (1, 2):
+        raise CLIError(f"--attempts: must be 1 or 2, got {attempts}")
+    check_destination(out, force=force)
+    import jax
+
+    from inference.calibration import DEFAULT_GRASPS, plot_sbc, run_sbc
+    from models import get_model
+
+    with _progress() as bar, staged_run_dir(out, force=force) as stage:
+        task = bar.add_task(f"SBC {name} on {sc.name}", total=replications)
+
+        def progress(done, total=None, *_):
+            bar.update(task, completed=done, total=total or replications)
+
+        result = run_sbc(name, get_model(sc.model), sc, replications=replications, num_draws=draws,
+                         grasps=DEFAULT_GRASPS["one" if attempts == 1 else "two"],
+                         rng_key=jax.random.key(sc.seed), progress=progress)
+        (stage / "scenario.toml").write_text(sc.to_toml())
+        write_json(stage / "sbc.json", result.to_dict())
+        (stage / "figures").mkdir()
+        plot_sbc(result, stage / "figures" / "sbc.png")
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"SBC: {name} on {sc.name}, {attempts} attempt(s), {replications} replications, "
+                    f"{draws} draws (simultaneous {100 * (1 - result.alpha):.0f}% ECDF band)")
+    for col in ("site", "ECDF p-value", "chi² p-value", "verdict"):
+        t.add_column(col)
+    for site in result.sites:
+        t.add_row(site, f"{result.p_values[site]:.3f}", f"{result.chi2_p[site]:.3f}",
+                  "calibrated" if result.passed[site] else "MISCALIBRATED")
+    Console().print(t)
+    typer.echo(f"run directory: {out}  (sbc.json, figures/sbc.png)")
+
+
 def _print_attempts(summary: dict) -> None:
     from rich.console import Console
     from rich.table import Table
