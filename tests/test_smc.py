@@ -1,0 +1,143 @@
+"""Sequential tempered SMC: closed-form oracle, grid agreement, no recompilation."""
+
+import logging
+
+import jax
+import numpy as np
+import pytest
+from test_grid import linear_obs, paper_first_grasp
+
+from inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
+from inference.grid import grid_posterior
+from inference.smc import SMCEngine
+from models import Scenario, get_model, load_scenario
+
+SITES = ("x0", "y0", "theta0")
+
+
+def run_replicates(engine, obs_list, n_rep, seed=0):
+    """``n_rep`` independent sequential runs, one update per history in ``obs_list``.
+
+    Replicates loop in Python over the engine's own jitted update (one compilation, shared
+    with the recompilation test); states are stacked along a leading replicate axis.
+    """
+    keys = jax.random.split(jax.random.key(seed), n_rep)
+    states = [engine.init(k) for k in keys]
+    out = []
+    for t, obs in enumerate(obs_list):
+        res = [engine.update(jax.random.fold_in(k, t + 1), st, obs)
+               for k, st in zip(keys, states, strict=True)]
+        states = [r[0] for r in res]
+        out.append(jax.tree.map(lambda *x: np.stack(x), *res))
+    return out
+
+
+def replicate_moments(engine, st):
+    """Per-replicate weighted means/sds ``(R, 3)`` and theta0 > 0 masses ``(R,)``."""
+    params, _ = engine.constrain(st.position)
+    w = np.exp(np.asarray(st.log_weights, np.float64))
+    x = np.stack([np.asarray(params[s], np.float64) for s in SITES], -1)
+    m = np.einsum("rn,rnd->rd", w, x)
+    sd = np.sqrt(np.einsum("rn,rnd->rd", w, (x - m[:, None]) ** 2))
+    return m, sd, np.sum(w * (x[..., 2] > 0), -1)
+
+
+@pytest.fixture(scope="module")
+def linear_runs():
+    sc = Scenario()
+    obs = linear_obs(sc)
+    eng = SMCEngine(LINEAR_GAUSSIAN_MODEL, sc, n_particles=1000)
+    return sc, obs, eng, run_replicates(eng, [obs.upto(1), obs.upto(2)], 8)
+
+
+@pytest.mark.parametrize("t", [1, 2])
+def test_smc_linear_gaussian_closed_form(linear_runs, t):
+    sc, obs, eng, runs = linear_runs
+    st, info = runs[t - 1]
+    mean, cov, log_ev = linear_gaussian_posterior(sc, obs.upto(t))
+    sd = np.sqrt(np.diag(cov))
+    m, s, _ = replicate_moments(eng, st)
+    # 8 replicates x ESS ~500: MC se of the pooled mean ~0.02 sd; 0.1 sd leaves 5 se
+    assert np.all(np.abs(m.mean(0) - mean) < 0.1 * sd)
+    assert np.all(np.abs(s.mean(0) / sd - 1) < 0.05)  # sd of an sd estimate ~ 1/sqrt(2 ESS)
+    # log-evidence: per-replicate sd ~0.09 at N = 1000 (measured), mean of 8 -> se 0.03
+    le = np.asarray(st.log_evidence)
+    assert abs(le.mean() - log_ev) < 0.1
+    assert np.all(np.asarray(info.n_steps) >= 1) and not np.any(np.asarray(info.not_converged))
+    assert np.all(np.isfinite(np.asarray(st.log_weights)))
+
+
+def test_smc_new_measurement_does_not_recompile(linear_runs):
+    sc, _, eng, _ = linear_runs  # its update was compiled by the fixture's runs
+    obs = linear_obs(sc, grasps=((0.0, 0.0, 0.0), (0.1, -0.2, -10.0), (0.0, -0.1, 5.0)), seed=4)
+    compiles = []
+    handler = logging.Handler()
+    handler.emit = lambda r: compiles.append(r.getMessage())
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            st = eng.init(jax.random.key(0))
+            for t in (1, 2, 3):  # three new measurements, same compiled update
+                st, _ = eng.update(jax.random.key(t), st, obs.upto(t))
+            jax.block_until_ready(st)
+    finally:
+        logger.removeHandler(handler)
+    assert eng.update._cache_size() == 1
+    assert not [c for c in compiles if "Compiling" in c and "_update" in c], compiles
+    assert int(st.seen) == 3
+
+
+@pytest.mark.slow
+def test_smc_hmc_kernel_linear_gaussian():
+    sc = Scenario()
+    obs = linear_obs(sc)
+    eng = SMCEngine(LINEAR_GAUSSIAN_MODEL, sc, kernel="hmc", n_particles=500)
+    st, _ = run_replicates(eng, [obs.upto(1)], 4)[0]
+    mean, cov, log_ev = linear_gaussian_posterior(sc, obs.upto(1))
+    sd = np.sqrt(np.diag(cov))
+    m, s, _ = replicate_moments(eng, st)
+    assert np.all(np.abs(m.mean(0) - mean) < 0.15 * sd)  # 4 x ESS ~250: se 0.03 sd, 5 se
+    assert np.all(np.abs(s.mean(0) / sd - 1) < 0.08)
+    assert abs(float(np.mean(st.log_evidence)) - log_ev) < 0.2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper", "precise-sensor"])
+def test_smc_agrees_with_grid_on_the_paper_first_grasp(name):
+    sc = load_scenario(name)
+    model = get_model("paper")
+    obs = paper_first_grasp(sc)
+    gp = grid_posterior(model, sc, obs)
+    eng = SMCEngine(model, sc)  # scenario settings: 2000 particles, RWM
+    st, info = run_replicates(eng, [obs], 4)[0]
+    m, s, mass = replicate_moments(eng, st)
+    for i, site in enumerate(SITES):
+        # theta0 is bimodal (+-15): its pooled mean moves with the mode masses, so the
+        # tolerance is set by the mass tolerance below times the mode separation (~0.04 x 30)
+        tol = 1.5 if site == "theta0" else 0.1 * gp.sd[site]
+        assert abs(m[:, i].mean() - gp.mean[site]) < tol, site
+        assert abs(s[:, i].mean() / gp.sd[site] - 1) < 0.05, site
+    # mode mass: binomial se at ESS ~1500 is 0.013; 4 replicates pooled -> 0.04 is > 5 se
+    assert abs(mass.mean() - gp.mass_theta0_positive) < 0.04
+    # log-evidence: per-replicate sd ~0.05 at N = 2000; 0.15 nats for the mean of 4
+    assert abs(float(np.mean(st.log_evidence)) - gp.log_evidence) < 0.15
+
+
+@pytest.mark.slow
+def test_smc_sequential_second_attempt_matches_grid():
+    sc = Scenario()
+    model = get_model("paper")
+    from inference.comparison import offline_sequence
+
+    obs = offline_sequence(sc, jax.random.key(3))
+    eng = SMCEngine(model, sc)
+    runs = run_replicates(eng, [obs.upto(1), obs.upto(2)], 4)
+    gp = grid_posterior(model, sc, obs.upto(2))
+    st, _ = runs[1]
+    m, s, mass = replicate_moments(eng, st)
+    for i, site in enumerate(SITES):
+        assert abs(m[:, i].mean() - gp.mean[site]) < 0.1 * gp.sd[site] + 0.02 * abs(gp.mean[site])
+        assert abs(s[:, i].mean() / gp.sd[site] - 1) < 0.08, site
+    assert abs(mass.mean() - gp.mass_theta0_positive) < 0.04
+    assert abs(float(np.mean(st.log_evidence)) - gp.log_evidence) < 0.2
