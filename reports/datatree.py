@@ -40,6 +40,7 @@ from models import Observations, Scenario, get_model, joint_model, latent_sites
 
 __all__ = [
     "belief_to_datatree",
+    "episode_to_datatrees",
     "resample_equal_weights",
     "trim_observations",
     "package_versions",
@@ -333,3 +334,29 @@ def belief_to_datatree(
     dt = xr.DataTree.from_dict(groups)
     dt.attrs.update(attrs)
     return dt
+
+
+def episode_to_datatrees(episode, *, engine: str, scenario: Scenario, seed: int, model=None,
+                         sample_stats=None) -> list[xr.DataTree]:
+    """DataTrees of an ``inference.loop.Episode``'s beliefs, attempt 0 (prior) to ``n_attempts``.
+
+    ``episode.beliefs`` (leading axis ``A + 1``) must be present. Belief ``t`` carries the plan
+    made from it (``episode.plans`` index ``t``, the grasp of attempt ``t + 1``) when that
+    attempt was made. ``sample_stats``: optional list, one engine dict per belief.
+    """
+    if episode.beliefs is None:
+        raise ValueError("episode.beliefs: the episode was run without keeping its beliefs")
+    n = int(episode.n_attempts)
+    made = np.asarray(episode.made)
+    out = []
+    for t in range(n + 1):
+        eb = episode.beliefs
+        b = Belief({k: v[t] for k, v in eb.particles.items()}, eb.log_weights[t], eb.log_evidence[t],
+                   bool(np.asarray(eb.has_evidence).reshape(-1)[0]), eb.collapsed[t])
+        plan = None
+        if t < made.shape[0] and made[t] and episode.plans is not None:
+            plan = jax.tree_util.tree_map(lambda x, t=t: np.asarray(x[t]), episode.plans)
+        out.append(belief_to_datatree(
+            b, engine=engine, scenario=scenario, obs=episode.obs, attempt=t, seed=seed, model=model,
+            plan=plan, sample_stats=None if sample_stats is None else sample_stats[t]))
+    return out

@@ -172,9 +172,12 @@ def stability_profiles(scenario: Scenario, model=None, n: int = 301):
         if s not in params:  # unknown-size model: size at the nominal values
             params[s] = jnp.asarray(getattr(scenario.object, s))
     widths = np.asarray(scenario.stability.widths, float)
+    # x and y share one length axis (so their widths compare); theta gets a wider degree range
+    # so its curve does not land exactly on top of x's
+    span = {"x": 3.5 * widths[:2].max(), "y": 3.5 * widths[:2].max(), "theta": 5.0 * widths[2]}
     out = {}
     for i, axis in enumerate(("x", "y", "theta")):
-        off = np.linspace(-3.5 * widths[i], 3.5 * widths[i], n)
+        off = np.linspace(-span[axis], span[axis], n)
         grasp = np.zeros((n, 3))
         grasp[:, i] = off
         out[axis] = (off, np.asarray(p_fn(params, jnp.asarray(grasp))))
@@ -193,7 +196,7 @@ def fig3_likelihoods(scenario: Scenario, model=None) -> Figure:
     top = b.twiny()
     for axis, (o, p) in prof.items():
         target = top if axis == "theta" else b
-        target.plot(o, p, label=f"{axis}", **AXIS_STYLE[axis])
+        target.plot(o, p, label=f"{axis}", lw=2 if axis == "x" else 1.5, **AXIS_STYLE[axis])
     b.set_xlabel("x, y offset of the grasp in the object frame (length units)")
     top.set_xlabel("theta offset (degrees)", color="blue")
     b.set_ylabel("P(S = 1 | G, O)")
@@ -233,15 +236,15 @@ def fig4_particle_clouds(dts, scenario: Scenario | None = None, *, n_ticks: int 
     n = len(dts)
     fig, axes = plt.subplots(1, n, figsize=(3.4 * n, 3.6), squeeze=False, sharex=True, sharey=True)
     letters = "abcdefghijklmnop"
-    tick = 0.1 * scenario.object.length / 2
+    tick = 0.025 * scenario.object.length
     for k, (ax, dt) in enumerate(zip(axes[0], dts, strict=True)):
         x, y, th = (_draws(dt, s) for s in POSE_SITES)
         pick = rng.permutation(x.size)[:max_points]
-        ax.plot(x[pick], y[pick], ".", color="green", ms=2, alpha=0.5)
+        ax.plot(x[pick], y[pick], ".", color="green", ms=2.5, alpha=0.6, zorder=2)
         ticks = rng.permutation(x.size)[:n_ticks]
         for i in ticks:
             dx, dy = tick * np.cos(np.radians(th[i])), tick * np.sin(np.radians(th[i]))
-            ax.plot([x[i] - dx, x[i] + dx], [y[i] - dy, y[i] + dy], color="blue", lw=1.2)
+            ax.plot([x[i] - dx, x[i] + dx], [y[i] - dy, y[i] + dy], color="blue", lw=1, zorder=3)
         r = _rectangle(scenario, true_pose)
         ax.plot(r[:, 0], r[:, 1], color="black", lw=1)
         t = int(dt.attrs.get("attempt", k))
@@ -256,9 +259,11 @@ def fig4_particle_clouds(dts, scenario: Scenario | None = None, *, n_ticks: int 
         ax.set_xlabel("x0")
         ax.set_aspect("equal")
     axes[0, 0].set_ylabel("y0")
-    half = 0.6 * scenario.object.length
-    axes[0, 0].set_xlim(true_pose[0] - half, true_pose[0] + half)
-    axes[0, 0].set_ylim(true_pose[1] - 0.6 * half, true_pose[1] + 0.6 * half)
+    # zoom on the belief (about 5 prior sd around the true pose); the rectangle shows in part
+    hx = max(5 * scenario.prior.sigma_init[0], 0.25 * scenario.object.length)
+    hy = max(3.5 * scenario.prior.sigma_init[1], 0.5 * scenario.object.width)
+    axes[0, 0].set_xlim(true_pose[0] - hx, true_pose[0] + hx)
+    axes[0, 0].set_ylim(true_pose[1] - hy, true_pose[1] + hy)
     fig.tight_layout()
     return fig
 

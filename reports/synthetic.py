@@ -88,7 +88,8 @@ def make_synthetic_run(run_dir, scenario: Scenario | None = None, *, engines=("p
     for t in range(n_attempts + 1):
         key, k_b, k_n, k_s, k_p = jax.random.split(key, 5)
         beliefs = {}
-        for name in engines:
+        for i, name in enumerate(engines):
+            k_b = jax.random.fold_in(k_b, i)  # independent replicates per engine
             if name == "nuts":
                 if t == 0:
                     beliefs[name] = (importance_belief(k_b, model, scenario, obs, 2, n_particles), None)

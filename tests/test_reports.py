@@ -1,0 +1,398 @@
+"""reports/: DataTree converter, atomic I/O, diagnostics, figures and the HTML/Markdown report.
+
+Every DataTree here has 2 chains x 1000 draws and the paper scenario's capacity (6), so the
+model evaluations inside ``belief_to_datatree`` compile once per test process.
+"""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import arviz_stats as azs
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.stats
+
+from inference.belief import Belief, normalise_log_weights
+from models import Observations, Scenario, get_model, log_joint_fn
+from reports import diagnostics as diag
+from reports.datatree import belief_to_datatree
+from reports.io import atomic_write_text, load_datatree, save_datatree
+from reports.synthetic import importance_belief
+
+C, D = 2, 1000
+SC = Scenario()
+MODEL = get_model("paper")
+SITES = ("x0", "y0", "theta0")
+
+
+@pytest.fixture(scope="module")
+def obs():
+    # one centred grasp of the paper's rectangle at its true pose: readings from sim.contact
+    from sim import contact
+
+    c = contact(SC.shape, SC.gripper_model, jnp.zeros(3), jnp.asarray(SC.object.true_pose))
+    return Observations.empty(SC.loop.max_attempts).append(jnp.zeros(3), c.distance, c.touched)
+
+
+@pytest.fixture(scope="module")
+def weighted(obs):
+    b = importance_belief(jax.random.PRNGKey(0), MODEL, SC, obs, C, D)
+    dt = belief_to_datatree(b, engine="pf-bayes", scenario=SC, obs=obs, attempt=1, seed=0)
+    return b, dt
+
+
+def _draws_belief(x0, y0, theta0):
+    return Belief.from_draws({"x0": jnp.asarray(x0), "y0": jnp.asarray(y0), "theta0": jnp.asarray(theta0)})
+
+
+def _dt0(belief, **kw):
+    kw.setdefault("engine", "nuts")
+    return belief_to_datatree(belief, scenario=SC, obs=Observations.empty(SC.loop.max_attempts),
+                              attempt=0, seed=0, **kw)
+
+
+# --- datatree ------------------------------------------------------------------------------
+
+
+def test_groups_dims_and_attrs(weighted, obs):
+    _, dt = weighted
+    for g in ("posterior", "particles", "sample_stats", "observed_data", "constant_data",
+              "log_likelihood", "prior", "prior_predictive", "posterior_predictive"):
+        assert g in dt.children, g
+    assert dict(dt["posterior"].sizes) == {"chain": C, "draw": D}
+    assert dict(dt["particles"].sizes) == {"chain": C, "particle": D}
+    assert dt["log_likelihood"]["distance"].dims == ("chain", "draw", "attempt", "finger")
+    np.testing.assert_array_equal(dt["observed_data"]["distance"].values, np.asarray(obs.distance[:1]))
+    np.testing.assert_array_equal(dt["observed_data"]["touched"].values, np.asarray(obs.touched[:1]))
+    np.testing.assert_array_equal(dt["constant_data"]["grasp"].values, np.zeros((1, 3)))
+    assert Scenario.from_toml(dt.attrs["scenario"]) == SC
+    assert dt.attrs["engine"] == "pf-bayes" and dt.attrs["attempt"] == 1
+    assert "version_numpyro" in dt.attrs
+
+
+def test_resampled_posterior_matches_weighted_particles(weighted):
+    b, dt = weighted
+    lw = np.asarray(normalise_log_weights(b.log_weights))
+    for s in SITES:
+        x = np.asarray(b.particles[s])
+        w = np.exp(lw)
+        m = np.sum(w * x, -1)
+        sd = np.sqrt(np.sum(w * (x - m[:, None]) ** 2, -1))
+        got = dt["posterior"][s].values.mean(-1)
+        # D i.i.d. multinomial draws: the chain mean is within 5 standard errors of the weighted
+        # mean (a 6e-7 two-sided chance per chain and site; the floor covers sd ~ 0)
+        np.testing.assert_array_less(np.abs(got - m), 5 * sd / np.sqrt(D) + 1e-6)
+
+
+def test_log_likelihood_matches_log_joint(weighted, obs):
+    _, dt = weighted
+    # oracle: log p(O, T) - log p(O) from models.log_joint, per posterior draw
+    n = 200  # the first 200 draws of chain 0 keep the oracle's compile small
+    post = {s: jnp.asarray(dt["posterior"][s].values[0, :n]) for s in SITES}
+    lj = jax.jit(jax.vmap(log_joint_fn(MODEL, SC), (0, None)))
+    expected = np.asarray(lj(post, obs) - lj(post, obs.upto(0)))
+    ll = dt["log_likelihood"].isel(chain=0, draw=slice(0, n))
+    got = (ll["distance"] + ll["touched"]).sum(("attempt", "finger")).values
+    # float32 sums of terms up to ~1e3 in magnitude
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-3)
+
+
+def test_unweighted_draws_are_kept_as_they_are():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(C, D))
+    dt = _dt0(_draws_belief(x, x + 1, 10 * x))
+    np.testing.assert_array_equal(dt["posterior"]["x0"].values, x.astype(np.float32))
+    assert dt.attrs["weighted"] == 0
+    assert "log_likelihood" not in dt.children  # no attempt yet
+
+
+@pytest.mark.parametrize("which", ["weighted", "draws"])
+def test_netcdf_round_trip(tmp_path, weighted, which):
+    if which == "weighted":
+        dt = weighted[1]
+    else:
+        rng = np.random.default_rng(2)
+        dt = _dt0(_draws_belief(*rng.normal(size=(3, C, D))),
+                  sample_stats={"diverging": (("chain", "draw"), np.zeros((C, D), bool)),
+                                "tempering": (("chain", "step"), np.linspace(0, 1, 2 * 7).reshape(2, 7))})
+    path = save_datatree(dt, tmp_path / "beliefs" / "e" / "attempt-1.nc")
+    back = load_datatree(path)
+    assert back.identical(dt)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["attempt-1.nc"]  # no temp files left
+
+
+def test_atomic_write_keeps_old_file_on_failure(tmp_path):
+    from reports.io import atomic_path
+
+    p = atomic_write_text(tmp_path / "a.txt", "old")
+    with pytest.raises(RuntimeError), atomic_path(p) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("crash while writing")
+    assert p.read_text() == "old"
+    assert [q.name for q in tmp_path.iterdir()] == ["a.txt"]
+
+
+def test_load_corrupt_datatree_names_file(tmp_path):
+    bad = tmp_path / "attempt-1.nc"
+    bad.write_bytes(b"not netcdf")
+    with pytest.raises(ValueError, match="attempt-1.nc"):
+        load_datatree(bad)
+    with pytest.raises(FileNotFoundError, match="missing.nc"):
+        load_datatree(tmp_path / "missing.nc")
+
+
+# --- diagnostics ---------------------------------------------------------------------------
+
+
+def test_rhat_matches_arviz_stats(weighted):
+    _, dt = weighted
+    res = diag.diagnose(dt)
+    direct = azs.rhat(dt, var_names=list(SITES))
+    ess = azs.ess(dt, var_names=list(SITES), method="bulk")
+    for s in SITES:
+        assert res.summary.loc[s, "r_hat"] == pytest.approx(float(direct[s]), rel=1e-12)
+        assert res.summary.loc[s, "ess_bulk"] == pytest.approx(float(ess[s]), rel=1e-12)
+
+
+def test_flags_quiet_on_a_good_run():
+    # i.i.d. draws: R-hat ~ 1 +- 0.003 and ESS ~ 2000 for 2 x 1000, far from the thresholds
+    rng = np.random.default_rng(3)
+    res = diag.diagnose(_dt0(_draws_belief(*rng.normal(size=(3, C, D))),
+                             sample_stats={"diverging": (("chain", "draw"), np.zeros((C, D), bool))}))
+    assert res.flags == [], res.flags
+
+
+def test_flags_fire_on_stuck_chains_with_divergences():
+    # NUTS on the paper's two-mode posterior: each chain stuck in one theta0 mode (+-15 deg)
+    rng = np.random.default_rng(4)
+    x, y, t = rng.normal(size=(3, C, D))
+    theta = 15 * np.array([[-1.0], [1.0]]) + 2 * t
+    div = np.zeros((C, D), bool)
+    div[1, ::50] = True
+    res = diag.diagnose(_dt0(_draws_belief(x, y, theta),
+                             sample_stats={"diverging": (("chain", "draw"), div)}))
+    assert {"r_hat", "divergences"} <= res.codes()
+    assert [f.site for f in res.flags if f.code == "r_hat"] == ["theta0"]
+    assert res.stats["divergences"] == 20
+
+
+def test_weight_collapse_and_smc_acceptance_flags(obs):
+    rng = np.random.default_rng(5)
+    parts = {s: jnp.asarray(rng.normal(size=(C, D))) for s in SITES}
+    lw = jnp.full((C, D), -1e4).at[:, 0].set(0.0)  # all the mass on one particle per chain
+    collapsed = Belief(parts, lw, jnp.zeros(C), True, jnp.zeros(C, bool))
+    res = diag.diagnose(_dt0(collapsed, engine="pf-bayes"))
+    assert "weight_collapse" in res.codes() and res.stats["min_kish_ess"] == pytest.approx(1.0, abs=1e-3)
+
+    good = Belief(parts, jnp.zeros((C, D)) - 0.1 * jnp.asarray(rng.random((C, D))), jnp.zeros(C), True,
+                  jnp.zeros(C, bool))
+    for acc, fires in ((0.01, True), (0.3, False)):
+        stats = {"acceptance_rate": (("chain", "step"), np.full((C, 5), 0.4)),
+                 "tempering": (("chain", "step"), np.tile(np.linspace(0.2, 1, 5), (C, 1)))}
+        stats["acceptance_rate"][1][:, 3] = acc
+        res = diag.diagnose(_dt0(good, engine="smc", sample_stats=stats))
+        assert ("smc_acceptance" in res.codes()) is fires
+        assert "weight_collapse" not in res.codes()
+
+
+# --- figures -------------------------------------------------------------------------------
+
+
+def test_fig3_densities_come_from_the_model():
+    from reports.figures import stability_profiles, tactile_density
+
+    off, dens = tactile_density(SC)
+    # oracle: the paper's Gaussian contact noise (scipy), and it integrates to ~1 over +-5 sd
+    np.testing.assert_allclose(dens, scipy.stats.norm(0, SC.sensor.noise_sd).pdf(off), rtol=1e-3)
+    assert np.trapezoid(dens, off) == pytest.approx(1.0, abs=1e-3)
+    for i, (axis, (o, p)) in enumerate(stability_profiles(SC).items()):
+        w = SC.stability.widths[i]
+        np.testing.assert_allclose(p, np.clip(np.exp(-0.5 * (o / w) ** 2), 1e-6, 1), rtol=1e-3,
+                                   atol=1e-6, err_msg=axis)
+
+
+# --- run directory + report ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def built_run(tmp_path_factory):
+    """A synthetic run directory with its report, built once for all pytest-xdist workers.
+
+    The workers share the parent of their base temp dir; the first to take the lock builds,
+    the others wait and reuse (the build is ~1 min of the 2-core machine).
+    """
+    import fcntl
+
+    from reports.html import build_report
+    from reports.synthetic import make_synthetic_run
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    path, done = root / "reports-run", root / "reports-run.done"
+    with open(root / "reports-run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(path, ignore_errors=True)
+            make_synthetic_run(path, engines=("pf-bayes", "smc-like"), n_attempts=2, n_particles=D)
+            build_report(path)
+            done.write_text("ok")
+    return path
+
+
+@pytest.fixture(scope="session")
+def run_dir(built_run):
+    return built_run
+
+
+@pytest.fixture(scope="session")
+def report(built_run):
+    return built_run / "report.html", built_run / "report.md"
+
+
+def test_report_is_self_contained(report, run_dir):
+    html_path, md_path = report
+    html = html_path.read_text()
+    figures = sorted((run_dir / "figures").glob("*.png"))
+    assert len(figures) >= 8
+    srcs = re.findall(r'<img[^>]*src="([^"]+)"', html)
+    assert len(srcs) == len(figures)
+    assert all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert not re.search(r'(src|href)="(https?:)?//', html)  # nothing fetched from a network
+    assert "<link" not in html
+    summary = json.loads((run_dir / "summary.json").read_text())
+    for a in summary["attempts"]:
+        assert f"<td>{a['attempt']}</td>" in html
+    md = md_path.read_text()
+    for ref in re.findall(r"\]\((figures/[^)]+)\)", md):
+        assert (run_dir / ref).is_file(), ref
+    assert "pf-bayes" in md and "Engine comparison" in md
+
+
+@pytest.mark.parametrize("damage, named", [
+    ("rm summary.json", "summary.json"),
+    ("corrupt summary.json", "summary.json"),
+    ("rm scenario.toml", "scenario.toml"),
+    ("corrupt beliefs/pf-bayes/attempt-1.nc", "attempt-1.nc"),
+    ("rm beliefs", "beliefs"),
+])
+def test_broken_run_dir_raises_naming_the_file(report, run_dir, tmp_path, damage, named):
+    from reports.html import RunDirError, build_report
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    action, target = damage.split(" ", 1)
+    p = copy / target
+    if action == "rm":
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    else:
+        p.write_bytes(b"\x00garbage{")
+    with pytest.raises(RunDirError, match=re.escape(named)):
+        build_report(copy)
+
+
+# --- as a user sees it: headless Chromium ---------------------------------------------------------
+
+ARTIFACTS = Path(__file__).parent / "artifacts"
+
+
+def _chromium():
+    exe = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+    if exe is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium is not installed but CI is set: the report check cannot be skipped")
+        pytest.skip("chromium not installed (apt-get install chromium); CI unset")
+    return exe
+
+
+def _run_chromium(exe, *args, timeout=120):
+    cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+           "--no-first-run", "--disable-extensions", "--enable-logging=stderr", "--v=0", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+
+
+def test_report_renders_in_headless_chromium(report):
+    exe = _chromium()
+    html_path, _ = report
+    url = html_path.resolve().as_uri()
+    n_img = len(re.findall(r"<img ", html_path.read_text()))
+    # the report's own inline script marks data-status once every <img> has decoded
+    dom = _run_chromium(exe, "--virtual-time-budget=15000", "--dump-dom", url)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    m = re.search(r'id="image-check" data-status="(\w+)" data-images="(\d+)"', dom.stdout)
+    assert m, "image self-check marker not found in the rendered DOM"
+    assert m.group(1) == "ok" and int(m.group(2)) == n_img, m.group(0)
+    console = [ln for ln in dom.stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
+    assert console == [], console
+    ARTIFACTS.mkdir(exist_ok=True)
+    shot = ARTIFACTS / "report.png"
+    res = _run_chromium(exe, "--window-size=1280,6000", f"--screenshot={shot}", url)
+    assert res.returncode == 0 and shot.is_file() and shot.stat().st_size > 50_000, res.stderr[-2000:]
+
+
+# --- every real engine (slow: NUTS and the grid take minutes on 2 cores) ------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["pf-paper", "pf-bayes", "smc", "nuts", "grid"])
+def test_real_engine_datatree_round_trip(tmp_path, obs, name):
+    from inference.engines import make_engine
+
+    small = {"pf-paper": {"n_particles": 500}, "pf-bayes": {"n_particles": 500},
+             "smc": {"n_particles": 500}, "nuts": {"chains": 2, "warmup": 200, "samples": 200},
+             "grid": {"n_samples": 1000}}[name]
+    engine = make_engine(name, MODEL, SC, **small)
+    key = jax.random.PRNGKey(7)
+    state = engine.init(key)
+    state, info = engine.update(jax.random.fold_in(key, 1), state, obs)
+    belief = engine.belief(state)
+    dt = belief_to_datatree(belief, engine=engine.name, scenario=SC, obs=obs, attempt=1, seed=7,
+                            sample_stats=engine.sample_stats(state, info),
+                            mcmc=getattr(engine, "mcmc", None))
+    back = load_datatree(save_datatree(dt, tmp_path / f"{name}.nc"))
+    assert back.identical(dt)
+    res = diag.diagnose(back)
+    assert set(res.summary.index) == set(SITES)
+    if name == "nuts":
+        assert {"diverging", "energy", "step_size"} <= set(back["sample_stats"].data_vars)
+    if name == "smc":
+        assert {"tempering", "acceptance_rate"} <= set(back["sample_stats"].data_vars)
+
+
+@pytest.mark.slow
+def test_report_from_a_real_particle_filter_episode(tmp_path):
+    from inference.engines import make_engine
+    from inference.loop import find_stable_grasp
+    from reports.datatree import episode_to_datatrees
+    from reports.html import build_report
+
+    engine = make_engine("pf-paper", MODEL, SC, n_particles=500)
+    ep = find_stable_grasp(jax.random.PRNGKey(0), engine, MODEL, SC)
+    dts = episode_to_datatrees(ep, engine=engine.name, scenario=SC, seed=0)
+    n = int(ep.n_attempts)
+    assert len(dts) == n + 1 and "planner" in dts[0].children
+    for t, dt in enumerate(dts):
+        save_datatree(dt, tmp_path / "beliefs" / engine.name / f"attempt-{t}.nc")
+    attempts = [{"attempt": t + 1, "grasp": np.asarray(ep.grasp[t]).tolist(),
+                 "planned_p_stable": float(ep.planned_p[t]), "distance": np.asarray(ep.distance[t]).tolist(),
+                 "touched": np.asarray(ep.touched[t]).tolist(),
+                 "belief_mean": dict(zip(SITES, np.asarray(ep.mean[t]).tolist(), strict=True)),
+                 "belief_sd": dict(zip(SITES, np.asarray(ep.sd[t]).tolist(), strict=True)),
+                 "mass_theta0_positive": float(ep.mass_theta0_positive[t]), "p_stable": float(ep.p_stable[t]),
+                 "true_outcome": bool(ep.true_outcome[t]), "ess": float(ep.ess[t]),
+                 "collapsed": bool(ep.collapsed[t])} for t in range(n)]
+    summary = {"scenario_name": SC.name, "engine": engine.name, "seed": 0, "n_attempts": n,
+               "stable": bool(ep.stable), "truly_stable": bool(ep.truly_stable), "sites": list(SITES),
+               "attempts": attempts, "true_pose": list(SC.object.true_pose)}
+    atomic_write_text(tmp_path / "summary.json", json.dumps(summary))
+    atomic_write_text(tmp_path / "scenario.toml", SC.to_toml())
+    html, md = build_report(tmp_path)
+    text = html.read_text()
+    assert "fig-fig4d_planner" in text and "fig-fig4_particle_clouds" in text
+    assert text.count("<tr><td>") >= n
