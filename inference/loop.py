@@ -1,0 +1,324 @@
+"""The closed grasp loop of the paper's Fig. 2 / Alg. 1, for any engine.
+
+One attempt (:func:`attempt_step`) is: plan (Alg. 2, phases 2/5) -> grasp at the *true* pose
+with ``sim.sense`` (phase 3) -> append to the history -> ``engine.update`` -> ``P(S|G,O)`` of
+the grasp just made under the updated belief (Alg. 1 line 13, phase 4) -> stop when it exceeds
+``stability.threshold`` (line 14) or after ``loop.max_attempts``.  The ground-truth outcome of
+every attempt (``sim.grasp_outcome`` with ``sim.stability_tolerance``) is recorded but never
+shown to the engine.
+
+The same step function drives a ``lax.scan`` over the attempt slots with a ``done`` flag when
+``engine.jittable`` (attempts after the stop are skipped with ``lax.cond`` and marked
+``made = False``), and an eager Python loop otherwise (NUTS); the history has a fixed capacity,
+so no attempt recompiles anything.  :func:`run_episodes` is ``jit(vmap)`` of the scanned episode
+over PRNG keys and true poses.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import sim
+from inference.belief import Belief, belief_summary, flat_particles
+from inference.planner import PlanResult, expected_stability, plan_relative_motion
+from models import latent_sites
+from models.observations import Observations
+
+__all__ = ["Episode", "find_stable_grasp", "run_episodes", "attempt_step", "narrative_stats"]
+
+
+class Episode(NamedTuple):
+    """One closed-loop episode; attempt axis ``A = loop.max_attempts`` (padded, see ``made``).
+
+    Sites of ``mean``/``sd`` follow ``models.latent_sites``.  ``p_stable`` is ``P(S|G_t, O)``
+    of attempt ``t``'s grasp under the belief *after* its update; ``planned_p`` the planner's
+    value before it.  ``beliefs`` has a leading axis ``A + 1`` (index 0 = initial belief;
+    slots after the stop repeat the final belief) or is ``None``.
+    """
+
+    grasp: jax.Array  # (A, 3)
+    planned_p: jax.Array  # (A,)
+    distance: jax.Array  # (A, 2)
+    touched: jax.Array  # (A, 2)
+    p_stable: jax.Array  # (A,)
+    true_outcome: jax.Array  # (A,) bool
+    mean: jax.Array  # (A, S)
+    sd: jax.Array  # (A, S)
+    mass_theta0_positive: jax.Array  # (A,)
+    ess: jax.Array  # (A,)
+    collapsed: jax.Array  # (A,) bool
+    made: jax.Array  # (A,) bool
+    n_attempts: jax.Array  # ()
+    stable: jax.Array  # () bool: the loop stopped on P(S) > threshold
+    truly_stable: jax.Array  # () bool: ground truth of the last attempt made
+    final_pose_error: jax.Array  # (3,) final belief mean - true pose (angle wrapped)
+    obs: Observations
+    beliefs: Belief | None
+    plans: PlanResult  # stacked over A
+
+
+class _Carry(NamedTuple):
+    state: object
+    obs: Observations
+    done: jax.Array
+
+
+def _plan_and_grasp(rng_key, model, scenario, particles, log_weights, obs, true_pose):
+    """Phases 2/5 and 3: plan a grasp, execute it at the true pose, record the reading."""
+    k_plan, k_sense = jax.random.split(rng_key)
+    plan = plan_relative_motion(k_plan, model, scenario, particles, log_weights)
+    s = scenario.sensor
+    distance, touched = sim.sense(k_sense, scenario.shape, scenario.gripper_model, plan.grasp,
+                                  true_pose, s.noise_sd, s.contact_error)
+    obs = obs.append(plan.grasp, distance, touched, check=False)
+    return plan, distance, touched, obs
+
+
+def _assess(model, scenario, belief: Belief, grasp, true_pose):
+    """Phase 4: ``P(S|G,O)`` of the grasp just made, the belief summary, the ground truth."""
+    parts, lw = flat_particles(belief)
+    p = expected_stability(model, scenario, parts, lw, grasp)
+    tol = sim.stability_tolerance(scenario.stability.widths, scenario.stability.threshold)
+    truth = sim.grasp_outcome(scenario.shape, scenario.gripper_model, grasp, true_pose, tol)
+    summ = belief_summary(belief)
+    sites = latent_sites(model, scenario)
+    rec = {
+        "p_stable": p,
+        "true_outcome": truth,
+        "mean": jnp.stack([summ["mean"][k] for k in sites]),
+        "sd": jnp.stack([summ["sd"][k] for k in sites]),
+        "mass_theta0_positive": summ.get("mass_theta0_positive", jnp.asarray(jnp.nan)),
+        "ess": summ["ess"],
+        "collapsed": jnp.any(belief.collapsed),
+    }
+    return rec
+
+
+def _belief_fields(belief: Belief):
+    return (belief.particles, belief.log_weights, belief.log_evidence, belief.collapsed)
+
+
+def attempt_step(rng_key, carry: _Carry, t, *, engine, model, scenario, true_pose,
+                 plan_and_grasp=_plan_and_grasp, assess=_assess):
+    """One attempt of the loop (engine-agnostic).  Returns ``(carry, record)``.
+
+    ``plan_and_grasp`` and ``assess`` are the pure pieces; the eager driver passes jitted
+    versions of them, the scan traces them.  ``t`` is the attempt slot (``fold_in`` key).
+    """
+    k_plan, k_upd = jax.random.split(jax.random.fold_in(rng_key, t))
+    belief = engine.belief(carry.state)
+    parts, lw = flat_particles(belief)
+    plan, distance, touched, obs = plan_and_grasp(k_plan, model, scenario, parts, lw, carry.obs,
+                                                  true_pose)
+    state, _ = engine.update(k_upd, carry.state, obs)
+    new_belief = engine.belief(state)
+    rec = assess(model, scenario, new_belief, plan.grasp, true_pose)
+    done = rec["p_stable"] > scenario.stability.threshold
+    rec = dict(rec, grasp=plan.grasp, planned_p=plan.p_stable, distance=distance, touched=touched,
+               plan=plan, made=jnp.ones((), bool), belief=_belief_fields(new_belief))
+    return _Carry(state, obs, done), rec
+
+
+def _episode_scan(rng_key, true_pose, *, engine, model, scenario, keep_beliefs):
+    """The whole episode as one traced function (jittable engines)."""
+    a = scenario.loop.max_attempts
+    k_init, k_loop = jax.random.split(rng_key)
+    state0 = engine.init(k_init)
+    belief0 = engine.belief(state0)
+    carry0 = _Carry(state0, Observations.empty(a), jnp.zeros((), bool))
+    step = functools.partial(attempt_step, engine=engine, model=model, scenario=scenario,
+                             true_pose=true_pose)
+
+    rec_shape = jax.eval_shape(lambda c: step(k_loop, c, 0)[1], carry0)
+
+    def body(carry, t):
+        def do(c):
+            return step(k_loop, c, t)
+
+        def skip(c):
+            zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), rec_shape)
+            # a skipped slot repeats the current belief so beliefs[t] is always meaningful
+            zero["belief"] = _belief_fields(engine.belief(c.state))
+            return c, zero
+
+        carry, rec = jax.lax.cond(carry.done, skip, do, carry)
+        if not keep_beliefs:
+            rec.pop("belief")
+        return carry, rec
+
+    carry, recs = jax.lax.scan(body, carry0, jnp.arange(a))
+    return _finish(recs, carry, belief0, model, scenario, true_pose, keep_beliefs)
+
+
+def _finish(recs, carry, belief0, model, scenario, true_pose, keep_beliefs):
+    made = recs["made"]
+    n = jnp.sum(made)
+    last = jnp.maximum(n - 1, 0)
+    sites = latent_sites(model, scenario)
+    pose_idx = [sites.index(s) for s in ("x0", "y0", "theta0")]
+    final_mean = recs["mean"][last][jnp.asarray(pose_idx)]
+    err = final_mean - jnp.asarray(true_pose)
+    err = err.at[2].set(sim.wrap_deg(err[2]))
+    beliefs = None
+    if keep_beliefs:
+        parts, lw, le, col = recs["belief"]
+        p0, lw0, le0, col0 = _belief_fields(belief0)
+        beliefs = (
+            {k: jnp.concatenate([p0[k][None], parts[k]]) for k in p0},
+            jnp.concatenate([lw0[None], lw]),
+            jnp.concatenate([le0[None], le]),
+            jnp.concatenate([col0[None], col]),
+        )
+    return dict(
+        grasp=recs["grasp"], planned_p=recs["planned_p"], distance=recs["distance"],
+        touched=recs["touched"], p_stable=recs["p_stable"], true_outcome=recs["true_outcome"],
+        mean=recs["mean"], sd=recs["sd"], mass_theta0_positive=recs["mass_theta0_positive"],
+        ess=recs["ess"], collapsed=recs["collapsed"], made=made, n_attempts=n,
+        stable=recs["p_stable"][last] > scenario.stability.threshold,
+        truly_stable=recs["true_outcome"][last] & (n > 0),
+        final_pose_error=err, obs=carry.obs, beliefs=beliefs, plans=recs["plan"],
+    )
+
+
+def _to_episode(out: dict, has_evidence: bool) -> Episode:
+    out = dict(out)
+    if out["beliefs"] is not None:
+        parts, lw, le, col = out["beliefs"]
+        out["beliefs"] = Belief(parts, lw, le, has_evidence, col)
+    return Episode(**out)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled(engine, model, scenario, keep_beliefs: bool, batched):
+    """``batched``: False (one episode), True (vmap) or a chunk size (lax.map of vmaps)."""
+    fn = functools.partial(_episode_scan, engine=engine, model=model, scenario=scenario,
+                           keep_beliefs=keep_beliefs)
+    if batched is False:
+        return jax.jit(fn)
+    if batched is True:
+        return jax.jit(jax.vmap(fn))
+    # batch_size=1 maps without vmap, so lax.cond and while loops really exit early
+    bs = None if int(batched) == 1 else int(batched)
+    return jax.jit(lambda k, p: jax.lax.map(lambda a: fn(*a), (k, p), batch_size=bs))
+
+
+@functools.lru_cache(maxsize=32)
+def _eager_pieces(model, scenario):
+    plan = jax.jit(_plan_and_grasp, static_argnums=(1, 2))
+    assess = jax.jit(_assess, static_argnums=(0, 1))
+
+    def assess_any(model, scenario, belief, grasp, true_pose):
+        # Belief carries a static bool; pass arrays through jit and rebuild inside
+        return assess(model, scenario, belief._replace(has_evidence=False), grasp, true_pose)
+
+    return plan, assess_any
+
+
+def _has_evidence(engine) -> bool:
+    """The engine's static ``Belief.has_evidence`` (attribute, else one eager init)."""
+    value = getattr(engine, "has_evidence", None)
+    if value is None:
+        value = bool(engine.belief(engine.init(jax.random.key(0))).has_evidence)
+    return bool(value)
+
+
+def find_stable_grasp(rng_key, engine, model, scenario, true_pose=None, *,
+                      keep_beliefs: bool = True) -> Episode:
+    """Run one closed-loop episode (Alg. 1 ``find stable grasp``) with any engine.
+
+    Parameters
+    ----------
+    rng_key : PRNG key
+    engine : Engine
+        Jittable engines run the scanned, compiled episode; others an eager loop.
+    model, scenario : GraspModel, Scenario
+    true_pose : (3,), optional
+        The object's true pose; default ``scenario.object.true_pose``.
+    keep_beliefs : bool
+        Record the belief after every attempt (``Episode.beliefs``).
+    """
+    true_pose = jnp.asarray(scenario.object.true_pose if true_pose is None else true_pose,
+                            jnp.zeros(()).dtype)
+    if true_pose.shape != (3,):
+        raise ValueError(f"true_pose: expected shape (3,), got {true_pose.shape}")
+    if engine.jittable:
+        out = _compiled(engine, model, scenario, keep_beliefs, False)(rng_key, true_pose)
+        return _to_episode(out, _has_evidence(engine))
+    return _eager_episode(rng_key, engine, model, scenario, true_pose, keep_beliefs)
+
+
+def _eager_episode(rng_key, engine, model, scenario, true_pose, keep_beliefs):
+    """The eager driver: same step function, Python loop over attempts (non-jittable engines)."""
+    a = scenario.loop.max_attempts
+    plan, assess = _eager_pieces(model, scenario)
+    k_init, k_loop = jax.random.split(rng_key)
+    state = engine.init(k_init)
+    belief0 = engine.belief(state)
+    carry = _Carry(state, Observations.empty(a), jnp.zeros((), bool))
+    recs = []
+    for t in range(a):
+        carry, rec = attempt_step(k_loop, carry, t, engine=engine, model=model, scenario=scenario,
+                                  true_pose=true_pose, plan_and_grasp=plan, assess=assess)
+        recs.append(rec)
+        if bool(carry.done):
+            break
+    blank = jax.tree.map(jnp.zeros_like, recs[-1])
+    blank["belief"] = recs[-1]["belief"]
+    recs += [blank] * (a - len(recs))
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *recs)
+    if not keep_beliefs:
+        stacked.pop("belief")
+    out = _finish(stacked, carry, belief0, model, scenario, true_pose, keep_beliefs)
+    return _to_episode(out, bool(belief0.has_evidence))
+
+
+def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
+                 keep_beliefs: bool = False, batch_size: int | None = None) -> Episode:
+    """``E`` episodes at once: ``jit(vmap)`` of the scanned episode (``engine.jittable``).
+
+    Parameters
+    ----------
+    rng_keys : (E,) PRNG keys
+    true_poses : (E, 3), optional
+        Default: ``scenario.object.true_pose`` for every episode.
+    keep_beliefs : bool
+        Off by default: ``E x (A+1) x N`` particles are large.
+    batch_size : int, optional
+        ``None``: one ``vmap`` over all episodes (best on an accelerator).  An integer runs
+        ``lax.map`` over chunks of that many vmapped episodes: under ``vmap`` every episode
+        pays for the slowest (all attempt slots, the longest inner loops), so on a CPU a small
+        ``batch_size`` (1) is faster because stopped episodes and converged loops exit early.
+    """
+    if not engine.jittable:
+        raise ValueError(f"engine: run_episodes needs a jittable engine; {engine.name!r} is not")
+    keys = jnp.asarray(rng_keys)
+    e = keys.shape[0]
+    if true_poses is None:
+        true_poses = jnp.broadcast_to(jnp.asarray(scenario.object.true_pose), (e, 3))
+    true_poses = jnp.asarray(true_poses, jnp.zeros(()).dtype)
+    if true_poses.shape != (e, 3):
+        raise ValueError(f"true_poses: expected shape ({e}, 3), got {true_poses.shape}")
+    out = _compiled(engine, model, scenario, keep_beliefs, batch_size or True)(keys, true_poses)
+    return _to_episode(out, _has_evidence(engine))
+
+
+def narrative_stats(ep: Episode) -> dict:
+    """Shares over a batch of episodes (the paper's narrative: 2-3 attempts, then stable)."""
+    n = np.asarray(ep.n_attempts)
+    return {
+        "episodes": int(n.size),
+        "share_1": float(np.mean(n == 1)),
+        "share_2": float(np.mean(n == 2)),
+        "share_3": float(np.mean(n == 3)),
+        "share_2_or_3": float(np.mean((n == 2) | (n == 3))),
+        "share_more": float(np.mean(n > 3)),
+        "mean_attempts": float(np.mean(n)),
+        "share_stable": float(np.mean(np.asarray(ep.stable))),
+        "share_truly_stable": float(np.mean(np.asarray(ep.truly_stable))),
+        "share_first_unstable": float(np.mean(~np.asarray(ep.true_outcome)[..., 0])),
+    }
