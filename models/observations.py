@@ -53,17 +53,28 @@ class Observations(NamedTuple):
 
     @classmethod
     def from_arrays(cls, grasp, distance, touched, capacity: int | None = None) -> Observations:
-        """Build a buffer from ``(t, 3)``, ``(t, 2)``, ``(t, 2)`` arrays, validating them."""
-        grasp = np.asarray(grasp, dtype=float).reshape(-1, 3) if np.size(grasp) else np.zeros((0, 3))
-        distance = np.asarray(distance, dtype=float)
-        touched = np.asarray(touched)
-        t = grasp.shape[0]
+        """Build a buffer from ``(t, 3)``, ``(t, 2)``, ``(t, 2)`` arrays, validating them.
+
+        Rows are validated one at a time (ragged input names the field, not a numpy error).
+        """
+        rows = []
+        for name, value in (("grasp", grasp), ("distance", distance), ("touched", touched)):
+            try:
+                rows.append(list(value))
+            except TypeError:
+                raise MeasurementError(f"{name}: expected one row per attempt, got {value!r}") from None
+        t = len(rows[0])
+        if len(rows[1]) != t or len(rows[2]) != t:
+            raise MeasurementError(
+                f"observations: grasp, distance, touched need one row per attempt; got {t}, "
+                f"{len(rows[1])}, {len(rows[2])} rows"
+            )
         capacity = t if capacity is None else capacity
         if t > capacity:
             raise MeasurementError(f"observations: {t} attempts exceed the capacity {capacity}")
         obs = cls.empty(capacity)
         for i in range(t):
-            obs = obs.append(grasp[i], distance[i], touched[i])
+            obs = obs.append(rows[0][i], rows[1][i], rows[2][i])
         return obs
 
     def append(self, grasp, distance, touched, *, check: bool = True) -> Observations:
@@ -108,9 +119,9 @@ class Observations(NamedTuple):
 
 def check_measurement(grasp, distance, touched):
     """Validate one attempt at the Python boundary; raise :class:`MeasurementError`."""
-    grasp = np.asarray(grasp, dtype=float)
-    distance = np.asarray(distance, dtype=float)
-    touched = np.asarray(touched)
+    grasp = _as_array("grasp", grasp, float)
+    distance = _as_array("distance", distance, float)
+    touched = _as_array("touched", touched, None)
     if grasp.shape != (3,):
         raise MeasurementError(f"grasp: expected shape (3,) (x, y, theta), got {grasp.shape}")
     if distance.shape != (2,):
@@ -123,6 +134,14 @@ def check_measurement(grasp, distance, touched):
         raise MeasurementError(f"distance: must be finite, got {distance.tolist()}")
     if np.any(distance < 0):
         raise MeasurementError(f"distance: must be >= 0, got {distance.tolist()}")
-    if touched.dtype != bool and not np.all(np.isin(touched, (0, 1))):
+    numeric = np.issubdtype(touched.dtype, np.number)
+    if touched.dtype != bool and not (numeric and np.all(np.isin(touched, (0, 1)))):
         raise MeasurementError(f"touched: must be booleans, got {touched.tolist()}")
     return jnp.asarray(grasp), jnp.asarray(distance), jnp.asarray(touched.astype(bool))
+
+
+def _as_array(name, value, dtype):
+    try:
+        return np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError) as e:  # ragged lists, strings, objects
+        raise MeasurementError(f"{name}: expected numbers, got {value!r} ({e})") from None

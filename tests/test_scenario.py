@@ -184,3 +184,14 @@ def test_observations_views():
     np.testing.assert_array_equal(s.outcome_mask, [False, True, False, False])
     with pytest.raises(MeasurementError, match="exceed the capacity"):
         Observations.from_arrays(np.zeros((3, 3)), np.ones((3, 2)), np.ones((3, 2)), capacity=2)
+
+
+def test_ragged_and_non_numeric_measurements_name_the_field():
+    with pytest.raises(MeasurementError, match=r"^distance:"):
+        Observations.from_arrays([[0, 0, 0], [0, 0, 0]], [[1, 1], [1.0]], [[1, 1], [1, 1]], capacity=3)
+    with pytest.raises(MeasurementError, match=r"^distance:"):
+        Observations.empty(3).append([0, 0, 0], ["a", "b"], [1, 1])
+    with pytest.raises(MeasurementError, match=r"^touched:"):
+        Observations.empty(3).append([0, 0, 0], [1, 1], ["yes", "no"])
+    with pytest.raises(MeasurementError, match="one row per attempt"):
+        Observations.from_arrays([[0, 0, 0]], [[1, 1], [1, 1]], [[1, 1]], capacity=3)
