@@ -239,7 +239,7 @@ def _print_attempts(summary: dict) -> None:
             f"{a['p_stable']:.3f}",
             "yes" if a["true_outcome"] else "no",
         )
-    Console().print(t)
+    Console(width=160).print(t)
     verdict = "stable" if summary["stable"] else "NOT stable within the attempt cap"
     typer.echo(f"{verdict} after {summary['n_attempts']} attempt(s); truly stable at the true pose: "
                f"{'yes' if summary['truly_stable'] else 'no'}")

@@ -64,14 +64,14 @@ def episode_summary(episode, scenario, engine_name, seed, sites, timings, versio
 def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: dict,
              progress=None) -> dict:
     """Run one closed-loop episode and write the run directory contents into ``stage``."""
-    from reports.datatree import belief_to_datatree
+    from reports.datatree import episode_to_datatrees
     from reports.io import atomic_write_text, save_datatree
 
     model = get_model(scenario.model)
     sites = latent_sites(model, scenario)
     engine = make_engine(engine_name, model, scenario)
     key = jax.random.key(seed)
-    k_episode, k_report = jax.random.split(key)
+    k_episode = jax.random.split(key)[0]
 
     t0 = time.perf_counter()
     episode = find_stable_grasp(k_episode, engine, model, scenario)
@@ -84,21 +84,12 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     n = summary["n_attempts"]
     bdir = stage / "beliefs" / engine_name
     bdir.mkdir(parents=True, exist_ok=True)
-    if episode.beliefs is not None:
-        for t in range(n + 1):
-            if progress:
-                progress(f"saving belief {t}/{n}")
-            belief = episode.beliefs.at(t)
-            # plans[t] was made from belief t and chose the grasp of attempt t + 1
-            plan = jax.tree_util.tree_map(lambda x, t=t: x[t], episode.plans) if t < n else None
-            stats = None
-            if t >= 1:
-                stats = {"ess": (("chain",), np.asarray(episode.ess[t - 1])[None])}
-            dt = belief_to_datatree(
-                belief, engine=engine_name, scenario=scenario, obs=episode.obs.upto(t),
-                attempt=t, seed=seed, model=model, rng_key=jax.random.fold_in(k_report, t),
-                plan=plan, sample_stats=stats,
-            )
-            save_datatree(dt, bdir / f"attempt-{t}.nc")
+    if progress:
+        progress("saving beliefs")
+    # belief t >= 1 carries the ESS of the update that produced it (Kish ESS of the weights)
+    stats = [None] + [{"ess": (("chain",), np.asarray(episode.ess[t - 1])[None])} for t in range(1, n + 1)]
+    for t, dt in enumerate(episode_to_datatrees(episode, engine=engine_name, scenario=scenario,
+                                                seed=seed, model=model, sample_stats=stats)):
+        save_datatree(dt, bdir / f"attempt-{t}.nc")
     write_json(stage / "summary.json", summary)
     return {"summary": summary, "episode": episode, "model": model}

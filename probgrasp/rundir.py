@@ -58,11 +58,10 @@ def staged_run_dir(out: Path, *, force: bool):
 
 
 def write_json(path: Path, data) -> None:
-    """Write JSON atomically (temporary file, then rename)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=False, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    """Write JSON atomically (temporary file, then rename); NaN/inf are refused, not written."""
+    from reports.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 def read_json(path: Path):
