@@ -1,0 +1,170 @@
+"""The closed grasp loop at scale: how many attempts, how often truly stable, how often it fails.
+
+The paper reports one run and says the system "will usually make two or three grasps before
+finding a stable grasp" (Sec. IV-2).  :func:`closed_loop_study` runs many episodes of the closed
+loop (``inference.loop``; batched ``jit(vmap)`` for jittable engines) at the paper's true pose or
+at true poses drawn from the prior, and summarises:
+
+* the distribution of attempts until the loop stops on ``P(S) > threshold`` (``1..max_attempts``)
+  and the episodes that never get there within the cap;
+* the share of final grasps that are *truly* stable at the true pose (``sim.grasp_outcome``),
+  and the share the loop declared stable but that were not (false successes);
+* failures: episodes with a weight collapse, episodes that hit the attempt cap;
+* mean and sd of the final pose error (belief mean - true pose, angle wrapped).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from numpyro import handlers
+
+from models.grasp_model import POSE_SITES
+from models.registry import get_model
+from models.scenario import Scenario
+
+__all__ = ["closed_loop_study", "study_table", "PAPER_CLAIM"]
+
+PAPER_CLAIM = "the system will thus usually make two or three grasps before finding a stable grasp"
+
+
+def _true_poses(rng_key, model, scenario, episodes, true_pose):
+    if true_pose == "paper":
+        return jnp.broadcast_to(jnp.asarray(scenario.object.true_pose, jnp.float32), (episodes, 3))
+    if true_pose == "prior":
+        def one(k):
+            tr = handlers.trace(handlers.seed(model.object_prior, k)).get_trace(scenario)
+            return jnp.stack([tr[s]["value"] for s in POSE_SITES])
+
+        return jax.vmap(one)(jax.random.split(rng_key, episodes))
+    pose = np.asarray(true_pose, float)
+    if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"true_pose: expected 'paper', 'prior' or (x, y, theta); got {true_pose!r}")
+    return jnp.broadcast_to(jnp.asarray(pose, jnp.float32), (episodes, 3))
+
+
+def closed_loop_study(engine_name, scenario: Scenario, *, episodes: int = 1000, true_pose="paper",
+                      seed: int = 0, model=None, chunk_size: int = 250,
+                      time_budget_s: float | None = None,
+                      progress: Callable | None = None) -> dict:
+    """Run ``episodes`` closed-loop episodes and summarise them (JSON-serialisable dict).
+
+    Parameters
+    ----------
+    engine_name : str, Engine or callable ``(model, scenario) -> Engine``
+    scenario : Scenario
+    episodes : int
+    true_pose : "paper", "prior" or (x, y, theta)
+        ``paper``: every episode at ``scenario.object.true_pose``; ``prior``: one true pose per
+        episode drawn from ``model.object_prior``.
+    seed : int
+        Root seed of the episode keys and of the prior poses.
+    model : GraspModel or str, optional
+        Default ``scenario.model``.
+    chunk_size : int
+        Episodes per ``jit(vmap)`` call (bounded memory; one compilation for all chunks).
+    time_budget_s : float, optional
+        Non-jittable engines (NUTS) only: stop starting new episodes after this many seconds;
+        ``episodes_run`` says how many were run.
+    progress : callable ``(done, total)``, optional
+    """
+    from inference.calibration import _resolve_engine
+    from inference.loop import find_stable_grasp, run_episodes
+
+    model = get_model(model or scenario.model) if not hasattr(model, "object_prior") else model
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    engine = _resolve_engine(engine_name, model, scenario)
+    k_pose, k_ep = jax.random.split(jax.random.PRNGKey(seed))
+    poses = _true_poses(k_pose, model, scenario, episodes, true_pose)
+    keys = jax.random.split(k_ep, episodes)
+    fields = ("n_attempts", "stable", "truly_stable", "final_pose_error", "collapsed", "made",
+              "true_outcome", "p_stable")
+    t0 = time.perf_counter()
+    parts = []
+    if engine.jittable:
+        chunk = min(chunk_size, episodes)
+        for start in range(0, episodes, chunk):
+            ks, ps = keys[start:start + chunk], poses[start:start + chunk]
+            n = ks.shape[0]
+            if n < chunk:  # pad: the last chunk reuses the compiled loop
+                ks = jnp.concatenate([ks, jnp.repeat(ks[-1:], chunk - n, 0)])
+                ps = jnp.concatenate([ps, jnp.repeat(ps[-1:], chunk - n, 0)])
+            ep = run_episodes(ks, engine, model, scenario, ps)
+            parts.append({f: np.asarray(getattr(ep, f))[:n] for f in fields})
+            if progress is not None:
+                progress(start + n, episodes)
+    else:
+        for i in range(episodes):
+            if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+                break
+            ep = find_stable_grasp(keys[i], engine, model, scenario, poses[i], keep_beliefs=False)
+            parts.append({f: np.asarray(getattr(ep, f))[None] for f in fields})
+            if progress is not None:
+                progress(i + 1, episodes)
+    wall = time.perf_counter() - t0
+    data = {f: np.concatenate([p[f] for p in parts]) for f in fields}
+    out = summarise_episodes(data, scenario)
+    out.update({
+        "engine": getattr(engine, "name", str(engine_name)), "scenario": scenario.name,
+        "model": model.name, "true_pose": true_pose if isinstance(true_pose, str) else list(true_pose),
+        "episodes_requested": episodes, "seed": seed, "wall_s": wall,
+        "paper_claim": PAPER_CLAIM,
+    })
+    return out
+
+
+def summarise_episodes(data: dict, scenario: Scenario) -> dict:
+    """Summary figures of a batch of episodes (arrays with a leading episode axis)."""
+    a = scenario.loop.max_attempts
+    n = np.asarray(data["n_attempts"], int)
+    stable = np.asarray(data["stable"], bool)
+    truly = np.asarray(data["truly_stable"], bool)
+    err = np.asarray(data["final_pose_error"], float)
+    made = np.asarray(data["made"], bool)
+    collapsed = np.any(np.asarray(data["collapsed"], bool) & made, -1)
+    e = n.size
+    hist = {str(k): int(np.sum(stable & (n == k))) for k in range(1, a + 1)}
+    first_unstable = ~np.asarray(data["true_outcome"], bool)[:, 0]
+    share = (lambda m: float(np.mean(m))) if e else (lambda m: float("nan"))
+    return {
+        "episodes_run": int(e),
+        "max_attempts": a,
+        "attempts_histogram": hist,  # episodes that stopped stable after k attempts
+        "never_stable": int(np.sum(~stable)),  # cap reached without P(S) > threshold
+        "share_2_or_3": share(stable & ((n == 2) | (n == 3))),
+        "share_1": share(stable & (n == 1)),
+        "share_more_than_3": share(stable & (n > 3)),
+        "mean_attempts": float(np.mean(n)) if e else float("nan"),
+        "mean_attempts_if_stable": float(np.mean(n[stable])) if stable.any() else float("nan"),
+        "share_declared_stable": share(stable),
+        "share_truly_stable": share(truly),
+        "share_false_success": share(stable & ~truly),  # declared stable, truly not
+        "share_first_grasp_unstable": share(first_unstable),
+        "collapsed_episodes": int(np.sum(collapsed)),
+        "cap_reached": int(np.sum(~stable & (n >= a))),
+        "final_error_mean": np.mean(err, 0).tolist() if e else [float("nan")] * 3,
+        "final_error_sd": np.std(err, 0).tolist() if e else [float("nan")] * 3,
+        "final_error_abs_mean": np.mean(np.abs(err), 0).tolist() if e else [float("nan")] * 3,
+    }
+
+
+def study_table(results: list[dict]) -> str:
+    """A Markdown table of several :func:`closed_loop_study` results (one row each)."""
+    a = max(r["max_attempts"] for r in results)
+    head = (["engine", "true pose", "episodes"] + [f"{k}" for k in range(1, a + 1)]
+            + ["never", "2 or 3", "truly stable", "false success", "collapsed", "|err| x, y, theta"])
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        e = max(r["episodes_run"], 1)
+        hist = [f"{r['attempts_histogram'].get(str(k), 0) / e:.1%}" for k in range(1, a + 1)]
+        err = ", ".join(f"{v:.3g}" for v in r["final_error_abs_mean"])
+        rows.append("| " + " | ".join(
+            [r["engine"], str(r["true_pose"]), str(r["episodes_run"])] + hist
+            + [f"{r['never_stable'] / e:.1%}", f"{r['share_2_or_3']:.1%}", f"{r['share_truly_stable']:.1%}",
+               f"{r['share_false_success']:.1%}", str(r["collapsed_episodes"]), err]) + " |")
+    return "\n".join(rows)
