@@ -90,7 +90,8 @@ CAPTIONS = {
     ),
     "ess_tempering": (
         "Left: Kish effective sample size of each engine's weights after each attempt (minimum "
-        "over chains; MCMC engines: arviz bulk ESS, dashed; dotted line: the ESS < 400 flag). "
+        "over chains; particle filter: before resampling; MCMC engines: arviz bulk ESS, dashed; "
+        "dotted line: the ESS < 400 flag). "
         "Right: SMC tempering schedule (inverse temperature per step) at each attempt. "
         "Look for: ESS collapsing to a few particles; tempering needing many small steps "
         "(a sharply informative measurement)."
@@ -409,8 +410,10 @@ _TEMPER_NAMES = ("tempering", "tempering_param", "lmbda", "lambda", "beta", "tem
 
 
 def _kish(dt) -> float:
-    if "sample_stats" in dt.children and "ess" in dt["sample_stats"]:
-        return float(np.nanmin(dt["sample_stats"]["ess"].values))
+    # the particle filter reports the ESS before and after resampling: before is the informative one
+    for key in ("ess_before", "ess"):
+        if "sample_stats" in dt.children and key in dt["sample_stats"]:
+            return float(np.nanmin(dt["sample_stats"][key].values))
     if "particles" in dt.children:
         lw = dt["particles"]["log_weight"].values
         return float(np.min(1 / np.sum(np.exp(2 * lw), -1)))
@@ -577,7 +580,8 @@ def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = Fa
             continue
         last = beliefs(name)[-1]
         make(f"{name}-trace", functools.partial(arviz_trace, last), "trace")
-        make(f"{name}-rank", functools.partial(arviz_rank, last), "rank")
+        if last["posterior"].sizes.get("chain", 1) > 1:  # rank plots compare chains
+            make(f"{name}-rank", functools.partial(arviz_rank, last), "rank")
         make(f"{name}-pair", functools.partial(arviz_pair, last), "pair")
         if "sample_stats" in last.children and "energy" in last["sample_stats"]:
             make(f"{name}-energy", functools.partial(arviz_energy, last), "energy")
