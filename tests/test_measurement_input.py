@@ -28,14 +28,6 @@ G0 = [0.0, 0.0, 0.0]
 OK_D = [0.7, 1.3]  # roughly what G = 0 reads at the paper's true pose
 OK_T = [True, True]
 
-# Known gap (reported to the models owner): from_arrays converts whole ragged lists with numpy
-# first, so a row of the wrong length raises numpy's ValueError/IndexError, not MeasurementError;
-# likewise a non-numeric value in append.
-_FROM_ARRAYS_GAP = pytest.mark.xfail(strict=False, raises=(ValueError, IndexError),
-                                     reason="Observations.from_arrays/append let numpy's ValueError "
-                                     "through for ragged or non-numeric input")
-RAGGED = {4, 5, 6, 9, 10}  # BAD rows whose wrong length makes the from_arrays lists ragged
-
 BAD = [  # (grasp, distance, touched, field named in the message)
     (G0, [np.nan, 1.0], OK_T, "distance"),
     (G0, [1.0, np.inf], OK_T, "distance"),
@@ -60,22 +52,18 @@ def test_append_refuses_malformed_measurements(grasp, distance, touched, field):
         obs.append(grasp, distance, touched)
 
 
-@pytest.mark.parametrize(("grasp", "distance", "touched", "field"),
-                         [pytest.param(*b, marks=_FROM_ARRAYS_GAP) if i in RAGGED else b
-                          for i, b in enumerate(BAD)])
+@pytest.mark.parametrize(("grasp", "distance", "touched", "field"), BAD)
 def test_from_arrays_refuses_malformed_measurements(grasp, distance, touched, field):
     # the bad attempt second, after a good one: the error must still name the field
     with pytest.raises(MeasurementError, match=field):
         Observations.from_arrays([G0, grasp], [OK_D, distance], [OK_T, touched], capacity=CAP)
 
 
-@_FROM_ARRAYS_GAP
 def test_non_numeric_distance_is_a_measurement_error():
     with pytest.raises(MeasurementError, match="distance"):
         Observations.empty(CAP).append(G0, ["a", "b"], OK_T)
 
 
-@_FROM_ARRAYS_GAP
 def test_from_arrays_with_mismatched_lengths_is_a_measurement_error():
     with pytest.raises(MeasurementError):
         Observations.from_arrays([G0, G0], [OK_D], [OK_T, OK_T], capacity=CAP)
