@@ -107,8 +107,7 @@ def bench_contact(cfg) -> list[Figure]:
     comp, times, _ = compile_and_time(f, (g, p), cfg.repeats, min_total_s=cfg.min_time)
     rates = [n / t for t in times]
     params = nb.params_from_scenario(sc)
-    np_times = repeat(lambda: nb.contact(params, grasp, poses), max(3, cfg.repeats // 2),
-                      min_total_s=cfg.min_time / 2)
+    np_times = repeat(lambda: nb.contact(params, grasp, poses), 3, max_repeats=3)
     np_rates = [n / t for t in np_times]
     ratio = float(np.median(rates) / np.median(np_rates))
     return [
@@ -152,7 +151,7 @@ def bench_pf(cfg) -> list[Figure]:
         parts = np.column_stack([rng.normal(0, s, n) for s in params.prior_sd]).astype(np.float32)
         np_times = repeat(lambda parts=parts, rng=rng: nb.pf_update(
             rng, params, parts, o["grasps"][0], o["distances"][0], o["touched"][0]),
-            max(3, cfg.repeats // 2), min_total_s=cfg.min_time / 2, max_repeats=50)
+            3 if n >= 1_000_000 else max(3, cfg.repeats // 2), min_total_s=cfg.min_time / 2, max_repeats=50)
         np_med = float(np.median(np_times))
         figs.append(_fig("pf", f"PF update NumPy baseline, N={n:.0e}", "ms", [t * 1e3 for t in np_times],
                          extra={"speedup_jax_over_numpy": np_med / float(np.median(times))},
@@ -448,16 +447,30 @@ def _bench_particles(cfg, sc, o, ref_mean, ref_sd, ours) -> list[Figure]:
 # --- 5. the demo as a whole process ------------------------------------------------------------
 
 
+# A small launcher process: a child forked straight from this (large) benchmark process would
+# inherit its resident-set high-water mark (Linux keeps it across exec), so the demo is started
+# from a fresh interpreter and its own peak RSS read with wait4.
+_LAUNCHER = """
+import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+p = subprocess.Popen(sys.argv[2:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+out = p.stdout.read()
+_, status, ru = os.wait4(p.pid, 0)
+p.returncode = os.waitstatus_to_exitcode(status)
+wall = time.perf_counter() - t0
+json.dump({"wall_s": wall, "maxrss_kib": ru.ru_maxrss, "rc": os.waitstatus_to_exitcode(status),
+           "output": out.decode(errors="replace")[-4000:]}, open(sys.argv[1], "w"))
+"""
+
+
 def _run_child(cmd, env):
-    t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    # wait4 gives this child's own rusage (peak RSS in KiB on Linux)
-    _, status, ru = os.wait4(p.pid, 0)
-    wall = time.perf_counter() - t0
-    output = p.stdout.read().decode(errors="replace")
-    p.stdout.close()
-    p.returncode = os.waitstatus_to_exitcode(status)
-    return wall, ru.ru_maxrss / 1024, p.returncode, output
+    """``(wall_s, peak_rss_mib, returncode, output)`` of ``cmd`` run as a separate process."""
+    with tempfile.TemporaryDirectory() as tmp:
+        res = Path(tmp) / "rusage.json"
+        subprocess.run([sys.executable, "-I", "-c", _LAUNCHER, str(res), *cmd], env=env, cwd=ROOT,
+                       check=True)
+        r = json.loads(res.read_text())
+    return r["wall_s"], r["maxrss_kib"] / 1024, r["rc"], r["output"]
 
 
 def bench_demo(cfg) -> list[Figure]:
@@ -504,11 +517,12 @@ class Config:
         self.min_time = 0.3 if quick else 1.0
         self.contact_n = 1_000_000
         self.pf_ns = (1_000, 10_000, 100_000) if quick else (1_000, 10_000, 100_000, 1_000_000)
-        self.episodes_probe = 8 if quick else 16
+        self.episodes_probe = 8
         self.batch_budget_s = 30.0 if quick else 90.0
-        self.engines = ("smc", "pf-bayes", "nuts")
+        # NUTS (~30 s per run on 2 cores) and the demo (two whole processes) only in the full run
+        self.engines = ("smc", "pf-bayes") if quick else ("smc", "pf-bayes", "nuts")
         self.replicates = 4 if quick else 10
-        self.nuts_replicates = 2 if quick else 3
+        self.nuts_replicates = 2
 
 
 BENCHES = {"contact": bench_contact, "pf": bench_pf, "episode": bench_episode, "engines": bench_engines,
@@ -582,7 +596,7 @@ def print_table(figs, title):
                     ("compile s", {"justify": "right"}), ("target", {}), ("status", {}), ("note", {})):
         t.add_column(col, **kw)
     colour = {"PASS": "green", "MISSED": "bold red", "INFO": "cyan", "UNAVAILABLE": "yellow",
-              "ERROR": "bold red"}
+              "SKIPPED": "dim", "ERROR": "bold red"}
     for f in figs:
         iqr = f"{_fmt(f.q25)}-{_fmt(f.q75)}" if f.n > 1 else ""
         mm = f"{_fmt(f.min)}-{_fmt(f.max)}" if f.n > 1 else ""
@@ -594,14 +608,22 @@ def print_table(figs, title):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (about 3 minutes)")
+    ap.add_argument("--quick", action="store_true",
+                    help="fewer repeats and sizes, no NUTS and no demo (a few minutes)")
     ap.add_argument("--only", action="append", default=[],
                     help=f"run only these groups (repeatable or comma-separated): {', '.join(GROUPS)}")
     ap.add_argument("--no-particles", action="store_true", help="skip the particles-library baseline")
     ap.add_argument("--out", default=str(RESULTS), help="results JSON (default benchmarks/results.json)")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a target is MISSED or a figure errs")
     args = ap.parse_args(argv)
-    only = [g.strip() for s in args.only for g in s.split(",") if g.strip()] or list(GROUPS)
+    only = [g.strip() for s in args.only for g in s.split(",") if g.strip()]
+    skipped = []
+    if not only:
+        only = list(GROUPS)
+        if args.quick:
+            only.remove("demo")
+            skipped.append(Figure("demo", "`probgrasp demo` cold/warm", "s", status="SKIPPED",
+                                  note="--quick: run the full suite or --only demo"))
     bad = [g for g in only if g not in GROUPS]
     if bad:
         ap.error(f"--only: unknown group(s) {', '.join(bad)}; choose from {', '.join(GROUPS)}")
@@ -621,12 +643,17 @@ def main(argv=None) -> int:
                                note=f"{type(e).__name__}: {e}"[:300]))
         group_time[g] = round(time.perf_counter() - t0, 1)
         print(f"[bench] {g} done in {group_time[g]} s", file=sys.stderr, flush=True)
+    if args.quick and "engines" in only:
+        skipped.append(Figure("engines", "nuts update per attempt", "ms", status="SKIPPED",
+                              note="--quick: NUTS runs in the full suite"))
+    figs += skipped
     total = time.perf_counter() - started
     results = {
         "date": date, "quick": args.quick, "groups": only, "git_commit": _git_commit(),
         "machine": _machine(), "versions": _versions(), "wall_s": round(total, 1),
         "group_wall_s": group_time,
         "peak_rss_mib_self": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "compile_s": {f.name: f.compile_s for f in figs if f.compile_s is not None},
         "figures": [f.to_json() for f in figs],
     }
     Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
