@@ -249,3 +249,12 @@ def test_unknown_size_model_has_size_particles():
         for leaf in jax.tree.leaves((st, info)):
             assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
         assert np.all(np.asarray(st.particles["width"]) > 0)
+
+
+def test_eager_update_refuses_a_malformed_buffer():
+    from models import MeasurementError
+
+    eng = ParticleFilterEngine(MODEL, SC, mode="bayes", n_particles=16)
+    obs = _append(Observations.empty(SC.loop.max_attempts), (0.0, 0.0, 0.0), (np.nan, 1.0))
+    with pytest.raises(MeasurementError, match="distance"):
+        eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs)
