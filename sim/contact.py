@@ -76,6 +76,16 @@ def _frame(grasp, pose):
     return s0, t0, cp, sp
 
 
+# compare-and-select: XLA's min/max propagate NaN at ~3 extra vector ops each; the operands here
+# are finite whenever the inputs are (a NaN pose still gives NaN through t_c)
+def _min(x, y):
+    return jnp.where(x < y, x, y)
+
+
+def _max(x, y):
+    return jnp.where(x > y, x, y)
+
+
 def _rectangle_raw(shape: Rectangle, half_w, s0, t0, cp, sp, dtype):
     a = jnp.asarray(shape.length, dtype) / 2
     b = jnp.asarray(shape.width, dtype) / 2
@@ -91,9 +101,9 @@ def _rectangle_raw(shape: Rectangle, half_w, s0, t0, cp, sp, dtype):
 
     def finger(s_c, t_c):
         # s_c, t_c: object centre in this finger's frame; strip |s| <= w/2 is |s_c + r| <= w/2
-        r = jnp.clip(s_top, jnp.maximum(-half_w - s_c, -reach), jnp.minimum(half_w - s_c, reach))
+        r = _min(_max(s_top, _max(-half_w - s_c, -reach)), _min(half_w - s_c, reach))
         delta = r - s_top
-        d = t_c + t_top + jnp.minimum(slope1 * delta, slope2 * delta)
+        d = t_c + t_top + _min(slope1 * delta, slope2 * delta)
         return jnp.where(jnp.abs(s_c) <= half_w + reach, d, _MISS)
 
     # finger 2 sees the centrally symmetric rectangle from the other side: negate the centre
