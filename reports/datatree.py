@@ -3,9 +3,11 @@
 One DataTree per engine and attempt, with ArviZ's group names and named dims:
 
 ``posterior`` (chain, draw)
-    honest, equally weighted draws of ``O``: MCMC draws as they are, weighted particle sets
-    resampled (multinomial, i.i.d. from the weighted particle measure) so that ArviZ statistics
-    (ESS, R-hat, HDI) see draws rather than weighted points.
+    honest, equally weighted draws of ``O``: MCMC draws as they are (in chain order), weighted
+    particle sets resampled (multinomial, i.i.d. from the weighted particle measure) and
+    equally weighted particle sets shuffled, so that ArviZ statistics (ESS, R-hat, HDI) see
+    draws rather than weighted points in resampling order. Duplicated particles still count
+    as draws: the Kish ESS in ``sample_stats`` is the measure of particle degeneracy.
 ``particles`` (chain, particle)
     the raw particles with their ``log_weight``, plus per-chain ``collapsed`` / ``log_evidence``.
 ``sample_stats``
@@ -227,10 +229,18 @@ def belief_to_datatree(
         pc, pd_ = post.sizes["chain"], post.sizes["draw"]
         flat_post = {s: post[s].values.reshape(pc * pd_) for s in sites}
     else:
-        if _is_uniform(lw):
+        uniform = _is_uniform(lw)
+        if uniform and (engine.startswith("nuts") or not belief.has_evidence):
+            # MCMC draws: their order is the chain's, and ArviZ's ESS must see it
             draws = {s: np.asarray(belief.particles[s]) for s in sites}
         else:
-            idx = np.asarray(resample_equal_weights(k_resample, lw))
+            # particle sets: the order is an artefact (resampled particles sit next to their
+            # copies), so uniform sets are shuffled and weighted ones resampled i.i.d.
+            if uniform:
+                keys = jax.random.split(k_resample, c)
+                idx = np.asarray(jax.vmap(lambda k: jax.random.permutation(k, d))(keys))
+            else:
+                idx = np.asarray(resample_equal_weights(k_resample, lw))
             draws = {s: np.take_along_axis(np.asarray(belief.particles[s]), idx, 1) for s in sites}
         pc, pd_ = c, d
         groups["posterior"] = _dataset(

@@ -235,10 +235,16 @@ def fig4_particle_clouds(dts, scenario: Scenario | None = None, *, n_ticks: int 
     true_pose = np.asarray(scenario.object.true_pose, float)
     rng = np.random.default_rng(seed)
     n = len(dts)
-    fig, axes = plt.subplots(1, n, figsize=(3.4 * n, 3.6), squeeze=False, sharex=True, sharey=True)
+    ncol = min(n, 3)
+    nrow = -(-n // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol, 2.9 * nrow), squeeze=False, sharex=True,
+                             sharey=True)
+    for ax in axes.flat[n:]:
+        ax.set_axis_off()
+    axes = axes.reshape(1, -1)
     letters = "abcdefghijklmnop"
     tick = 0.025 * scenario.object.length
-    for k, (ax, dt) in enumerate(zip(axes[0], dts, strict=True)):
+    for k, (ax, dt) in enumerate(zip(axes[0], dts, strict=False)):
         x, y, th = (_draws(dt, s) for s in POSE_SITES)
         pick = rng.permutation(x.size)[:max_points]
         ax.plot(x[pick], y[pick], ".", color="green", ms=2.5, alpha=0.6, zorder=2)
@@ -258,8 +264,8 @@ def fig4_particle_clouds(dts, scenario: Scenario | None = None, *, n_ticks: int 
             ax.plot(g[0], g[1], "+", color="red", ms=8)
         ax.set_title(f"({letters[k % 16]}) after attempt {t}" if t else f"({letters[k % 16]}) prior")
         ax.set_xlabel("x0")
+        ax.set_ylabel("y0")
         ax.set_aspect("equal")
-    axes[0, 0].set_ylabel("y0")
     # zoom on the belief (about 5 prior sd around the true pose); the rectangle shows in part
     hx = max(5 * scenario.prior.sigma_init[0], 0.25 * scenario.object.length)
     hy = max(3.5 * scenario.prior.sigma_init[1], 0.5 * scenario.object.width)
@@ -525,11 +531,14 @@ def _belief_files(run_dir: Path) -> dict[str, list[Path]]:
     return out
 
 
-def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = False) -> list[FigureInfo]:
+def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = False,
+                         failures: list | None = None) -> list[FigureInfo]:
     """Every figure of a run directory, made from its files only when missing (or ``force``).
 
     ``engine`` picks the engine whose episode Fig. 4 shows (default: ``summary.json``'s engine,
-    else the first). Returns the figures in report order with captions.
+    else the first). Returns the figures in report order with captions. With a ``failures``
+    list, a figure that cannot be made is skipped and ``(name, error)`` appended to it;
+    without one, the error propagates.
     """
     import json
 
@@ -558,8 +567,13 @@ def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = Fa
     def make(name, builder, caption_key=None):
         path = fig_dir / f"{name}.png"
         if force or not path.exists():
-            result = builder()
-            if result is None:
+            try:
+                result = builder()
+            except Exception as e:  # one broken figure must not sink the report: record it
+                if failures is None:
+                    raise
+                failures.append((name, f"{type(e).__name__}: {e}"))
+                plt.close("all")
                 return
             save_figure(result, path)
         out.append(FigureInfo(name, path, CAPTIONS[caption_key or name]))

@@ -87,7 +87,7 @@ def _num(v, digits=3) -> str:
     except (TypeError, ValueError):
         return str(v)
     if math.isnan(f):
-        return "nan"
+        return "n/a"
     if math.isinf(f):
         return "inf" if f > 0 else "-inf"
     if f != 0 and (abs(f) >= 1e5 or abs(f) < 10 ** -digits):
@@ -217,7 +217,7 @@ def _markdown(ctx, figures) -> str:
         out += ["## Engine comparison", "", "| " + " | ".join(comp["columns"]) + " |",
                 "|" + "---|" * len(comp["columns"])]
         out += ["| " + " | ".join(r) + " |" for r in comp["rows"]] + [""]
-    out += ["## Figures", ""]
+    out += ["## Figures", ""] + [f"- figure {n} could not be made: {e}" for n, e in ctx["figure_failures"]]
     for f in figures:
         out += [f"![{f.name}](figures/{f.path.name})", "", f"*{f.name}.* {f.caption}", ""]
     return "\n".join(out) + "\n"
@@ -234,8 +234,9 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     run = load_run(run_dir)
     run_dir, s, sc = run["run_dir"], run["summary"], run["scenario"]
     diagnostics = _diagnostics(run_dir)
+    failures: list = []
     try:
-        figures = generate_run_figures(run_dir, force=force_figures)
+        figures = generate_run_figures(run_dir, force=force_figures, failures=failures)
     except (ValueError, FileNotFoundError, KeyError) as e:
         raise RunDirError(f"{run_dir}: cannot make the figures ({e})") from None
     embedded = []
@@ -254,7 +255,7 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
         "timings": ", ".join(f"{k} {_num(v, 2)}" for k, v in (s.get("timings") or {}).items()),
         "diagnostics": diagnostics, "n_flags": sum(e["n_flags"] for e in diagnostics),
         "comparison": _comparison(run["comparison"]), "figures": embedded,
-        "versions": s.get("versions") or {},
+        "versions": s.get("versions") or {}, "figure_failures": failures,
         "ci_label": f"{int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()}",
         "thresholds": {"rhat": diag.RHAT_MAX, "ess": diag.ESS_MIN,
                        "collapse": f"{diag.COLLAPSE_FRACTION:.0%}", "smc": diag.SMC_ACCEPT_MIN},

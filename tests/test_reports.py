@@ -112,6 +112,19 @@ def test_unweighted_draws_are_kept_as_they_are():
     assert "log_likelihood" not in dt.children  # no attempt yet
 
 
+def test_particle_sets_in_resampling_order_are_shuffled():
+    # a resampled particle set sits in ancestor order (copies adjacent); kept in that order,
+    # ArviZ would read it as a strongly autocorrelated chain (bulk ESS of a few draws)
+    rng = np.random.default_rng(6)
+    x = np.sort(rng.normal(size=(C, D)), axis=1)
+    b = Belief({"x0": jnp.asarray(x), "y0": jnp.asarray(x), "theta0": jnp.asarray(x)},
+               jnp.full((C, D), -np.log(D)), jnp.zeros(C), True, jnp.zeros(C, bool))
+    dt = _dt0(b, engine="pf-paper")
+    np.testing.assert_array_equal(np.sort(dt["posterior"]["x0"].values, 1), x.astype(np.float32))
+    # shuffled i.i.d.-like draws: bulk ESS ~ C * D = 2000; sorted order gives < 10
+    assert float(azs.ess(dt, var_names=["x0"])["x0"]) > 0.5 * C * D
+
+
 @pytest.mark.parametrize("which", ["weighted", "draws"])
 def test_netcdf_round_trip(tmp_path, weighted, which):
     if which == "weighted":
