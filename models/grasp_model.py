@@ -143,7 +143,17 @@ class GraspModel:
 
     To define an alternative model, write one NumPyro function for the component you change
     and ``dataclasses.replace(PAPER_MODEL, name=..., tactile_model=...)``; register it with
-    :func:`models.registry.register`.
+    :func:`models.registry.register` (before a scenario naming it is built).  A new noise model
+    is one line through :func:`touch_and_distance`::
+
+        def biased(scenario, obj, obs):  # per-finger calibration offset
+            sd = scenario.sensor.noise_sd
+            return touch_and_distance(scenario, obj, obs,
+                                      lambda d_star: dist.Normal(d_star + BIAS, sd))
+
+    The components: ``object_prior(scenario) -> ObjectState`` (latent sites, e.g. the size),
+    ``tactile_model(scenario, obj, obs)``, ``stability_log_prob(scenario, obj, grasp)`` returning
+    ``log P(S=1|G,O)``.
     """
 
     name: str
