@@ -1,12 +1,23 @@
 """NumPyro NUTS over the joint model, as an :class:`inference.belief.Engine` (eager).
 
 Each update runs ``scenario.nuts.chains`` chains of NUTS (warm-up + kept draws) on the joint
-NumPyro model given the whole history ``obs``.  ``obs`` is the model's only argument and the MCMC
-object is built once with ``jit_model_args=True``, so a new attempt re-runs the compiled sampler
-with new data instead of recompiling.  Chains run in parallel on host devices when there are
-enough (``chain_method="parallel"``; the process must set ``XLA_FLAGS=
---xla_force_host_platform_device_count=K`` before JAX starts, as ``inference/__init__.py`` and
-``tests/conftest.py`` do), otherwise vectorised.
+NumPyro model given the whole history ``obs``, which is the model's only (traced) argument.
+Chains run in parallel on host devices when there are enough (``chain_method="parallel"``, a
+``pmap``; the process must set ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` before
+JAX starts, as ``inference/__init__.py`` and ``tests/conftest.py`` do), otherwise vectorised.
+
+Two drivers, same kernel (``numpyro`` NUTS with its step-size and diagonal mass adaptation):
+
+``driver="jit"`` (default)
+    NumPyro's functional NUTS (``numpyro.infer.hmc.hmc`` with ``potential_fn_gen`` from
+    ``initialize_model(..., dynamic_args=True)``) inside one jitted function of
+    ``(keys, obs)``: warm-up and sampling are one ``lax.scan``; a new attempt never recompiles.
+``driver="mcmc"``
+    ``numpyro.infer.MCMC(..., jit_model_args=True)``; ``engine.mcmc`` is the last run's MCMC
+    object (for ``arviz_base.from_numpyro``).  Measured with numpyro 0.22 / jax 0.12: every
+    ``run`` recompiles its sampling loop (~14 s on 2 cores) even with ``jit_model_args``, and
+    numpyro documents that ``jit_model_args`` has no effect for parallel chains; hence the
+    default.
 
 Failure is reported, never hidden: ``info`` carries divergences, split R-hat and bulk ESS per
 site, and a ``converged`` flag (no divergences, R-hat < 1.05).  NUTS is a local sampler: with a
@@ -22,8 +33,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpyro import handlers
 from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
+from numpyro.distributions.transforms import biject_to
 from numpyro.infer import MCMC, NUTS, Predictive, init_to_sample
+from numpyro.infer.hmc import hmc
+from numpyro.infer.util import initialize_model
 
 from inference.belief import Belief
 from models.grasp_model import GraspModel, joint_model, latent_sites
@@ -51,21 +66,71 @@ class NUTSEngine:
 
     def __init__(self, model: GraspModel, scenario: Scenario, chains: int | None = None,
                  warmup: int | None = None, samples: int | None = None,
-                 chain_method: str | None = None):
-        self.model, self.scenario = model, scenario
+                 chain_method: str | None = None, driver: str = "jit"):
+        if driver not in ("jit", "mcmc"):
+            raise ValueError(f"driver: must be 'jit' or 'mcmc', got {driver!r}")
+        self.model, self.scenario, self.driver = model, scenario, driver
         cfg = scenario.nuts
         self.chains = int(chains or cfg.chains)
         self.warmup = int(warmup or cfg.warmup)
         self.samples = int(samples or cfg.samples)
         if chain_method is None:
             chain_method = "parallel" if jax.local_device_count() >= self.chains else "vectorized"
+        if chain_method not in ("parallel", "vectorized"):
+            raise ValueError(f"chain_method: must be 'parallel' or 'vectorized', got {chain_method!r}")
         self.chain_method = chain_method
         self.sites = latent_sites(model, scenario)
-        kernel = NUTS(functools.partial(joint_model, model, scenario),
-                      target_accept_prob=cfg.target_accept, init_strategy=init_to_sample)
-        self.mcmc = MCMC(kernel, num_warmup=self.warmup, num_samples=self.samples,
-                         num_chains=self.chains, chain_method=chain_method,
-                         jit_model_args=True, progress_bar=False)
+        self._model_fn = functools.partial(joint_model, model, scenario)
+        self.mcmc = None
+        self.n_traces = 0
+        if driver == "mcmc":
+            kernel = NUTS(self._model_fn, target_accept_prob=cfg.target_accept,
+                          init_strategy=init_to_sample)
+            self.mcmc = MCMC(kernel, num_warmup=self.warmup, num_samples=self.samples,
+                             num_chains=self.chains, chain_method=chain_method,
+                             jit_model_args=True, progress_bar=False)
+        else:
+            self._run = self._build_jit_driver()
+
+    def _build_jit_driver(self):
+        """``run(keys (chains,), obs) -> (draws site -> (chains, samples), extra)``, jitted once."""
+        template = Observations.empty(self.scenario.loop.max_attempts)
+        _, potential_fn_gen, postprocess_fn_gen, _ = initialize_model(
+            jax.random.key(0), self._model_fn, model_args=(template,), dynamic_args=True,
+            init_strategy=init_to_sample)
+        init_kernel, sample_kernel = hmc(potential_fn_gen=potential_fn_gen, algo="NUTS")
+        tr = handlers.trace(handlers.seed(self.model.object_prior, 0)).get_trace(self.scenario)
+        transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
+        n_total, warmup = self.warmup + self.samples, self.warmup
+        target = self.scenario.nuts.target_accept
+        prior = self.model.object_prior
+        scenario, sites = self.scenario, self.sites
+
+        def one_chain(key, obs):
+            self.n_traces += 1  # Python side effect: runs only when the sampler is (re)traced
+            k_init, k_run = jax.random.split(key)
+            draw = handlers.trace(handlers.seed(prior, k_init)).get_trace(scenario)
+            z0 = {s: transforms[s].inv(draw[s]["value"]) for s in sites}
+            state = init_kernel(z0, warmup, target_accept_prob=target, model_args=(obs,),
+                                rng_key=k_run)
+
+            def step(st, _):
+                st = sample_kernel(st, model_args=(obs,))
+                return st, (st.z, st.diverging, st.energy, st.num_steps, st.accept_prob,
+                            st.adapt_state.step_size)
+
+            _, (z, div, energy, nsteps, acc, step_size) = jax.lax.scan(
+                step, state, None, length=n_total)
+            keep = slice(warmup, n_total)
+            z = {k: v[keep] for k, v in z.items()}
+            params = jax.vmap(postprocess_fn_gen(obs))(z)
+            extra = {"diverging": div[keep], "energy": energy[keep], "num_steps": nsteps[keep],
+                     "accept_prob": acc[keep], "adapt_state.step_size": step_size[keep]}
+            return {s: params[s] for s in sites}, extra
+
+        if self.chain_method == "parallel":
+            return jax.pmap(one_chain, in_axes=(0, None))
+        return jax.jit(jax.vmap(one_chain, in_axes=(0, None)))
 
     def init(self, rng_key) -> NUTSState:
         """Prior draws in the ``(chains, samples)`` layout (the belief before any attempt)."""
@@ -75,10 +140,14 @@ class NUTSEngine:
 
     def update(self, rng_key, state: NUTSState, obs: Observations):
         """Run warm-up + sampling on the whole history (state is not needed: NUTS restarts)."""
-        self.mcmc.run(rng_key, obs, extra_fields=EXTRA_FIELDS)
-        draws = self.mcmc.get_samples(group_by_chain=True)
-        extra = self.mcmc.get_extra_fields(group_by_chain=True)
-        draws = {s: draws[s] for s in self.sites}
+        if self.driver == "mcmc":
+            self.mcmc.run(rng_key, obs, extra_fields=EXTRA_FIELDS)
+            draws = self.mcmc.get_samples(group_by_chain=True)
+            extra = self.mcmc.get_extra_fields(group_by_chain=True)
+        else:
+            draws, extra = self._run(jax.random.split(rng_key, self.chains), obs)
+        draws = {s: jnp.asarray(draws[s]) for s in self.sites}
+        extra = {k: np.asarray(v) for k, v in extra.items()}
         return NUTSState(draws, extra), self.diagnostics(draws, extra)
 
     def diagnostics(self, draws: dict, extra: dict) -> dict:

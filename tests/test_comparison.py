@@ -1,0 +1,85 @@
+"""Offline / closed-loop comparison: end to end on small settings, records well formed."""
+
+import jax
+import numpy as np
+import pytest
+
+from inference.comparison import (
+    DEFAULT_OFFLINE_GRASPS,
+    compare_closed_loop,
+    compare_offline,
+    energy_distance,
+    offline_sequence,
+)
+from inference.engines import ENGINE_NAMES, make_engine
+from models import Scenario, get_model, load_scenario
+
+SMALL = {"smc.n_particles": 300, "nuts.warmup": 150, "nuts.samples": 150, "nuts.chains": 2,
+         "filter.n_particles": 300}
+
+
+def test_offline_sequence_defaults_and_scenario_grasps():
+    obs = offline_sequence(Scenario(), jax.random.key(0))
+    assert int(obs.count) == len(DEFAULT_OFFLINE_GRASPS)
+    np.testing.assert_allclose(np.asarray(obs.grasp[1]), DEFAULT_OFFLINE_GRASPS[1], atol=1e-6)
+    sc = load_scenario("three-directions")
+    obs = offline_sequence(sc, jax.random.key(0))
+    assert int(obs.count) == 3
+    np.testing.assert_allclose(np.asarray(obs.grasp[:3, 2]), [0, 60, -60])
+
+
+def test_energy_distance_oracle():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((800, 2))
+    y = rng.standard_normal((800, 2))
+    z = y + np.array([1.0, 0.0])
+    # same law: near 0 (sampling noise ~ 1/n); shifted by 1 sd: clearly positive.  For two
+    # 1-d normals shifted by 1, the energy distance is 2 E|N(1, 2)| - 2 E|N(0, 2)| ~ 0.35
+    assert abs(energy_distance(x, y)) < 0.03
+    assert energy_distance(x, z) > 0.2
+
+
+def test_make_engine_names():
+    assert ENGINE_NAMES == ("pf-paper", "pf-bayes", "smc", "nuts", "grid")
+    with pytest.raises(ValueError, match="unknown engine"):
+        make_engine("mcmc", get_model("paper"), Scenario())
+
+
+@pytest.mark.slow
+def test_compare_offline_smc_end_to_end():
+    sc = Scenario().replace(**SMALL)
+    recs = compare_offline(sc, ["smc", "grid"], replicates=2, seed=0)
+    assert all({"scenario", "engine", "attempt", "metric", "value", "mode"} <= set(r) for r in recs)
+    by = {(r["engine"], r["attempt"], r["metric"], r.get("site")): r["value"] for r in recs}
+    for t in (1, 2):
+        # 2 x 300 particles: the grid error of SMC means stays within ~0.3 grid sd (MC se ~0.06)
+        for s in ("x0", "y0"):
+            assert abs(by[("smc", t, "mean_error", s)]) < 0.3 * by[("grid", t, "sd", s)]
+        assert abs(by[("smc", t, "mass_error_theta0_positive", None)]) < 0.15
+        assert abs(by[("smc", t, "log_evidence_error", None)]) < 0.5
+        assert by[("smc", t, "energy_distance", None)] < 0.2
+        assert by[("smc", t, "run_s", None)] > 0
+        assert ("smc", t, "rhat", "theta0") in by
+    assert by[("smc", 1, "compile_s", None)] > 0
+
+
+@pytest.mark.slow
+def test_compare_offline_unknown_size_has_no_grid_metrics():
+    sc = load_scenario("unknown-size").replace(**SMALL)
+    recs = compare_offline(sc, ["smc"], replicates=2)
+    errs = [r for r in recs if r["metric"] == "mean_error"]
+    assert errs and all(r["value"] is None for r in errs)
+    assert {r.get("site") for r in recs if r["metric"] == "mean"} >= {"length", "width"}
+
+
+@pytest.mark.slow
+def test_compare_offline_nuts_and_closed_loop():
+    sc = Scenario().replace(**SMALL)
+    progress = []
+    recs = compare_offline(sc, ["nuts"], replicates=2, progress=lambda *a: progress.append(a))
+    assert progress[-1][1] == progress[-1][2]
+    assert any(r["metric"] == "divergences" for r in recs)
+    loop = compare_closed_loop(sc, ["smc"], seeds=range(3))
+    by = {r["metric"]: r["value"] for r in loop if "site" not in r}
+    assert by["episodes"] == 3 and 1 <= by["mean_attempts"] <= sc.loop.max_attempts
+    assert 0 <= by["share_truly_stable"] <= 1

@@ -1,0 +1,109 @@
+"""NUTS engine: closed-form oracle, no recompilation, behaviour on the paper's two modes."""
+
+import logging
+
+import jax
+import numpy as np
+import pytest
+from test_grid import linear_obs, paper_first_grasp
+
+from inference.belief import belief_summary
+from inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
+from inference.grid import grid_posterior
+from inference.nuts import NUTSEngine
+from models import Scenario, get_model, load_scenario
+
+SITES = ("x0", "y0", "theta0")
+
+
+@pytest.fixture(scope="module")
+def linear_engine():
+    sc = Scenario()
+    # small run: 2 chains x 300 draws keeps the default suite fast (bulk ESS ~ 300)
+    return sc, linear_obs(sc), NUTSEngine(LINEAR_GAUSSIAN_MODEL, sc, chains=2, warmup=200,
+                                           samples=300)
+
+
+def test_nuts_linear_gaussian_and_no_recompilation(linear_engine):
+    sc, obs, eng = linear_engine
+    st, info = eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs.upto(1))
+    compiles = []
+    handler = logging.Handler()
+    handler.emit = lambda r: compiles.append(r.getMessage())
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            st, info = eng.update(jax.random.key(2), st, obs.upto(2))  # a new measurement
+    finally:
+        logger.removeHandler(handler)
+    # the sampler is traced once, and no XLA compilation of more than 2 s happens (the sampler
+    # takes > 5 s to compile here; tiny helper jits such as key splitting take < 1 s)
+    assert eng.n_traces == 1
+    secs = [float(c.split(" in ")[-1].split()[0]) for c in compiles
+            if c.startswith("Finished XLA compilation")]
+    assert not [x for x in secs if x > 2.0], compiles
+    mean, cov, _ = linear_gaussian_posterior(sc, obs.upto(2))
+    sd = np.sqrt(np.diag(cov))
+    summ = belief_summary(eng.belief(st))
+    for i, s in enumerate(SITES):
+        # ESS >= ~100 per site (checked below): MC se <= 0.1 sd; tolerance 0.35 sd ~ 3.5 se
+        assert abs(float(summ["mean"][s]) - mean[i]) < 0.35 * sd[i], s
+        assert abs(float(summ["sd"][s]) / sd[i] - 1) < 0.2, s  # se of an sd ~ 1/sqrt(2 ESS)
+    assert min(info["ess_bulk"].values()) > 100
+    assert info["converged"] and int(np.sum(info["divergences"])) == 0
+    ss = eng.sample_stats(st, info)
+    assert ss["diverging"][1].shape == (2, 300) and ss["step_size"][1].shape == (2, 300)
+
+
+def test_nuts_engine_arguments():
+    with pytest.raises(ValueError, match="driver"):
+        NUTSEngine(get_model("paper"), Scenario(), driver="nope")
+    with pytest.raises(ValueError, match="chain_method"):
+        NUTSEngine(get_model("paper"), Scenario(), chain_method="sequentially")
+
+
+@pytest.mark.slow
+def test_nuts_mcmc_driver_exposes_mcmc(linear_engine):
+    sc, obs, _ = linear_engine
+    eng = NUTSEngine(LINEAR_GAUSSIAN_MODEL, sc, chains=2, warmup=200, samples=200, driver="mcmc")
+    st, info = eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs.upto(1))
+    assert eng.mcmc is not None and eng.mcmc.get_samples()["x0"].shape == (400,)
+    mean, cov, _ = linear_gaussian_posterior(sc, obs.upto(1))
+    m = float(belief_summary(eng.belief(st))["mean"]["y0"])
+    assert abs(m - mean[1]) < 0.35 * np.sqrt(cov[1, 1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper", "precise-sensor"])
+def test_nuts_on_the_paper_first_grasp_locks_into_modes(name):
+    """Measured: NUTS chains do not cross between the theta0 ~ +-15 modes (noise 0.05 or 0.01).
+
+    So we assert what is true: every chain's mass of theta0 > 0 is ~0 or ~1 (R-hat of theta0
+    flags it), and *within* its mode each chain matches the grid's conditional moments.
+    """
+    sc = load_scenario(name)
+    model = get_model("paper")
+    obs = paper_first_grasp(sc)
+    gp = grid_posterior(model, sc, obs)
+    eng = NUTSEngine(model, sc, chains=4, warmup=500, samples=500)
+    st, info = eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs)
+    mass = info["chain_mass_theta0_positive"]
+    assert np.all((mass < 0.02) | (mass > 0.98)), mass  # locked: no chain visits both modes
+    if 0 < np.mean(mass > 0.5) < 1:  # chains found both modes -> R-hat must say "not mixed"
+        assert info["r_hat"]["theta0"] > 1.5 and not info["converged"]
+    w = np.exp(gp.log_weights)
+    th = gp.axes["theta0"]
+    for c in range(4):
+        sign = th > 0 if mass[c] > 0.5 else th < 0
+        wc = w[:, :, sign] / w[:, :, sign].sum()
+        for i, s in enumerate(SITES):
+            other = tuple(a for a in range(3) if a != i)
+            p = wc.sum(axis=other)
+            ax = gp.axes[s] if s != "theta0" else th[sign]
+            m = float(np.sum(p * ax))
+            sd = float(np.sqrt(np.sum(p * ax**2) - m**2))
+            x = np.asarray(st.draws[s][c])
+            # 500 draws, ESS ~100-500 per chain: 0.35 sd is >= 3.5 MC se
+            assert abs(x.mean() - m) < 0.35 * sd, (c, s)
+            assert abs(x.std() / sd - 1) < 0.25, (c, s)
