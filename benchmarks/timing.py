@@ -16,7 +16,7 @@ class Figure:
     """One measured figure: median and spread over repeats, compile time kept apart.
 
     ``target`` is ``(op, value)`` with ``op`` in ``"<="``/``">="``; ``status`` is PASS, MISSED,
-    INFO (no target), UNAVAILABLE (the engine is not there yet) or ERROR.
+    INFO (no target), UNAVAILABLE (the engine is not there yet), SKIPPED or ERROR.
     """
 
     group: str
@@ -35,7 +35,7 @@ class Figure:
     extra: dict = field(default_factory=dict)
 
     def judge(self) -> Figure:
-        if self.status in ("UNAVAILABLE", "ERROR"):
+        if self.status in ("UNAVAILABLE", "ERROR", "SKIPPED"):
             return self
         if self.target is None or self.median is None or not math.isfinite(self.median):
             self.status = "INFO" if self.target is None else "MISSED"
