@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import zlib
 from importlib import metadata
 
 import jax
@@ -274,7 +275,7 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
                 tick(f"{scenario.name}: grid (reference) attempt {t}")
             continue
         engine = make_engine(name, model, scenario, **overrides.get(name, {}))
-        ekey = jax.random.fold_in(key, hash(name) % 2**31)
+        ekey = jax.random.fold_in(key, zlib.crc32(name.encode()) % 2**31)  # reproducible (not hash())
         if engine.jittable:
             keys = jax.random.split(ekey, replicates)
             init, update = _replicated(engine, replicates)
