@@ -16,6 +16,9 @@ simulating uniform ranks (fixed seed) so that the whole ECDF stays inside with p
 some coordinate of a 3-site model at most ~3% of the time).  The same simulation gives a Monte
 Carlo p-value per coordinate.  A chi-square test on binned ranks is reported beside it.
 
+SBC tests *marginal* ranks averaged over data sets: a belief that ignores the data (the prior)
+also passes.  It complements, not replaces, the comparison with the grid posterior.
+
 Jittable engines (particle filters, SMC) run all replications as one ``jit(vmap(...))`` (in
 chunks of equal size, so one compilation serves all); the others (NUTS) run in a Python loop
 that reports progress.

@@ -27,7 +27,7 @@ from models.grasp_model import POSE_SITES
 from models.registry import get_model
 from models.scenario import Scenario
 
-__all__ = ["closed_loop_study", "study_table", "PAPER_CLAIM"]
+__all__ = ["closed_loop_study", "summarise_episodes", "study_table", "PAPER_CLAIM"]
 
 PAPER_CLAIM = "the system will thus usually make two or three grasps before finding a stable grasp"
 
