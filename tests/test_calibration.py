@@ -213,3 +213,29 @@ def test_bad_arguments_are_named():
         run_sbc(lambda m, s: None, MODEL, SCENARIO, replications=10, grasps=[[np.nan, 0, 0]])
     with pytest.raises(ValueError, match="ranks"):
         ecdf_uniformity_test(np.array([0, 5, 200]), 99)
+
+
+def test_closed_loop_summary_counts_hand_built_episodes():
+    # closed-loop study summary (inference.scale_study) on four hand-built episodes, A = 6:
+    # stable after 2 (truly), stable after 3 (falsely), never stable (cap), stable after 1 (truly)
+    from inference.scale_study import summarise_episodes
+
+    a = SCENARIO.loop.max_attempts
+    n = np.array([2, 3, a, 1])
+    made = np.arange(a)[None, :] < n[:, None]
+    collapsed = np.zeros((4, a), bool)
+    collapsed[2, 4] = True  # a collapse inside the capped episode
+    collapsed[3, 5] = True  # after the stop: a padded slot, must not count
+    true_outcome = np.zeros((4, a), bool)
+    true_outcome[3, 0] = True
+    data = {"n_attempts": n, "stable": np.array([True, True, False, True]),
+            "truly_stable": np.array([True, False, False, True]),
+            "final_pose_error": np.array([[0.1, 0, 1], [-0.1, 0, -1], [0.3, 0, 3], [0.1, 0, 1]]),
+            "collapsed": collapsed, "made": made, "true_outcome": true_outcome}
+    s = summarise_episodes(data, SCENARIO)
+    assert s["attempts_histogram"] == {"1": 1, "2": 1, "3": 1, "4": 0, "5": 0, "6": 0}
+    assert s["never_stable"] == 1 and s["cap_reached"] == 1 and s["collapsed_episodes"] == 1
+    assert s["share_2_or_3"] == 0.5 and s["share_truly_stable"] == 0.5
+    assert s["share_false_success"] == 0.25 and s["share_first_grasp_unstable"] == 0.75
+    np.testing.assert_allclose(s["final_error_mean"], [0.1, 0.0, 1.0])
+    np.testing.assert_allclose(s["final_error_abs_mean"], [0.15, 0.0, 1.5])
