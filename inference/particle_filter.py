@@ -221,9 +221,13 @@ def _collapse_exponent(log_weights, ll):
         ok = ess_at(mid) >= target
         return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
 
-    lo, _ = jax.lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros(()), jnp.ones(())))
-    # the smallest positive exponent bisection can return, so a collapsed update still moves
-    lo = jnp.maximum(lo, 2.0 ** -_BISECTION_STEPS)
+    def search():
+        lo, _ = jax.lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros(()), jnp.ones(())))
+        # the smallest positive exponent bisection can return, so a collapsed update still moves
+        return jnp.maximum(lo, 2.0 ** -_BISECTION_STEPS)
+
+    # cond: the 30 ESS evaluations are only paid when the weights collapsed (outside vmap)
+    lo = jax.lax.cond(collapsed, search, lambda: jnp.ones(()))
     beta = jnp.where(collapsed, jnp.where(jnp.any(finite), lo, 0.0), 1.0)
     return collapsed, beta, ll_safe
 
