@@ -213,7 +213,7 @@ def _belief_rows(engine, states, replicates) -> Belief:
 
 
 def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, progress=None,
-                    engine_overrides: dict | None = None) -> list[dict]:
+                    engine_overrides: dict | None = None, on_belief=None) -> list[dict]:
     """Feed one recorded attempt sequence to every engine and score it against the grid.
 
     Parameters
@@ -224,6 +224,9 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
         Independent runs of each particle engine (PF, SMC), used as chains for R-hat.
     engine_overrides : dict name -> kwargs, optional
         Passed to ``make_engine`` (e.g. ``{"smc": {"n_particles": 500}}``).
+    on_belief : callable ``(engine, attempt, belief, obs, sample_stats)``, optional
+        Receives every engine's belief after each attempt (replicates as chains) so a caller
+        can keep them (``probgrasp compare`` saves them as DataTrees); the grid's is a sample.
     """
     scenario, model = _scenario_and_model(scenario)
     overrides = engine_overrides or {}
@@ -261,6 +264,14 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
             wall = time.perf_counter() - t0
             ref_draws[t] = refs[t].sample(jax.random.fold_in(key, 1000 + t), ENERGY_DRAWS)
             rec("grid", t, "run_s", wall)
+            if on_belief is not None and "grid" in engines:
+                n = len(next(iter(ref_draws[t].values())))
+                on_belief("grid", t, Belief(
+                    particles={k: jnp.asarray(v)[None] for k, v in ref_draws[t].items()},
+                    log_weights=jnp.full((1, n), -np.log(n)),
+                    log_evidence=jnp.full((1,), refs[t].log_evidence, jnp.float32),
+                    has_evidence=True, collapsed=jnp.zeros((1,), bool),
+                ), obs.upto(t), None)
             rec("grid", t, "log_evidence", refs[t].log_evidence)
             rec("grid", t, "n_points", refs[t].n_points)
             rec("grid", t, "mass_theta0_positive", refs[t].mass_theta0_positive)
@@ -293,6 +304,8 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
                 jax.block_until_ready(states)
                 run_s = time.perf_counter() - t0
                 belief = _belief_rows(engine, states, replicates)
+                if on_belief is not None:
+                    on_belief(name, t, belief, o, None)
                 _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
                             jax.random.fold_in(ekey, 77 + t))
                 if name == "smc":
@@ -316,6 +329,9 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
                     run_s = time.perf_counter() - t0
                     compile_s = max(first - run_s, 0.0)
                 belief = engine.belief(state)
+                if on_belief is not None:
+                    stats = engine.sample_stats(state, info) if hasattr(engine, "sample_stats") else None
+                    on_belief(name, t, belief, o, stats)
                 _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
                             jax.random.fold_in(ekey, 77 + t))
                 if isinstance(info, dict) and "divergences" in info:

@@ -158,7 +158,7 @@ def compare(
                             resume=resume, progress=progress, versions=_versions())
     from rich.console import Console
 
-    Console().print(table)
+    Console(width=200).print(table)
     typer.echo(f"run directory: {out}  (comparison.json, report: {out / 'report.html'})")
 
 
