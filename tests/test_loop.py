@@ -141,6 +141,7 @@ class _EagerWrapper:
         return self.inner.belief(state)
 
 
+@pytest.mark.slow  # two more compilations (~90 s on a loaded 2-core machine)
 def test_single_episode_scan_and_eager_paths(engine, batch):
     """find_stable_grasp (scan, and eager for non-jittable engines) runs the batched step."""
     ep_batch, poses, keys = batch
