@@ -16,7 +16,7 @@ from probgrasp.rundir import write_json
 __all__ = ["run_demo", "episode_summary"]
 
 
-def episode_summary(episode, scenario, engine_name, seed, sites, timings, versions) -> dict:
+def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> dict:
     """The machine-readable ``summary.json`` of one episode (plain Python types only)."""
     ep = jax.tree_util.tree_map(np.asarray, episode._replace(beliefs=None, plans=None))
     n = int(ep.n_attempts)
@@ -57,7 +57,6 @@ def episode_summary(episode, scenario, engine_name, seed, sites, timings, versio
             "mean": dict(zip(sites, map(float, ep.mean[last]), strict=True)),
             "sd": dict(zip(sites, map(float, ep.sd[last]), strict=True)),
         },
-        "timings": timings,
     }
 
 
@@ -77,10 +76,10 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     episode = find_stable_grasp(k_episode, engine, model, scenario)
     jax.block_until_ready(episode.p_stable)
     wall = time.perf_counter() - t0
-    timings = {"episode_s": wall}
-
     atomic_write_text(stage / "scenario.toml", scenario.to_toml())
-    summary = episode_summary(episode, scenario, engine_name, seed, sites, timings, versions)
+    # timings live beside the summary so that summary.json is reproducible bit for bit
+    write_json(stage / "timings.json", {"episode_s": wall})
+    summary = episode_summary(episode, scenario, engine_name, seed, sites, versions)
     n = summary["n_attempts"]
     bdir = stage / "beliefs" / engine_name
     bdir.mkdir(parents=True, exist_ok=True)

@@ -71,7 +71,9 @@ def load_run(run_dir) -> dict:
     beliefs = run_dir / "beliefs"
     if not beliefs.is_dir() or not any(beliefs.glob("*/attempt-*.nc")):
         raise RunDirError(f"{beliefs}: missing (no beliefs/<engine>/attempt-<t>.nc files)")
-    return {"run_dir": run_dir, "scenario": scenario, "summary": summary, "comparison": comparison}
+    timings = _read_json(run_dir / "timings.json", False)
+    return {"run_dir": run_dir, "scenario": scenario, "summary": summary, "comparison": comparison,
+            "timings": timings if isinstance(timings, dict) else {}}
 
 
 # --- formatting -----------------------------------------------------------------------------
@@ -252,7 +254,7 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
         "final_txt": {x: f"{_num((fb.get('mean') or {}).get(x))} ± {_num((fb.get('sd') or {}).get(x))}"
                       for x in s["sites"]},
         "true_pose_txt": _vec(s.get("true_pose", sc.object.true_pose)),
-        "timings": ", ".join(f"{k} {_num(v, 2)}" for k, v in (s.get("timings") or {}).items()),
+        "timings": ", ".join(f"{k} {_num(v, 2)}" for k, v in (s.get("timings") or run["timings"]).items()),
         "diagnostics": diagnostics, "n_flags": sum(e["n_flags"] for e in diagnostics),
         "comparison": _comparison(run["comparison"]), "figures": embedded,
         "versions": s.get("versions") or {}, "figure_failures": failures,
