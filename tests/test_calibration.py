@@ -28,18 +28,12 @@ from inference.calibration import (
 from models import Scenario, get_model
 
 MODEL = get_model("paper")
-# Fewer particles than the paper's 2000 keep the default suite fast; SBC at R = 200 cannot see
-# the extra Monte Carlo error of N = 500 in a correct resample-move filter or tempered SMC (the
-# slow tests repeat the check at the paper's N = 2000, R = 500, one and two attempts).
+# SMC with fewer particles than the paper's 2000 keeps the default suite fast (its tempering
+# moves every particle many times); the slow tests repeat every check at the paper's N = 2000,
+# R = 500, one and two attempts.
 SCENARIO = Scenario().replace(**{"filter.n_particles": 500, "smc.n_particles": 500})
 R, L = 200, 99
 ALPHA = 0.01  # per coordinate; 3 coordinates -> family-wise false alarm <= 3% (Bonferroni)
-
-
-def _pf(mode):
-    from inference.particle_filter import ParticleFilterEngine
-
-    return ParticleFilterEngine(MODEL, SCENARIO, mode=mode)
 
 
 def _smc():
@@ -120,12 +114,16 @@ def test_sim_and_model_simulators_agree():
 
 @pytest.fixture(scope="module")
 def pf_bayes():
-    return _pf("bayes")
+    # the paper's N = 2000: at N = 500 SBC with R = 200 *does* see the Monte Carlo error of the
+    # resample-move filter in x0/y0 (measured p = 0.007/0.04, 0.002/0.004 at two seeds)
+    from inference.particle_filter import ParticleFilterEngine
+
+    return ParticleFilterEngine(MODEL, Scenario(), mode="bayes")
 
 
 @pytest.fixture(scope="module")
 def sbc_pf_bayes(pf_bayes):
-    return run_sbc(pf_bayes, MODEL, SCENARIO, replications=R, num_draws=L,
+    return run_sbc(pf_bayes, MODEL, Scenario(), replications=R, num_draws=L,
                    rng_key=jax.random.PRNGKey(11), alpha=ALPHA)
 
 
