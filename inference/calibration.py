@@ -253,7 +253,10 @@ def _replication(key, engine, model, scenario, grasps, num_draws, how, simulator
     """One SBC replication; returns ``(ranks (S,), collapsed, ess)`` (traceable for jittable engines)."""
     sites = latent_sites(model, scenario)
     k_sim, k_init, k_upd, k_draw, k_tie = jax.random.split(key, 5)
-    params, distance, touched = simulate_dataset(k_sim, model, scenario, grasps, simulator)
+    if engine.jittable:
+        params, distance, touched = simulate_dataset(k_sim, model, scenario, grasps, simulator)
+    else:  # eager engines: compile the simulator once instead of tracing NumPyro every replication
+        params, distance, touched = _jitted_simulator(model, scenario, simulator)(k_sim, grasps)
     obs = Observations.empty(scenario.loop.max_attempts)
     state = engine.init(k_init)
     for t in range(grasps.shape[0]):  # attempts: a short static sequence
@@ -266,6 +269,11 @@ def _replication(key, engine, model, scenario, grasps, num_draws, how, simulator
     _, lw = flat_particles(belief)
     ess = jnp.exp(-logsumexp(2 * lw))
     return ranks, jnp.any(belief.collapsed), ess
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_simulator(model, scenario, simulator):
+    return jax.jit(lambda k, g: simulate_dataset(k, model, scenario, g, simulator))
 
 
 @functools.lru_cache(maxsize=16)
