@@ -60,7 +60,7 @@ from numpyro.infer.util import log_density
 from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
 from inference.resampling import get_resampler
 from models import latent_sites, log_joint_fn
-from models.observations import MeasurementError, Observations
+from models.observations import Observations, validate_buffer
 
 __all__ = [
     "PFState",
@@ -296,21 +296,6 @@ def _rwmh(rng_key, x, log_weights, logp, target_fn, n_steps, floor_sd):
 # --- the engine ------------------------------------------------------------------------------
 
 
-def _check_concrete(obs: Observations) -> None:
-    """Validate the recorded attempts of a concrete buffer at the Python boundary."""
-    leaves = (obs.grasp, obs.distance, obs.mask)
-    if any(isinstance(x, jax.core.Tracer) for x in leaves):
-        return
-    mask = np.asarray(obs.mask, bool)
-    grasp, distance = np.asarray(obs.grasp)[mask], np.asarray(obs.distance)[mask]
-    if not np.all(np.isfinite(grasp)):
-        raise MeasurementError(f"grasp: must be finite, got {grasp.tolist()}")
-    if not np.all(np.isfinite(distance)):
-        raise MeasurementError(f"distance: must be finite, got {distance.tolist()}")
-    if np.any(distance < 0):
-        raise MeasurementError(f"distance: must be >= 0, got {distance.tolist()}")
-
-
 class ParticleFilterEngine:
     """Particle filter engine (``Engine`` protocol), paper (Alg. 1) or Bayes mode.
 
@@ -371,7 +356,7 @@ class ParticleFilterEngine:
         raises :class:`models.MeasurementError` naming the field; under ``jit`` a bad reading
         is handled as weight collapse instead (see the module docstring).
         """
-        _check_concrete(obs)
+        validate_buffer(obs)
         exponents = self._fit_exponents(state.exponents, obs.capacity)
         state = state._replace(exponents=exponents)
         count = jnp.asarray(obs.count, jnp.int32)

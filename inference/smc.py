@@ -37,8 +37,9 @@ from numpyro import handlers
 from numpyro.distributions.transforms import biject_to
 
 from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
+from inference.particle_filter import LOG_LIK_FLOOR
 from models.grasp_model import GraspModel, latent_sites, log_joint_fn
-from models.observations import Observations
+from models.observations import Observations, validate_buffer
 from models.scenario import Scenario
 
 __all__ = ["SMCEngine", "SMCState", "SMCInfo", "MAX_TEMPERING_STEPS"]
@@ -67,7 +68,7 @@ class SMCInfo(NamedTuple):
     log_evidence_increment: jax.Array  # () log p(T_t | T_1:t-1)
     ess_final: jax.Array  # () ESS (particles) of the final population
     not_converged: jax.Array  # () bool: the schedule buffer ran out before l = 1
-    collapsed: jax.Array  # () bool: some step kept less than 10% of the target ESS
+    collapsed: jax.Array  # () bool: a step kept < 10% of the target ESS, or the reading was unexplained
 
 
 class SMCEngine:
@@ -91,7 +92,12 @@ class SMCEngine:
         self._log_joint = log_joint_fn(model, scenario)
         self.target_acceptance = scenario.smc.target_acceptance if kernel == "rmh" else max(
             scenario.smc.target_acceptance, 0.65)  # HMC's usual optimum is higher than RWM's
-        self.update = jax.jit(self._update)
+        self._update_jit = jax.jit(self._update)
+
+    def update(self, rng_key, state, obs: Observations):
+        """Assimilate the new attempt(s) of ``obs`` (jitted; a concrete buffer is validated)."""
+        validate_buffer(obs)
+        return self._update_jit(rng_key, state, obs)
 
     # -- parameterisation ------------------------------------------------------------
     def constrain(self, z):
@@ -240,29 +246,46 @@ class SMCEngine:
                             sinfo.log_likelihood_increment, -jnp.inf)
             return new, scale, logz + inc, info, k + 1, collapsed
 
-        weights = jnp.exp(normalise_log_weights(state.log_weights))
-        t0 = adaptive_tempered.init(state.position)._replace(weights=weights)
-        # the carried population may be weighted; the first kernel step resamples it
-        info0 = self._empty_info(state)
-        tstate, scale, logz, info, k, collapsed = jax.lax.while_loop(
-            cond, body, (t0, state.scale, jnp.zeros(()), info0, jnp.zeros((), jnp.int32),
-                         jnp.asarray(False)))
-        # The buffer ran out before l = 1: finish with one importance step to l = 1 (reported).
-        not_conv = tstate.tempering_param < 1.0
-        rest = (1.0 - tstate.tempering_param) * jax.vmap(loglik_fn)(tstate.particles)
-        lw_rest = jnp.where(not_conv, rest, 0.0)
-        lw = jnp.log(tstate.weights) + lw_rest
-        inc_rest = logsumexp(lw)
-        lw = normalise_log_weights(lw)
-        logz = logz + jnp.where(not_conv, inc_rest, 0.0)
-        logz = jnp.where(jnp.isfinite(logz), logz, -1e30)
-        info = info._replace(
-            n_steps=k, log_evidence_increment=logz, ess_final=ess_from_log_weights(lw),
-            not_converged=not_conv, collapsed=collapsed,
-        )
-        new_state = SMCState(tstate.particles, lw, state.log_evidence + logz, scale, t + 1,
-                             collapsed | not_conv)
-        return new_state, info
+        # Collapse check, with the particle filter's rule: the new reading is unexplained when
+        # its best log-likelihood over the starting population is below LOG_LIK_FLOOR (it is
+        # still tempered in, and reported); with no finite log-likelihood at all (a NaN reading)
+        # the attempt is skipped and reported, so NaN never reaches the weights.
+        ll0 = jax.vmap(loglik_fn)(state.position)
+        best = jnp.max(jnp.where(jnp.isfinite(ll0), ll0, -jnp.inf))
+        unexplained = ~(best > LOG_LIK_FLOOR)
+
+        def run():
+            weights = jnp.exp(normalise_log_weights(state.log_weights))
+            t0 = adaptive_tempered.init(state.position)._replace(weights=weights)
+            # the carried population may be weighted; the first kernel step resamples it
+            info0 = self._empty_info(state)
+            tstate, scale, logz, info, k, collapsed = jax.lax.while_loop(
+                cond, body, (t0, state.scale, jnp.zeros(()), info0, jnp.zeros((), jnp.int32),
+                             jnp.asarray(False)))
+            # The buffer ran out before l = 1: finish with one importance step to l = 1 (reported).
+            not_conv = tstate.tempering_param < 1.0
+            rest = (1.0 - tstate.tempering_param) * jax.vmap(loglik_fn)(tstate.particles)
+            lw_rest = jnp.where(not_conv, rest, 0.0)
+            lw = jnp.log(tstate.weights) + lw_rest
+            inc_rest = logsumexp(lw)
+            lw = normalise_log_weights(lw)
+            logz = logz + jnp.where(not_conv, inc_rest, 0.0)
+            logz = jnp.where(jnp.isfinite(logz), logz, -1e30)
+            info = info._replace(
+                n_steps=k, log_evidence_increment=logz, ess_final=ess_from_log_weights(lw),
+                not_converged=not_conv, collapsed=collapsed,
+            )
+            collapsed = collapsed | unexplained
+            info = info._replace(collapsed=collapsed)
+            new_state = SMCState(tstate.particles, lw, state.log_evidence + logz, scale, t + 1,
+                                 collapsed | not_conv)
+            return new_state, info
+
+        def skip():
+            info = self._empty_info(state)._replace(collapsed=jnp.asarray(True))
+            return state._replace(seen=t + 1, collapsed=jnp.asarray(True)), info
+
+        return jax.lax.cond(jnp.isfinite(best), run, skip)
 
     def belief(self, state: SMCState) -> Belief:
         params, _ = self.constrain(state.position)

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Observations", "MeasurementError", "check_measurement"]
+__all__ = ["Observations", "MeasurementError", "check_measurement", "validate_buffer"]
 
 
 class MeasurementError(ValueError):
@@ -145,3 +145,22 @@ def _as_array(name, value, dtype):
         return np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as e:  # ragged lists, strings, objects
         raise MeasurementError(f"{name}: expected numbers, got {value!r} ({e})") from None
+
+
+def validate_buffer(obs: Observations) -> None:
+    """Validate the recorded attempts of a concrete buffer at an engine's Python boundary.
+
+    Traced buffers (inside ``jit``/``vmap``) pass unchecked; engines report bad values there
+    through their ``collapsed`` fields instead.
+    """
+    leaves = (obs.grasp, obs.distance, obs.mask)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    mask = np.asarray(obs.mask, bool)
+    grasp, distance = np.asarray(obs.grasp)[mask], np.asarray(obs.distance)[mask]
+    if not np.all(np.isfinite(grasp)):
+        raise MeasurementError(f"grasp: must be finite, got {grasp.tolist()}")
+    if not np.all(np.isfinite(distance)):
+        raise MeasurementError(f"distance: must be finite, got {distance.tolist()}")
+    if np.any(distance < 0):
+        raise MeasurementError(f"distance: must be >= 0, got {distance.tolist()}")

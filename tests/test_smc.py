@@ -83,7 +83,7 @@ def test_smc_new_measurement_does_not_recompile(linear_runs):
             jax.block_until_ready(st)
     finally:
         logger.removeHandler(handler)
-    assert eng.update._cache_size() == 1
+    assert eng._update_jit._cache_size() == 1
     assert not [c for c in compiles if "Compiling" in c and "_update" in c], compiles
     assert int(st.seen) == 3
 
