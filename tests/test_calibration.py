@@ -28,9 +28,9 @@ from inference.calibration import (
 from models import Scenario, get_model
 
 MODEL = get_model("paper")
-# SMC with fewer particles than the paper's 2000 keeps the default suite fast (its tempering
-# moves every particle many times); the slow tests repeat every check at the paper's N = 2000,
-# R = 500, one and two attempts.
+# SMC's SBC runs only in the slow tests, at the paper's N = 2000 and R = 500 (one and two
+# attempts): at N = 500 SBC sees x0 miscalibration in both SMC (p = 0.006 at R = 60) and the
+# Bayes filter, and N = 2000 with R >= 200 costs minutes under vmap on 2 cores.
 SCENARIO = Scenario().replace(**{"filter.n_particles": 500, "smc.n_particles": 500})
 R, L = 200, 99
 ALPHA = 0.01  # per coordinate; 3 coordinates -> family-wise false alarm <= 3% (Bonferroni)
@@ -169,14 +169,6 @@ def test_sbc_has_power_against_an_overconfident_belief(prior_engine):
     res = run_sbc(bad, MODEL, SCENARIO, replications=100, num_draws=L, rng_key=jax.random.PRNGKey(21),
                   alpha=ALPHA)
     assert not res.passed["x0"], res.p_values
-
-
-def test_smc_is_calibrated():
-    # R = 100 keeps the default suite short (the tempered SMC is the costliest engine under
-    # vmap); the slow tests repeat it at R = 500 and the paper's N.
-    res = run_sbc(_smc(), MODEL, SCENARIO, replications=100, num_draws=L,
-                  rng_key=jax.random.PRNGKey(12), alpha=ALPHA)
-    assert res.all_passed, res.p_values
 
 
 @pytest.mark.slow

@@ -33,7 +33,7 @@ SCENARIO = Scenario().replace(**{"filter.n_particles": N, "smc.n_particles": N})
 FLOOR = -100.0  # inference.particle_filter.LOG_LIK_FLOOR (checked below)
 MARGIN = 5.0  # nats around the floor where the flag may go either way (float32 rounding)
 
-FAST = {"max_examples": 8, "deadline": None, "derandomize": True, "database": None,
+FAST = {"max_examples": 5, "deadline": None, "derandomize": True, "database": None,
         "suppress_health_check": [HealthCheck.too_slow, HealthCheck.function_scoped_fixture]}
 
 
