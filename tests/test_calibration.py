@@ -36,11 +36,6 @@ R, L = 200, 99
 ALPHA = 0.01  # per coordinate; 3 coordinates -> family-wise false alarm <= 3% (Bonferroni)
 
 
-def _smc():
-    smc = pytest.importorskip("inference.smc")
-    return smc.SMCEngine(MODEL, SCENARIO)
-
-
 # --- the uniformity test -------------------------------------------------------------------
 
 

@@ -99,12 +99,7 @@ def _engine(name):
 
 
 JITTABLE = ["pf-paper", "pf-bayes", "smc"]
-# Known gap (reported to the SMC owner): adaptive tempering "absorbs" an impossible reading (25
-# steps, log-evidence increment -1.1e5 nats, final ESS 189/256, belief moved to theta0 ~ -28)
-# and a NaN reading (increment -1e30), but never sets ``collapsed``.
-_SMC_GAP = pytest.mark.xfail(strict=False, reason="SMCEngine does not flag weight collapse for a "
-                             "reading no particle explains (log-evidence increment << 0 / NaN)")
-COLLAPSING = ["pf-paper", "pf-bayes", pytest.param("smc", marks=_SMC_GAP)]
+COLLAPSING = JITTABLE
 
 
 @pytest.fixture(scope="module")
@@ -127,11 +122,7 @@ def _raw_obs(distance, touched=(True, True), grasp=G0):
                                           jnp.asarray(touched), check=False)
 
 
-_SMC_EAGER_GAP = pytest.mark.xfail(strict=False, reason="SMCEngine.update is a jax.jit function: a "
-                                   "malformed buffer built with check=False is not validated")
-
-
-@pytest.mark.parametrize("name", ["pf-paper", "pf-bayes", pytest.param("smc", marks=_SMC_EAGER_GAP)])
+@pytest.mark.parametrize("name", JITTABLE)
 def test_engine_update_refuses_a_malformed_buffer(engines, name):
     engine, _ = engines(name)
     state = engine.init(jax.random.PRNGKey(0))
