@@ -159,6 +159,32 @@ def comparison_table(records, title=""):
     return Group(t, loop) if loop.row_count else t
 
 
+def comparison_markdown(records) -> str:
+    """The same tables as :func:`comparison_table`, as Markdown (``comparison.md``)."""
+    rows = _collect(records)
+    head = ["engine", "attempt", *COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (mode, engine, attempt), v in rows.items():
+        if mode != "offline" or engine == "grid":
+            continue
+        rhat = v.get("rhat") or {}
+        cells = [engine, str(attempt), _vec(v.get("mean_error")), _vec(v.get("sd_error")),
+                 _fmt(v.get("mass_error_theta0_positive")), _fmt(v.get("energy_distance")),
+                 _fmt(v.get("log_evidence_error")), _fmt(v.get("ess")),
+                 _fmt(max(rhat.values())) if rhat and None not in rhat.values() else "—",
+                 _fmt(v.get("compile_s")), _fmt(v.get("run_s"))]
+        lines.append("| " + " | ".join(cells) + " |")
+    loop = [(e, v) for (m, e, _), v in rows.items() if m == "closed-loop"]
+    if loop:
+        lines += ["", "| engine | episodes | mean attempts | share stable | share truly stable | "
+                  "final abs. error (x0, y0, θ0) | wall s |", "|---|---|---|---|---|---|---|"]
+        for e, v in loop:
+            lines.append(f"| {e} | {_fmt(v.get('episodes'))} | {_fmt(v.get('mean_attempts'))} | "
+                         f"{_fmt(v.get('share_stable'))} | {_fmt(v.get('share_truly_stable'))} | "
+                         f"{_vec(v.get('final_pose_error'))} | {_fmt(v.get('wall_s'))} |")
+    return "\n".join(lines) + "\n"
+
+
 def _vec(d):
     if not d:
         return "—"
@@ -168,6 +194,8 @@ def _vec(d):
 def _fmt(v):
     if v is None:
         return "—"
+    if abs(v) < 1e-12:
+        return "0"
     if abs(v) >= 100 or (abs(v) < 1e-3 and v != 0):
         return f"{v:.3g}"
     return f"{v:.3f}"
@@ -198,6 +226,9 @@ def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicate
         write_json(path, recs)
         records += recs
     write_json(out / "comparison.json", records)
+    from reports.io import atomic_write_text
+
+    atomic_write_text(out / "comparison.md", comparison_markdown(records))
     write_json(out / "summary.json", _summary(scenario, model, records, versions or {}))
     generate_run_figures(out, force=True)
     build_report(out)
