@@ -128,16 +128,21 @@ def check_measurement(grasp, distance, touched):
         raise MeasurementError(f"distance: expected shape (2,) (d1, d2), got {distance.shape}")
     if touched.shape != (2,):
         raise MeasurementError(f"touched: expected shape (2,), got {touched.shape}")
+    _check_values(grasp, distance)
+    numeric = np.issubdtype(touched.dtype, np.number)
+    if touched.dtype != bool and not (numeric and np.all(np.isin(touched, (0, 1)))):
+        raise MeasurementError(f"touched: must be booleans, got {touched.tolist()}")
+    return jnp.asarray(grasp), jnp.asarray(distance), jnp.asarray(touched.astype(bool))
+
+
+def _check_values(grasp, distance):
+    """Grasps finite, distances finite and non-negative (any leading shape)."""
     if not np.all(np.isfinite(grasp)):
         raise MeasurementError(f"grasp: must be finite, got {grasp.tolist()}")
     if not np.all(np.isfinite(distance)):
         raise MeasurementError(f"distance: must be finite, got {distance.tolist()}")
     if np.any(distance < 0):
         raise MeasurementError(f"distance: must be >= 0, got {distance.tolist()}")
-    numeric = np.issubdtype(touched.dtype, np.number)
-    if touched.dtype != bool and not (numeric and np.all(np.isin(touched, (0, 1)))):
-        raise MeasurementError(f"touched: must be booleans, got {touched.tolist()}")
-    return jnp.asarray(grasp), jnp.asarray(distance), jnp.asarray(touched.astype(bool))
 
 
 def _as_array(name, value, dtype):
@@ -158,9 +163,4 @@ def validate_buffer(obs: Observations) -> None:
         return
     mask = np.asarray(obs.mask, bool)
     grasp, distance = np.asarray(obs.grasp)[mask], np.asarray(obs.distance)[mask]
-    if not np.all(np.isfinite(grasp)):
-        raise MeasurementError(f"grasp: must be finite, got {grasp.tolist()}")
-    if not np.all(np.isfinite(distance)):
-        raise MeasurementError(f"distance: must be finite, got {distance.tolist()}")
-    if np.any(distance < 0):
-        raise MeasurementError(f"distance: must be >= 0, got {distance.tolist()}")
+    _check_values(grasp, distance)
