@@ -141,6 +141,11 @@ def compare(
 
     sc = _load(scenario, seed=seed, particles=particles)
     names = _engine_names(engines)
+    from models import get_model, latent_sites
+
+    if "grid" in names and len(latent_sites(get_model(sc.model), sc)) > 3:
+        raise CLIError(f"--engines: the grid engine supports pose-only models; model {sc.model!r} "
+                       "has latent size sites (drop grid)")
     if seeds < 0:
         raise CLIError(f"--seeds: must be >= 0, got {seeds}")
     if replicates < 2:

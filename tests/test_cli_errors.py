@@ -122,3 +122,18 @@ def test_report_on_missing_or_corrupt_run_dir(tmp_path):
     (corrupt / "summary.json").write_text("{ not json")
     (corrupt / "scenario.toml").write_text(PAPER)
     assert_one_line_error(run_cli("report", corrupt), "summary.json")
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--scenario", "unknown-size"], "pose-only"),
+        (["--engines", "pf-bayes,warp"], "warp"),
+        (["--replicates", "1"], "--replicates"),
+        (["--seeds", "-2"], "--seeds"),
+        (["--force", "--resume"], "--resume"),
+    ],
+)
+def test_bad_compare_options_are_one_line_errors(tmp_path, args, needle):
+    assert_one_line_error(run_cli("compare", *args, "--out", tmp_path / "r"), needle)
+    assert not (tmp_path / "r").exists()
