@@ -90,6 +90,11 @@ def _summary(scenario, model, records, versions) -> dict:
                 return r["value"]
         return None
 
+    from sim import grasp_outcome, stability_tolerance
+
+    truth = np.asarray(grasp_outcome(
+        scenario.shape, scenario.gripper_model, obs.grasp[:n], np.asarray(scenario.object.true_pose),
+        stability_tolerance(scenario.stability.widths, scenario.stability.threshold)))
     attempts = []
     for t in range(n):
         attempts.append({
@@ -100,14 +105,15 @@ def _summary(scenario, model, records, versions) -> dict:
             "belief_mean": {s: grid_value(t + 1, "mean", s) for s in sites},
             "belief_sd": {s: grid_value(t + 1, "sd", s) for s in sites},
             "mass_theta0_positive": grid_value(t + 1, "mass_theta0_positive"),
-            "p_stable": None, "planned_p_stable": None, "true_outcome": None, "ess": None,
+            "p_stable": None, "planned_p_stable": None, "true_outcome": bool(truth[t]), "ess": None,
             "collapsed": False,
         })
     return {
         "scenario_name": scenario.name, "model": scenario.model, "engine": "comparison",
         "seed": scenario.seed, "versions": versions, "true_pose": list(scenario.object.true_pose),
         "sites": sites, "n_attempts": n, "max_attempts": scenario.loop.max_attempts,
-        "stable": False, "truly_stable": False, "attempts": attempts,
+        "stable": False, "truly_stable": bool(truth[n - 1]) if n else False, "attempts": attempts,
+        "final_belief": {"mean": attempts[-1]["belief_mean"], "sd": attempts[-1]["belief_sd"]} if n else {},
         "note": "offline comparison: the attempts are the recorded sequence fed to every engine; "
                 "the belief columns are the grid reference posterior",
     }
