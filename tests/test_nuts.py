@@ -1,10 +1,10 @@
 """NUTS engine: closed-form oracle, no recompilation, behaviour on the paper's two modes."""
 
-import logging
 
 import jax
 import numpy as np
 import pytest
+from jax_compiles import logged_compiles
 from test_grid import linear_obs, paper_first_grasp
 
 from inference.belief import belief_summary
@@ -27,16 +27,8 @@ def linear_engine():
 def test_nuts_linear_gaussian_and_no_recompilation(linear_engine):
     sc, obs, eng = linear_engine
     st, info = eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs.upto(1))
-    compiles = []
-    handler = logging.Handler()
-    handler.emit = lambda r: compiles.append(r.getMessage())
-    logger = logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            st, info = eng.update(jax.random.key(2), st, obs.upto(2))  # a new measurement
-    finally:
-        logger.removeHandler(handler)
+    with logged_compiles() as compiles:
+        st, info = eng.update(jax.random.key(2), st, obs.upto(2))  # a new measurement
     # the sampler is traced once, and no XLA compilation of more than 2 s happens (the sampler
     # takes > 5 s to compile here; tiny helper jits such as key splitting take < 1 s)
     assert eng.n_traces == 1

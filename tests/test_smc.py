@@ -1,10 +1,10 @@
 """Sequential tempered SMC: closed-form oracle, grid agreement, no recompilation."""
 
-import logging
 
 import jax
 import numpy as np
 import pytest
+from jax_compiles import logged_compiles
 from test_grid import linear_obs, paper_first_grasp
 
 from inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
@@ -70,19 +70,11 @@ def test_smc_linear_gaussian_closed_form(linear_runs, t):
 def test_smc_new_measurement_does_not_recompile(linear_runs):
     sc, _, eng, _ = linear_runs  # its update was compiled by the fixture's runs
     obs = linear_obs(sc, grasps=((0.0, 0.0, 0.0), (0.1, -0.2, -10.0), (0.0, -0.1, 5.0)), seed=4)
-    compiles = []
-    handler = logging.Handler()
-    handler.emit = lambda r: compiles.append(r.getMessage())
-    logger = logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            st = eng.init(jax.random.key(0))
-            for t in (1, 2, 3):  # three new measurements, same compiled update
-                st, _ = eng.update(jax.random.key(t), st, obs.upto(t))
-            jax.block_until_ready(st)
-    finally:
-        logger.removeHandler(handler)
+    with logged_compiles() as compiles:
+        st = eng.init(jax.random.key(0))
+        for t in (1, 2, 3):  # three new measurements, same compiled update
+            st, _ = eng.update(jax.random.key(t), st, obs.upto(t))
+        jax.block_until_ready(st)
     assert eng._update_jit._cache_size() == 1
     assert not [c for c in compiles if "Compiling" in c and "_update" in c], compiles
     assert int(st.seen) == 3
