@@ -19,7 +19,7 @@ One DataTree per engine and attempt, with ArviZ's group names and named dims:
     pointwise ``log p(T_t | G_t, O)`` of the posterior draws, from the NumPyro model itself
     (``numpyro.infer.util.log_likelihood`` on :func:`models.joint_model`).
 ``prior`` / ``prior_predictive`` / ``posterior_predictive``
-    through ``numpyro.infer.Predictive`` on the same model.
+    through ``numpyro.infer.Predictive`` on the same model (``models.predictive``).
 
 Independent replicates of the particle filter and SMC are the chains.
 """
@@ -39,6 +39,7 @@ from numpyro.infer.util import log_likelihood as numpyro_log_likelihood
 
 from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
 from models import Observations, Scenario, get_model, joint_model, latent_sites
+from models.predictive import posterior_predictive
 
 __all__ = [
     "belief_to_datatree",
@@ -126,21 +127,9 @@ def _trim(samples: dict, n: int) -> dict:
     return {k: (np.asarray(v)[:, :n] if np.ndim(v) >= 2 else np.asarray(v)) for k, v in samples.items()}
 
 
-def _predictive_obs(obs: Observations) -> Observations:
-    # readings and outcomes unobserved: the model simulates them at the recorded grasps
-    return obs._replace(distance=None, touched=None, outcome=None)
-
-
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _pointwise_log_likelihood(model, scenario, post, obs):
     return numpyro_log_likelihood(joint_model, post, model, scenario, obs, parallel=True)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _posterior_predictive(model, scenario, key, post, obs):
-    pred = Predictive(joint_model, posterior_samples=post, return_sites=list(_TACTILE_SITES),
-                      parallel=True)
-    return pred(key, model, scenario, _predictive_obs(obs))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
@@ -302,7 +291,7 @@ def belief_to_datatree(
         ll = _trim(_pointwise_log_likelihood(model, scenario, post_j, full_obs), n)
         keep = [k for k in ll if k in _TACTILE_SITES or (k == "stable" and "stable" in observed)]
         groups["log_likelihood"] = _site_dataset(ll, keep, pc, pd_, coords)
-        pp = _trim(_posterior_predictive(model, scenario, k_pred, post_j, full_obs), n)
+        pp = _trim(posterior_predictive(model, scenario, full_obs, post_j, k_pred), n)
         groups["posterior_predictive"] = _site_dataset(pp, _TACTILE_SITES, pc, pd_, coords)
 
     # prior draws: as many as posterior draws, so the predictive shares one compilation
@@ -311,7 +300,7 @@ def belief_to_datatree(
     prior = _prior_draws(model, scenario, n_prior, k_prior)
     groups["prior"] = _site_dataset(prior, sites, 1, n_prior, coords)
     if n > 0:
-        prior_pp = _trim(_posterior_predictive(model, scenario, k_prior_pred, prior, full_obs), n)
+        prior_pp = _trim(posterior_predictive(model, scenario, full_obs, prior, k_prior_pred), n)
         groups["prior_predictive"] = _site_dataset(prior_pp, _TACTILE_SITES, 1, n_prior, coords)
 
     if plan is not None:
