@@ -38,16 +38,9 @@ def _setup_jax():
 
 
 def _versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
+    from reports.datatree import package_versions
 
-    out = {}
-    for pkg in ("probgrasp", "jax", "jaxlib", "numpyro", "blackjax", "arviz", "arviz-base",
-                "arviz-stats", "arviz-plots", "xarray", "numpy"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:  # pragma: no cover
-            out[pkg] = "not installed"
-    return out
+    return package_versions()
 
 
 def _load(scenario: str, *, seed=None, particles=None, model=None):
