@@ -13,6 +13,7 @@ from models.grasp_model import (
     stability_log_prob,
     stability_model,
     stability_prob_fn,
+    stability_prob_matrix,
     tactile_model,
     touch_and_distance,
 )
@@ -24,7 +25,8 @@ from models.scenario import Scenario, ScenarioError, load_scenario
 __all__ = [
     "PAPER_MODEL", "GraspModel", "ObjectState", "joint_model", "latent_sites", "log_joint",
     "log_joint_fn", "object_from_params", "object_prior", "stability_log_prob",
-    "stability_model", "stability_prob_fn", "tactile_model", "touch_and_distance", "MeasurementError",
+    "stability_model", "stability_prob_fn", "stability_prob_matrix",
+    "tactile_model", "touch_and_distance", "MeasurementError",
     "Observations", "available_models", "get_model", "register", "Scenario", "ScenarioError",
     "load_scenario", "prior_predictive", "posterior_predictive",
 ]

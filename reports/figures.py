@@ -29,7 +29,7 @@ import xarray as xr  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from numpyro import handlers  # noqa: E402
 
-from models import Observations, Scenario, get_model, stability_prob_fn  # noqa: E402
+from models import Observations, Scenario, get_model, stability_prob_fn, stability_prob_matrix  # noqa: E402
 from reports.io import atomic_write_bytes  # noqa: E402
 
 __all__ = [
@@ -305,11 +305,9 @@ def fig4d_planner(plan, threshold: float = 0.5) -> Figure:
 
 @functools.cache
 def _expected_stability_fn(model, scenario):
-    p = jax.vmap(jax.vmap(stability_prob_fn(model, scenario), (0, None)), (None, 0))  # (G, N)
-
     @jax.jit
     def fn(params, weights, grasps):
-        return p(params, grasps) @ weights
+        return jnp.sum(stability_prob_matrix(model, scenario, params, grasps) * weights, -1)
 
     return fn
 

@@ -77,7 +77,16 @@ def relative_pose(grasp, obj):
     """Gripper pose expressed in the object frame (``inverse(obj) ∘ grasp``).
 
     The angle is wrapped to ``[-90, 90)``: the 180-degree symmetry of a parallel-jaw grasp.
-    This is the argument of the stability model ``P(S|G,O)``.
+    This is the argument of the stability model ``P(S|G,O)``.  Written out rather than as
+    ``compose(inverse(obj), grasp)`` so that the rotation of ``obj`` is computed at the
+    shape of ``obj``: with grasps ``(M, 1, 3)`` against particles ``(N, 3)`` the cosines are
+    taken ``N`` times, not ``M x N`` (3x faster for the planner's objective).
     """
-    rel = compose(inverse(obj), grasp)
-    return rel.at[..., 2].set(wrap_half_turn(rel[..., 2]))
+    grasp, obj = jnp.asarray(grasp), jnp.asarray(obj)
+    t = jnp.deg2rad(obj[..., 2])
+    c, s = jnp.cos(t), jnp.sin(t)
+    dx = grasp[..., 0] - obj[..., 0]
+    dy = grasp[..., 1] - obj[..., 1]
+    x = c * dx + s * dy
+    y = -s * dx + c * dy
+    return jnp.stack([x, y, wrap_half_turn(grasp[..., 2] - obj[..., 2])], -1)

@@ -22,6 +22,7 @@ from models import (
     prior_predictive,
     register,
     stability_prob_fn,
+    stability_prob_matrix,
     touch_and_distance,
 )
 from models.grasp_model import PAPER_MODEL
@@ -166,6 +167,22 @@ def test_stability_prob_matches_hand_formula():
     # the 180-degree grasp symmetry
     p2 = stability_prob_fn(get_model("paper"), SC)(PARAMS, jnp.asarray(g + [0, 0, 180.0]))
     assert float(p2) == pytest.approx(float(p), rel=1e-4)
+
+
+@pytest.mark.parametrize("name", ["paper", "logistic-plateau", "unknown-size"])
+def test_stability_prob_matrix_matches_per_pair_model(name):
+    """The planner's broadcast evaluation equals the per-particle, per-grasp NumPyro query."""
+    model = get_model(name)
+    sc = SC if name == "paper" else load_scenario(name)
+    draws = prior_predictive(model, sc, jnp.zeros((1, 3)), jax.random.key(3), num_samples=64)
+    params = {k: jnp.asarray(draws[k]) for k in latent_sites(model, sc)}
+    grasps = jnp.asarray(np.random.default_rng(4).normal(0, [0.4, 0.4, 15.0], (2, 5, 3)), jnp.float32)
+    got = stability_prob_matrix(model, sc, params, grasps)
+    assert got.shape == (2, 5, 64)
+    f = jax.vmap(jax.vmap(stability_prob_fn(model, sc), (0, None)), (None, 0))  # (G, N)
+    want = f(params, grasps.reshape(-1, 3)).reshape(2, 5, 64)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7)
+    assert float(jnp.max(want)) > 1e-3  # the grasps reach the stable region of some particles
 
 
 # --- predictive vs the simulator --------------------------------------------------------------
