@@ -1,9 +1,11 @@
 """Hand-written particle filter over the NumPyro grasp model (paper Alg. 1, lines 7-12).
 
 The filter weighs particles with the log-density of the *same* NumPyro model every engine uses
-(``models.log_joint_fn`` vmapped over particles): the log-likelihood of attempt ``t`` is
+(vmapped over particles): the log-likelihood of attempt ``t`` is
 ``log_joint(params, obs_t) - log_joint(params, obs_t with no attempt)`` on a one-slot slice of
-the history, i.e. ``log P(T_t | G_t, O)`` (plus an observed outcome ``S_t`` where recorded).
+the history, i.e. ``log P(T_t | G_t, O)`` (plus an observed outcome ``S_t`` where recorded),
+computed as the log-density of ``models.likelihood_model`` alone (``models.log_likelihood_fn``:
+the same number without evaluating the prior twice).
 Particles are a dict ``site -> (N,)`` over every latent site of ``model.object_prior``; the
 initial set is drawn from that prior with ``numpyro.infer.Predictive`` (Alg. 1 line 1).
 
@@ -59,7 +61,7 @@ from numpyro.infer.util import log_density
 
 from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
 from inference.resampling import get_resampler
-from models import latent_sites, log_joint_fn
+from models import latent_sites, log_likelihood_fn
 from models.observations import Observations, validate_buffer
 
 __all__ = [
@@ -145,18 +147,26 @@ def prior_log_density_fn(model, scenario):
     return fn
 
 
-def _tempered_target(log_joint, params, obs: Observations, exponents, log_prior=None):
+def _attempt_ll(log_lik, log_prior, params, obs: Observations, t):
+    """:func:`attempt_log_likelihood` from the likelihood alone: ``log_lik(params, obs_t)``,
+    ``-inf`` outside the prior's support or where it is not a number.  The engines' fast path:
+    the prior enters once (its support), not twice."""
+    ll = log_lik(params, attempt_slice(obs, t))
+    ll = jnp.where(jnp.isfinite(log_prior(params)), ll, -jnp.inf)
+    return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
+
+
+def _tempered_target(log_lik, log_prior, params, obs: Observations, exponents):
     """``log prior + sum_t beta_t log P(T_t|G_t,O)`` over recorded attempts.
 
     With every ``beta_t = 1`` this is ``log_joint(params, obs)`` (the attempts are
     conditionally independent given ``O``); a collapsed attempt enters with its tempered
-    exponent.
+    exponent.  ``log_lik(params, obs)`` is :func:`models.log_likelihood_fn`, ``log_prior``
+    :func:`prior_log_density_fn`.
     """
     cap = obs.capacity
-    lp_prior = (log_joint(params, _empty_like(attempt_slice(obs, 0))) if log_prior is None
-                else log_prior(params))
-    lls = jax.vmap(lambda t: attempt_log_likelihood(log_joint, params, obs, t, lambda _: lp_prior))(
-        jnp.arange(cap))
+    lp_prior = log_prior(params)
+    lls = jax.vmap(lambda t: log_lik(params, attempt_slice(obs, t)))(jnp.arange(cap))
     beta = jnp.where(obs.mask, exponents, 0.0)
     terms = jnp.where(beta > 0, beta * lls, 0.0)
     out = lp_prior + jnp.sum(terms)
@@ -326,7 +336,7 @@ class ParticleFilterEngine:
         self.has_evidence = mode == "bayes"  # paper mode re-weighs: no evidence estimate
         self.sites = latent_sites(model, scenario)
         self.scales = jitter_scales(model, scenario, self.sites)
-        self._log_joint = log_joint_fn(model, scenario)
+        self._log_lik = log_likelihood_fn(model, scenario)
         self._log_prior = prior_log_density_fn(model, scenario)
         self._capacity = scenario.loop.max_attempts
 
@@ -426,8 +436,7 @@ class ParticleFilterEngine:
         )
 
     def _loglik(self, particles, obs, t):
-        return jax.vmap(lambda p: attempt_log_likelihood(self._log_joint, p, obs, t, self._log_prior))(
-            particles)
+        return jax.vmap(lambda p: _attempt_ll(self._log_lik, self._log_prior, p, obs, t))(particles)
 
     def _bayes_attempt(self, key, st: PFState, obs, t):
         """Resample-move SMC step for attempt ``t`` (Bayes mode)."""
@@ -449,8 +458,8 @@ class ParticleFilterEngine:
             obs_t = obs.upto(t + 1)
 
             def target(x):
-                return _tempered_target(self._log_joint, _unstack(x, self.sites), obs_t, exponents,
-                                        self._log_prior)
+                return _tempered_target(self._log_lik, self._log_prior, _unstack(x, self.sites), obs_t,
+                                        exponents)
 
             x = _stack(particles, self.sites)
             logp = jax.vmap(target)(x)

@@ -6,8 +6,11 @@ from models.grasp_model import (
     ObjectState,
     joint_model,
     latent_sites,
+    likelihood_model,
     log_joint,
     log_joint_fn,
+    log_likelihood,
+    log_likelihood_fn,
     object_from_params,
     object_prior,
     stability_log_prob,
@@ -23,10 +26,10 @@ from models.registry import available_models, get_model, register
 from models.scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = [
-    "PAPER_MODEL", "GraspModel", "ObjectState", "joint_model", "latent_sites", "log_joint",
-    "log_joint_fn", "object_from_params", "object_prior", "stability_log_prob",
-    "stability_model", "stability_prob_fn", "stability_prob_matrix",
-    "tactile_model", "touch_and_distance", "MeasurementError",
+    "PAPER_MODEL", "GraspModel", "ObjectState", "joint_model", "latent_sites", "likelihood_model",
+    "log_joint", "log_joint_fn", "log_likelihood", "log_likelihood_fn", "object_from_params",
+    "object_prior", "stability_log_prob", "stability_model", "stability_prob_fn",
+    "stability_prob_matrix", "tactile_model", "touch_and_distance", "MeasurementError",
     "Observations", "available_models", "get_model", "register", "Scenario", "ScenarioError",
     "load_scenario", "prior_predictive", "posterior_predictive",
 ]

@@ -49,6 +49,9 @@ __all__ = [
     "PAPER_MODEL",
     "log_joint",
     "log_joint_fn",
+    "likelihood_model",
+    "log_likelihood",
+    "log_likelihood_fn",
     "stability_log_prob",
     "stability_prob_fn",
     "stability_prob_matrix",
@@ -175,9 +178,8 @@ PAPER_MODEL = GraspModel(
 )
 
 
-def joint_model(model: GraspModel, scenario: Scenario, obs: Observations):
-    """Prior x tactile likelihood over all recorded attempts x observed stability outcomes."""
-    obj = model.object_prior(scenario)
+def likelihood_model(model: GraspModel, scenario: Scenario, obj: ObjectState, obs: Observations):
+    """``P(T|G,O)`` over all recorded attempts x observed stability outcomes, given ``obj``."""
     model.tactile_model(scenario, obj, obs)
     if obs.outcome is not None:
         with numpyro.plate("outcome", obs.mask.shape[-1]):
@@ -185,6 +187,12 @@ def joint_model(model: GraspModel, scenario: Scenario, obs: Observations):
                 scenario, obj, obs.grasp, outcome=obs.outcome, mask=obs.outcome_mask,
                 log_prob_fn=model.stability_log_prob,
             )
+
+
+def joint_model(model: GraspModel, scenario: Scenario, obs: Observations):
+    """Prior x tactile likelihood over all recorded attempts x observed stability outcomes."""
+    obj = model.object_prior(scenario)
+    likelihood_model(model, scenario, obj, obs)
     return obj
 
 
@@ -213,6 +221,26 @@ def log_joint_fn(model: GraspModel, scenario: Scenario):
 
     def fn(params, obs):
         return log_joint(model, scenario, params, obs)
+
+    return fn
+
+
+def log_likelihood(model: GraspModel, scenario: Scenario, params: dict, obs: Observations):
+    """``log p(T_obs | O = params)`` of :func:`likelihood_model` for one particle.
+
+    ``log_joint(params, obs) - log_joint(params, empty)`` without evaluating the prior twice
+    (the particle filter's weighing step); the prior's support is not checked here.
+    """
+    obj = object_from_params(model, scenario, params)
+    lp, _ = log_density(likelihood_model, (model, scenario, obj, obs), {}, {})
+    return lp
+
+
+def log_likelihood_fn(model: GraspModel, scenario: Scenario):
+    """``fn(params, obs) -> log p(T_obs | O)`` with model and scenario closed over."""
+
+    def fn(params, obs):
+        return log_likelihood(model, scenario, params, obs)
 
     return fn
 

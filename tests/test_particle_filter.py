@@ -12,8 +12,9 @@ from inference.particle_filter import (
     ParticleFilterEngine,
     _tempered_target,
     attempt_log_likelihood,
+    prior_log_density_fn,
 )
-from models import Observations, Scenario, get_model, log_joint_fn
+from models import Observations, Scenario, get_model, log_joint_fn, log_likelihood_fn
 
 SC = Scenario()
 MODEL = get_model("paper")
@@ -148,7 +149,14 @@ def test_attempt_likelihood_is_the_model_increment():
     for t in range(2):
         got, ref = both(params, t)
         np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
-    target = jax.jit(jax.vmap(lambda p: _tempered_target(lj, p, obs, jnp.ones(SC.loop.max_attempts))))
+    # the engine's fast path (likelihood model alone, prior once) gives the same numbers
+    eng = ParticleFilterEngine(MODEL, SC, mode="bayes")
+    for t in range(2):
+        fast = jax.jit(lambda p, t=t: eng._loglik(p, obs, t))(params)
+        np.testing.assert_allclose(fast, both(params, t)[1], rtol=1e-4, atol=1e-3)
+    ll_fn, lp_fn = log_likelihood_fn(MODEL, SC), prior_log_density_fn(MODEL, SC)
+    ones = jnp.ones(SC.loop.max_attempts)
+    target = jax.jit(jax.vmap(lambda p: _tempered_target(ll_fn, lp_fn, p, obs, ones)))
     full = jax.jit(jax.vmap(lambda p: lj(p, obs)))
     np.testing.assert_allclose(target(params), full(params), rtol=1e-4, atol=1e-3)
 
