@@ -29,7 +29,7 @@ from inference.planner import PlanResult, expected_stability, plan_relative_moti
 from models import latent_sites
 from models.observations import Observations
 
-__all__ = ["Episode", "find_stable_grasp", "run_episodes", "attempt_step", "narrative_stats"]
+__all__ = ["Episode", "find_stable_grasp", "run_episodes", "default_batch_size", "attempt_step", "narrative_stats"]
 
 
 class Episode(NamedTuple):
@@ -277,8 +277,14 @@ def _eager_episode(rng_key, engine, model, scenario, true_pose, keep_beliefs):
     return _to_episode(out, bool(belief0.has_evidence))
 
 
+def default_batch_size() -> int | None:
+    """``batch_size`` of :func:`run_episodes` when none is given: 1 on a CPU, ``None`` (one
+    ``vmap`` over all episodes) on an accelerator."""
+    return 1 if jax.default_backend() == "cpu" else None
+
+
 def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
-                 keep_beliefs: bool = False, batch_size: int | None = None) -> Episode:
+                 keep_beliefs: bool = False, batch_size: int | None | str = "auto") -> Episode:
     """``E`` episodes at once: ``jit(vmap)`` of the scanned episode (``engine.jittable``).
 
     Parameters
@@ -288,11 +294,13 @@ def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
         Default: ``scenario.object.true_pose`` for every episode.
     keep_beliefs : bool
         Off by default: ``E x (A+1) x N`` particles are large.
-    batch_size : int, optional
+    batch_size : int, None or "auto"
         ``None``: one ``vmap`` over all episodes (best on an accelerator).  An integer runs
         ``lax.map`` over chunks of that many vmapped episodes: under ``vmap`` every episode
         pays for the slowest (all attempt slots, the longest inner loops), so on a CPU a small
-        ``batch_size`` (1) is faster because stopped episodes and converged loops exit early.
+        ``batch_size`` (1) is faster because stopped episodes and converged loops exit early
+        (64 prior-pose paper episodes on 2 cores: 18.6 ms an episode at 1, 71 ms at 4, 93 ms
+        at 16).  ``"auto"`` (default): :func:`default_batch_size`.
     """
     if not engine.jittable:
         raise ValueError(f"engine: run_episodes needs a jittable engine; {engine.name!r} is not")
@@ -303,6 +311,8 @@ def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
     true_poses = jnp.asarray(true_poses, jnp.zeros(()).dtype)
     if true_poses.shape != (e, 3):
         raise ValueError(f"true_poses: expected shape ({e}, 3), got {true_poses.shape}")
+    if batch_size == "auto":
+        batch_size = default_batch_size()
     out = _compiled(engine, model, scenario, keep_beliefs, batch_size or True)(keys, true_poses)
     return _to_episode(out, _has_evidence(engine))
 

@@ -141,7 +141,7 @@ class _EagerWrapper:
         return self.inner.belief(state)
 
 
-@pytest.mark.slow  # two more compilations (~90 s on a loaded 2-core machine)
+@pytest.mark.slow  # three more compilations (~2 min on a loaded 2-core machine)
 def test_single_episode_scan_and_eager_paths(engine, batch):
     """find_stable_grasp (scan, and eager for non-jittable engines) runs the batched step."""
     ep_batch, poses, keys = batch
@@ -153,6 +153,10 @@ def test_single_episode_scan_and_eager_paths(engine, batch):
         np.testing.assert_allclose(ep.grasp[0], ep_batch.grasp[0, 0], atol=1e-3)
         np.testing.assert_allclose(ep.distance[0], ep_batch.distance[0, 0], atol=1e-3)
     assert eager.beliefs is None
+    # the one-vmap batch (the accelerator default) runs the same episodes as lax.map
+    vm = run_episodes(keys[:2], engine, MODEL, SC, poses[:2], batch_size=None)
+    np.testing.assert_allclose(vm.grasp[:, 0], ep_batch.grasp[:2, 0], atol=1e-3)
+    np.testing.assert_allclose(vm.distance[:, 0], ep_batch.distance[:2, 0], atol=1e-3)
     n = int(eager.n_attempts)
     assert np.all(np.asarray(eager.made) == (np.arange(A) < n))
     assert bool(eager.stable) == bool(eager.p_stable[n - 1] > SC.stability.threshold)
