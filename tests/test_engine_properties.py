@@ -9,7 +9,8 @@ engines and checks invariants after every update:
 * a reading that no particle can explain is reported: when the largest log-likelihood of the
   newest attempt over the particles before the update (computed here independently with
   ``models.log_joint_fn``) is below the particle filter's ``LOG_LIK_FLOOR``, ``Belief.collapsed``
-  must be set; for the particle filter, a clearly explainable reading must not set it.
+  must be set (particle filter and SMC); for the particle filter, a clearly explainable
+  reading must not set it (SMC also sets the flag when its tempering does not converge).
 
 The data-only test reuses one compiled ``update`` per engine (same scenario -> no
 recompilation); the scenario-varying test recompiles per example and so runs few examples.
@@ -150,21 +151,12 @@ def test_floor_matches_the_particle_filter():
     assert LOG_LIK_FLOOR == FLOOR
 
 
-@pytest.mark.parametrize("name", ["pf-paper", "pf-bayes"])
+@pytest.mark.parametrize("name", ["pf-paper", "pf-bayes", "smc"])
 @settings(**FAST)
 @given(seq=attempts(), seed=st.integers(0, 2**16))
 def test_random_touch_sequences_keep_beliefs_valid_and_flag_collapse(name, seq, seed):
     engine, update = _compiled(name)
     _run_sequence(name, engine, update, seq, jax.random.PRNGKey(seed), check_flags=True)
-
-
-@settings(**FAST)
-@given(seq=attempts(), seed=st.integers(0, 2**16))
-def test_random_touch_sequences_keep_smc_beliefs_valid(seq, seed):
-    # the invariants only: SMC does not flag unexplainable readings yet (xfailed, with numbers, in
-    # tests/test_measurement_input.py; an xfail here would make hypothesis shrink at length)
-    engine, update = _compiled("smc")
-    _run_sequence("smc", engine, update, seq, jax.random.PRNGKey(seed), check_flags=False)
 
 
 @st.composite
