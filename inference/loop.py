@@ -29,7 +29,9 @@ from inference.planner import PlanResult, expected_stability, plan_relative_moti
 from models import latent_sites
 from models.observations import Observations
 
-__all__ = ["Episode", "find_stable_grasp", "run_episodes", "default_batch_size", "attempt_step", "narrative_stats"]
+__all__ = [
+    "Episode", "find_stable_grasp", "run_episodes", "default_batch_size", "attempt_step", "narrative_stats",
+]
 
 
 class Episode(NamedTuple):

@@ -200,9 +200,13 @@ def calibrate(
                          grasps=DEFAULT_GRASPS["one" if attempts == 1 else "two"],
                          rng_key=jax.random.key(sc.seed), progress=progress)
         (stage / "scenario.toml").write_text(sc.to_toml())
-        write_json(stage / "sbc.json", result.to_dict())
+        from reports.datatree import package_versions
+        from reports.html import build_sbc_report
+
+        write_json(stage / "sbc.json", {**result.to_dict(), "versions": package_versions()})
         (stage / "figures").mkdir()
         plot_sbc(result, stage / "figures" / "sbc.png")
+        build_sbc_report(stage)
     from rich.console import Console
     from rich.table import Table
 
@@ -214,7 +218,7 @@ def calibrate(
         t.add_row(site, f"{result.p_values[site]:.3f}", f"{result.chi2_p[site]:.3f}",
                   "calibrated" if result.passed[site] else "MISCALIBRATED")
     Console().print(t)
-    typer.echo(f"run directory: {out}  (sbc.json, figures/sbc.png)")
+    typer.echo(f"run directory: {out}  (sbc.json, figures/sbc.png, report: {out / 'report.html'})")
 
 
 def _print_attempts(summary: dict) -> None:
@@ -244,7 +248,7 @@ def _print_attempts(summary: dict) -> None:
 
 
 @app.command()
-def report(run_dir: Path = typer.Argument(help="a run directory written by demo/compare")):  # noqa: B008
+def report(run_dir: Path = typer.Argument(help="a run directory written by demo/compare/calibrate")):  # noqa: B008
     """Rebuild report.html and report.md from a saved run directory alone."""
     if not run_dir.is_dir():
         raise CLIError(f"RUN_DIR: {run_dir} is not a directory")

@@ -5,6 +5,10 @@ optional ``comparison.json``, ``beliefs/<engine>/attempt-<t>.nc``, ``figures/*.p
 any missing figure from the saved DataTrees, and writes both files atomically. The HTML embeds
 its images as base64 data URIs, inline CSS, no scripts from anywhere else: it opens offline
 in any browser. A missing or corrupt input raises :class:`RunDirError` naming the file.
+
+A calibration run directory (``probgrasp calibrate``: ``scenario.toml``, ``sbc.json``,
+``figures/sbc.png``) gets its own report from :func:`build_sbc_report`; :func:`build_report`
+dispatches to it when the directory holds ``sbc.json`` and no ``summary.json``.
 """
 
 from __future__ import annotations
@@ -20,11 +24,13 @@ from models import Scenario, ScenarioError
 from reports import diagnostics as diag
 from reports.io import atomic_write_text
 
-__all__ = ["RunDirError", "build_report", "load_run", "SUMMARY_KEYS"]
+__all__ = ["RunDirError", "build_report", "build_sbc_report", "load_run", "SUMMARY_KEYS", "SBC_KEYS"]
 
 SUMMARY_KEYS = ("scenario_name", "engine", "seed", "n_attempts", "stable", "truly_stable", "sites",
                 "attempts")
 _ATTEMPT_KEYS = ("attempt", "grasp", "distance", "touched")
+SBC_KEYS = ("engine", "scenario", "model", "sites", "grasps", "replications", "num_draws", "ranks",
+            "alpha", "p_values", "passed", "chi2_p", "gamma", "collapsed", "mean_ess")
 _DIAG_COLUMNS = ("mean", "sd", "lb", "ub", "r_hat", "ess_bulk", "ess_tail", "mcse_mean")
 
 
@@ -48,13 +54,7 @@ def load_run(run_dir) -> dict:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunDirError(f"{run_dir}: run directory does not exist")
-    toml_path = run_dir / "scenario.toml"
-    if not toml_path.is_file():
-        raise RunDirError(f"{toml_path}: missing")
-    try:
-        scenario = Scenario.from_toml(toml_path.read_text())
-    except (ScenarioError, OSError, UnicodeDecodeError) as e:
-        raise RunDirError(f"{toml_path}: corrupt scenario ({e})") from None
+    scenario = _load_scenario(run_dir)
     summary = _read_json(run_dir / "summary.json", True)
     if not isinstance(summary, dict):
         raise RunDirError(f"{run_dir / 'summary.json'}: expected a JSON object")
@@ -233,6 +233,8 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     """
     from reports.figures import generate_run_figures
 
+    if (Path(run_dir) / "sbc.json").is_file() and not (Path(run_dir) / "summary.json").exists():
+        return build_sbc_report(run_dir, force_figures=force_figures)
     run = load_run(run_dir)
     run_dir, s, sc = run["run_dir"], run["summary"], run["scenario"]
     diagnostics = _diagnostics(run_dir)
@@ -265,4 +267,89 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     html = _env().get_template("report.html.j2").render(**ctx)
     html_path = atomic_write_text(run_dir / "report.html", html)
     md_path = atomic_write_text(run_dir / "report.md", _markdown(ctx, figures))
+    return html_path, md_path
+
+
+# --- calibration runs -------------------------------------------------------------------------
+
+
+def _load_scenario(run_dir: Path) -> Scenario:
+    toml_path = run_dir / "scenario.toml"
+    if not toml_path.is_file():
+        raise RunDirError(f"{toml_path}: missing")
+    try:
+        return Scenario.from_toml(toml_path.read_text())
+    except (ScenarioError, OSError, UnicodeDecodeError) as e:
+        raise RunDirError(f"{toml_path}: corrupt scenario ({e})") from None
+
+
+def load_sbc_run(run_dir) -> dict:
+    """Validate a calibration run directory; returns ``scenario`` and the ``sbc`` record."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunDirError(f"{run_dir}: run directory does not exist")
+    scenario = _load_scenario(run_dir)
+    sbc = _read_json(run_dir / "sbc.json", True)
+    if not isinstance(sbc, dict):
+        raise RunDirError(f"{run_dir / 'sbc.json'}: expected a JSON object")
+    missing = [k for k in SBC_KEYS if k not in sbc]
+    if missing:
+        raise RunDirError(f"{run_dir / 'sbc.json'}: missing keys {', '.join(missing)}")
+    ranks = sbc["ranks"]
+    if not (isinstance(ranks, list) and len(ranks) == sbc["replications"]
+            and all(isinstance(r, list) and len(r) == len(sbc["sites"]) for r in ranks)):
+        raise RunDirError(f"{run_dir / 'sbc.json'}: ranks must be replications x sites")
+    return {"run_dir": run_dir, "scenario": scenario, "sbc": sbc}
+
+
+def build_sbc_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
+    """Write ``report.html`` and ``report.md`` of a calibration run (``probgrasp calibrate``).
+
+    The verdict table (simultaneous ECDF-band p-value and chi-square p-value per site), the
+    set-up, and the rank figure ``figures/sbc.png`` (made from ``sbc.json`` when missing or
+    when ``force_figures``) embedded as a data URI.
+    """
+    from inference.calibration import plot_sbc
+
+    run = load_sbc_run(run_dir)
+    run_dir, r, sc = run["run_dir"], run["sbc"], run["scenario"]
+    fig_path = run_dir / "figures" / "sbc.png"
+    figure, figure_error = None, ""
+    try:
+        if force_figures or not fig_path.is_file():
+            fig_path.parent.mkdir(exist_ok=True)
+            plot_sbc(r, fig_path)
+        data = fig_path.read_bytes()
+        if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+            raise RunDirError(f"{fig_path}: corrupt PNG")
+        figure = base64.b64encode(data).decode()
+    except (OSError, ValueError, KeyError) as e:
+        if isinstance(e, RunDirError):
+            raise
+        figure_error = str(e)
+    failed = [x for x in r["sites"] if not r["passed"][x]]
+    rows = [{"site": x, "p": _num(r["p_values"][x]), "chi2": _num(r["chi2_p"][x]), "passed": r["passed"][x]}
+            for x in r["sites"]]
+    band = f"{100 * (1 - float(r['alpha'])):g}%"
+    facts = [
+        ("fixed grasps", "; ".join(_vec(g) for g in r["grasps"])),
+        ("simulator", r.get("simulator", "")), ("posterior draws", r.get("draws", "")),
+        ("mean ESS", _num(r["mean_ess"])), ("collapsed", str(r["collapsed"])),
+        ("seed", str(r.get("seed", ""))), ("wall time", f"{_num(r.get('wall_s'), 3)} s"),
+    ]
+    ctx = {"r": r, "failed": failed, "rows": rows, "band": band, "gamma_txt": _num(r["gamma"]),
+           "facts": facts, "figure": figure, "figure_error": figure_error,
+           "scenario_toml": sc.to_toml(), "versions": r.get("versions") or {}}
+    html = _env().get_template("sbc_report.html.j2").render(**ctx)
+    md = [f"# Simulation-based calibration: {r['engine']} on {r['scenario']}", "",
+          f"{r['replications']} replications, {r['num_draws']} posterior draws each; verdict by the "
+          f"simultaneous {band} ECDF band test.", "",
+          "| site | ECDF p-value | chi² p-value | verdict |", "|---|---|---|---|"]
+    md += [f"| {x['site']} | {x['p']} | {x['chi2']} | {'calibrated' if x['passed'] else 'MISCALIBRATED'} |"
+           for x in rows]
+    md += [""] + [f"- **{k}**: {v}" for k, v in facts] + [""] + [f"- {n}" for n in r.get("notes") or []]
+    if figure:
+        md += ["", "![sbc](figures/sbc.png)"]
+    html_path = atomic_write_text(run_dir / "report.html", html)
+    md_path = atomic_write_text(run_dir / "report.md", "\n".join(md) + "\n")
     return html_path, md_path

@@ -224,3 +224,30 @@ def test_closed_loop_summary_counts_hand_built_episodes():
     assert s["share_false_success"] == 0.25 and s["share_first_grasp_unstable"] == 0.75
     np.testing.assert_allclose(s["final_error_mean"], [0.1, 0.0, 1.0])
     np.testing.assert_allclose(s["final_error_abs_mean"], [0.15, 0.0, 1.5])
+
+
+def test_calibration_run_directory_gets_its_own_report(sbc_pf_bayes, tmp_path):
+    """``probgrasp report`` on a calibrate run directory: verdicts, set-up, embedded figure."""
+    from probgrasp.cli import main
+    from reports.html import RunDirError, build_report
+
+    run = tmp_path / "calibrate"
+    run.mkdir()
+    (run / "scenario.toml").write_text(Scenario().to_toml())
+    d = sbc_pf_bayes.to_dict()
+    d["passed"] = {**d["passed"], "x0": False}  # a failing site must show as failing
+    (run / "sbc.json").write_text(json.dumps(d))
+    html_path, md_path = build_report(run)
+    html, md = html_path.read_text(), md_path.read_text()
+    assert "miscalibrated: x0" in html and html.count("MISCALIBRATED") == 1
+    assert "data:image/png;base64," in html and (run / "figures" / "sbc.png").is_file()
+    rows = [line for line in md.splitlines() if line.startswith(("| x0 ", "| y0 ", "| theta0 "))]
+    assert len(rows) == 3 and rows[0].endswith("MISCALIBRATED |")
+    assert all(r.endswith("| calibrated |") for r in rows[1:])
+    # corrupt input: the report names the file and the CLI exits 2 with one line
+    bad = dict(d)
+    del bad["ranks"]
+    (run / "sbc.json").write_text(json.dumps(bad))
+    with pytest.raises(RunDirError, match="sbc.json: missing keys ranks"):
+        build_report(run)
+    assert main(["report", str(run)]) == 2
