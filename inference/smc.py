@@ -38,7 +38,7 @@ from numpyro.distributions.transforms import biject_to
 
 from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
 from inference.particle_filter import LOG_LIK_FLOOR
-from models.grasp_model import GraspModel, latent_sites, log_joint_fn
+from models.grasp_model import GraspModel, latent_sites, log_joint_fn, log_likelihood_fn
 from models.observations import Observations, validate_buffer
 from models.scenario import Scenario
 
@@ -90,6 +90,7 @@ class SMCEngine:
         tr = handlers.trace(handlers.seed(model.object_prior, 0)).get_trace(scenario)
         self._transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
         self._log_joint = log_joint_fn(model, scenario)
+        self._log_lik = log_likelihood_fn(model, scenario)
         self.target_acceptance = scenario.smc.target_acceptance if kernel == "rmh" else max(
             scenario.smc.target_acceptance, 0.65)  # HMC's usual optimum is higher than RWM's
         self._update_jit = jax.jit(self._update)
@@ -188,8 +189,13 @@ class SMCEngine:
             prior, ll = split(z)
             return prior + jnp.sum(jnp.where(slots < t, ll, 0.0))
 
+        # attempt t alone: a one-slot history, so the tempered term evaluates one contact, not
+        # the whole buffer (the prior part still reads slots < t off the full trace)
+        obs_t = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, t, 1, axis=0), obs)
+
         def loglik_fn(z):
-            return jnp.sum(jnp.where(slots == t, split(z)[1], 0.0))
+            ll = self._log_lik(self.constrain(z)[0], obs_t)
+            return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
 
         n, k_max = self.n_particles, MAX_TEMPERING_STEPS
         target = self.target_acceptance
