@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 import typer
@@ -94,7 +95,7 @@ def demo(
 ):
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
     _setup_jax()
-    from probgrasp.rundir import check_destination, staged_run_dir
+    from probgrasp.rundir import check_destination, staged_run_dir, write_json
 
     sc = _load(scenario, seed=seed, particles=particles)
     check_destination(out, force=force)
@@ -105,11 +106,19 @@ def demo(
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
+        t0 = time.perf_counter()
         result = run_demo(sc, name, sc.seed, stage, versions=_versions())
+        timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
+        t0 = time.perf_counter()
         generate_run_figures(stage, engine=name)
+        timings["figures_s"] = time.perf_counter() - t0
+        write_json(stage / "timings.json", timings)
         bar.update(task, advance=1, description="report")
+        t0 = time.perf_counter()
         build_report(stage)
+        timings["report_s"] = time.perf_counter() - t0
+        write_json(stage / "timings.json", timings)  # the report shows the phases before it
         bar.update(task, advance=1)
     _print_attempts(result["summary"])
     typer.echo(f"run directory: {out}  (report: {out / 'report.html'})")

@@ -91,4 +91,4 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
                                                 seed=seed, model=model, sample_stats=stats)):
         save_datatree(dt, bdir / f"attempt-{t}.nc")
     write_json(stage / "summary.json", summary)
-    return {"summary": summary, "episode": episode, "model": model}
+    return {"summary": summary, "episode": episode, "model": model, "episode_s": wall}

@@ -60,16 +60,30 @@ def save_datatree(dt: xr.DataTree, path) -> Path:
     return Path(path)
 
 
+_LOADED: dict[tuple, xr.DataTree] = {}
+_LOADED_MAX = 64
+
+
 def load_datatree(path) -> xr.DataTree:
     """Read a DataTree written by :func:`save_datatree`, fully into memory (file closed).
 
     Raises ``FileNotFoundError`` / ``ValueError`` naming the file when it is missing or corrupt.
+    Reads are memoised per process on the file's identity (path, inode, size, mtime): the
+    report reads each belief three times (figures twice, diagnostics once), and opening a
+    netCDF DataTree costs ~0.3 s.  A rewritten file is read again; callers get a deep copy.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such DataTree file")
-    try:
-        with xr.open_datatree(path, engine=NETCDF_ENGINE) as dt:
-            return dt.load()
-    except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{path}: not a readable netCDF DataTree ({type(e).__name__}: {e})") from e
+    st = path.stat()
+    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    if key not in _LOADED:
+        try:
+            with xr.open_datatree(path, engine=NETCDF_ENGINE) as dt:
+                loaded = dt.load()
+        except (OSError, ValueError, KeyError) as e:
+            raise ValueError(f"{path}: not a readable netCDF DataTree ({type(e).__name__}: {e})") from e
+        if len(_LOADED) >= _LOADED_MAX:
+            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED[key] = loaded
+    return _LOADED[key].copy(deep=True)

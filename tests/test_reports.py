@@ -140,6 +140,18 @@ def test_netcdf_round_trip(tmp_path, weighted, which):
     assert sorted(p.name for p in path.parent.iterdir()) == ["attempt-1.nc"]  # no temp files left
 
 
+def test_memoised_load_sees_rewrites_and_hands_out_copies(tmp_path, weighted):
+    dt = weighted[1]
+    path = save_datatree(dt, tmp_path / "b.nc")
+    first = load_datatree(path)
+    first["posterior"]["x0"].values[...] = 123.0  # a caller mutating its tree in place
+    assert load_datatree(path).identical(dt)  # ... does not reach the next reader
+    changed = dt.copy(deep=True)
+    changed["posterior"]["x0"].values[...] = -1.0
+    save_datatree(changed, path)  # rewritten (atomic replace: a new inode)
+    assert load_datatree(path).identical(changed)
+
+
 def test_atomic_write_keeps_old_file_on_failure(tmp_path):
     from reports.io import atomic_path
 
