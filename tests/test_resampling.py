@@ -59,6 +59,26 @@ def test_degenerate_weights_pick_the_only_particle():
         assert np.all(np.asarray(idx) == 7), name
 
 
+def test_systematic_is_the_sorted_search_of_its_positions():
+    """The O(N) systematic resampler returns searchsorted(cdf, (u + j) / M, side="right")."""
+    rng = np.random.default_rng(7)
+    w = rng.exponential(size=5000) ** 3
+    w[:3] = w[-3:] = w[100:110] = 0.0  # leading, trailing and interior zero weights
+    w = jnp.asarray(w / w.sum(), jnp.float32)
+    for seed in range(5):
+        key = jax.random.key(seed)
+        for m in (5000, 777):
+            got = np.asarray(systematic(key, w, m))
+            u = float(jax.random.uniform(key, (), jnp.float32))
+            cdf = np.cumsum(np.asarray(w, np.float64))
+            want = np.searchsorted(cdf / cdf[-1], (u + np.arange(m)) / m, side="right")
+            # float32 cumsum vs float64: a position within rounding of a cdf entry may flip
+            assert np.mean(got == want) > 0.995, (seed, m)
+            assert np.all(np.abs(got - want) <= 2)
+            assert not np.any(np.asarray(w)[got] == 0.0)
+            assert np.all(np.diff(got) >= 0)  # sorted, as the positions are
+
+
 def test_get_resampler_names_field():
     assert get_resampler("stratified") is RESAMPLERS["stratified"]
     assert get_resampler(systematic) is systematic
