@@ -37,7 +37,7 @@ from numpyro import handlers
 from numpyro.distributions.transforms import biject_to
 
 from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
-from inference.particle_filter import LOG_LIK_FLOOR
+from inference.particle_filter import LOG_LIK_FLOOR, prior_log_density_fn
 from models.grasp_model import GraspModel, latent_sites, log_joint_fn, log_likelihood_fn
 from models.observations import Observations, validate_buffer
 from models.scenario import Scenario
@@ -91,6 +91,7 @@ class SMCEngine:
         self._transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
         self._log_joint = log_joint_fn(model, scenario)
         self._log_lik = log_likelihood_fn(model, scenario)
+        self._log_prior = prior_log_density_fn(model, scenario)
         self.target_acceptance = scenario.smc.target_acceptance if kernel == "rmh" else max(
             scenario.smc.target_acceptance, 0.65)  # HMC's usual optimum is higher than RWM's
         self._update_jit = jax.jit(self._update)
@@ -185,13 +186,25 @@ class SMCEngine:
             prior, ll = self._slot_log_density(params, upto_new)
             return prior + ljac, ll
 
-        def logprior_fn(z):
-            prior, ll = split(z)
-            return prior + jnp.sum(jnp.where(slots < t, ll, 0.0))
+        def one_slot(s):
+            return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, s, 1, axis=0), obs)
 
-        # attempt t alone: a one-slot history, so the tempered term evaluates one contact, not
-        # the whole buffer (the prior part still reads slots < t off the full trace)
-        obs_t = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, t, 1, axis=0), obs)
+        if self.kernel == "rmh":
+            # gradient-free moves: the earlier attempts one slot at a time in a loop of t trips,
+            # so the density costs t + 1 contact evaluations instead of a trace of the whole
+            # fixed-capacity buffer (7 at capacity 6) -- the first attempt needs none
+            def logprior_fn(z):
+                params, ljac = self.constrain(z)
+                ll = jax.lax.fori_loop(0, t, lambda s, acc: acc + self._log_lik(params, one_slot(s)),
+                                       jnp.zeros(()))
+                return self._log_prior(params) + ljac + ll
+        else:  # HMC differentiates the density: a fixed-length masked trace (no while loop)
+            def logprior_fn(z):
+                prior, ll = split(z)
+                return prior + jnp.sum(jnp.where(slots < t, ll, 0.0))
+
+        # attempt t alone: a one-slot history, so the tempered term evaluates one contact
+        obs_t = one_slot(t)
 
         def loglik_fn(z):
             ll = self._log_lik(self.constrain(z)[0], obs_t)
