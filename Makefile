@@ -10,7 +10,7 @@ export UV_PYTHON := $(PYTHON)
 JOBS ?= 2
 OUT ?= runs/demo
 
-.PHONY: demo test test-slow test-all lint bench clean env
+.PHONY: demo test test-slow test-all lint bench study clean env
 
 $(UV):
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else "probgrasp needs Python >= 3.12; set PYTHON=/path/to/python3.12")'
@@ -40,6 +40,9 @@ lint: .venv/.synced
 
 bench: .venv/.synced
 	.venv/bin/python -m benchmarks.run
+
+study: .venv/.synced  # the closed loop at 1,000 episodes per engine and true-pose setting (resumable)
+	.venv/bin/python -m benchmarks.closed_loop
 
 clean:
 	rm -rf .venv .tools runs .pytest_cache
