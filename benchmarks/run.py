@@ -179,7 +179,7 @@ def bench_pf(cfg) -> list[Figure]:
 
 def bench_episode(cfg) -> list[Figure]:
     try:
-        from inference.loop import find_stable_grasp, run_episodes
+        from inference.loop import default_batch_size, find_stable_grasp, run_episodes
         from inference.particle_filter import ParticleFilterEngine
         from models import get_model
     except ImportError as e:
@@ -227,7 +227,8 @@ def bench_episode(cfg) -> list[Figure]:
     attempts = float(np.mean(np.asarray(out.n_attempts)))
     figs.append(_fig("episode", "1,000 episodes batched (run_episodes, pf-paper N=2000)", "s", samples,
                      compile_s=compile_s, target=("<=", 10.0),
-                     note=note + f"truly stable {success:.0%}, mean attempts {attempts:.2f}"))
+                     note=note + f"prior poses, batch_size={default_batch_size()}; truly stable "
+                     f"{success:.0%}, mean attempts {attempts:.2f}"))
     return figs
 
 
