@@ -30,7 +30,8 @@ from models import latent_sites
 from models.observations import Observations
 
 __all__ = [
-    "Episode", "find_stable_grasp", "run_episodes", "default_batch_size", "attempt_step", "narrative_stats",
+    "Episode", "find_stable_grasp", "run_episodes", "default_batch_size", "default_devices",
+    "attempt_step", "narrative_stats",
 ]
 
 
@@ -196,8 +197,12 @@ def _to_episode(out: dict, has_evidence: bool) -> Episode:
 
 
 @functools.lru_cache(maxsize=32)
-def _compiled(engine, model, scenario, keep_beliefs: bool, batched):
-    """``batched``: False (one episode), True (vmap) or a chunk size (lax.map of vmaps)."""
+def _compiled(engine, model, scenario, keep_beliefs: bool, batched, n_devices: int = 1):
+    """``batched``: False (one episode), True (vmap) or a chunk size (lax.map of vmaps).
+
+    ``n_devices > 1`` (``lax.map`` only): the episode axis is split over that many local
+    devices with ``shard_map``, each device mapping over its share.
+    """
     fn = functools.partial(_episode_scan, engine=engine, model=model, scenario=scenario,
                            keep_beliefs=keep_beliefs)
     if batched is False:
@@ -206,7 +211,27 @@ def _compiled(engine, model, scenario, keep_beliefs: bool, batched):
         return jax.jit(jax.vmap(fn))
     # batch_size=1 maps without vmap, so lax.cond and while loops really exit early
     bs = None if int(batched) == 1 else int(batched)
-    return jax.jit(lambda k, p: jax.lax.map(lambda a: fn(*a), (k, p), batch_size=bs))
+
+    def mapped(k, p):
+        return jax.lax.map(lambda a: fn(*a), (k, p), batch_size=bs)
+
+    if n_devices == 1:
+        return jax.jit(mapped)
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",))
+    spec = PartitionSpec("episodes")
+    # check_vma=False: the per-episode loops start from unsharded constants (the carry of a
+    # while loop would otherwise need an explicit pcast); every episode is independent
+    return jax.jit(jax.shard_map(mapped, mesh=mesh, in_specs=(spec, spec), out_specs=spec,
+                                 check_vma=False))
+
+
+def default_devices() -> int:
+    """Devices :func:`run_episodes` spreads a ``lax.map`` batch over by default: every local
+    device on a CPU (``--xla_force_host_platform_device_count``, set by
+    :func:`probgrasp.jaxconfig.configure`), one on an accelerator (where ``vmap`` is the default)."""
+    return len(jax.local_devices()) if jax.default_backend() == "cpu" else 1
 
 
 @functools.lru_cache(maxsize=32)
@@ -286,7 +311,8 @@ def default_batch_size() -> int | None:
 
 
 def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
-                 keep_beliefs: bool = False, batch_size: int | None | str = "auto") -> Episode:
+                 keep_beliefs: bool = False, batch_size: int | None | str = "auto",
+                 devices: int | str = "auto") -> Episode:
     """``E`` episodes at once: ``jit(vmap)`` of the scanned episode (``engine.jittable``).
 
     Parameters
@@ -303,6 +329,12 @@ def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
         ``batch_size`` (1) is faster because stopped episodes and converged loops exit early
         (64 prior-pose paper episodes on 2 cores: 18.6 ms an episode at 1, 71 ms at 4, 93 ms
         at 16).  ``"auto"`` (default): :func:`default_batch_size`.
+    devices : int or "auto"
+        With an integer ``batch_size``: split the episodes over this many local devices
+        (``shard_map``; the batch is padded to a multiple and the padding dropped).  On the
+        2-core CPU with two host devices, two episode streams run side by side: 20 instead of
+        35 ms an episode (64 prior-pose episodes, loaded machine).  ``"auto"``:
+        :func:`default_devices`.
     """
     if not engine.jittable:
         raise ValueError(f"engine: run_episodes needs a jittable engine; {engine.name!r} is not")
@@ -315,7 +347,19 @@ def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
         raise ValueError(f"true_poses: expected shape ({e}, 3), got {true_poses.shape}")
     if batch_size == "auto":
         batch_size = default_batch_size()
-    out = _compiled(engine, model, scenario, keep_beliefs, batch_size or True)(keys, true_poses)
+    n_dev = default_devices() if devices == "auto" else int(devices)
+    if not 1 <= n_dev <= len(jax.local_devices()):
+        raise ValueError(f"devices: must be between 1 and {len(jax.local_devices())}, got {devices!r}")
+    if batch_size is None or e < 2:
+        n_dev = 1
+    n_dev = min(n_dev, e)
+    pad = (-e) % n_dev
+    if pad:  # repeat the last episode; its copies are dropped below
+        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, 0)])
+        true_poses = jnp.concatenate([true_poses, jnp.repeat(true_poses[-1:], pad, 0)])
+    out = _compiled(engine, model, scenario, keep_beliefs, batch_size or True, n_dev)(keys, true_poses)
+    if pad:
+        out = jax.tree.map(lambda a: a[:e], out)
     return _to_episode(out, _has_evidence(engine))
 
 

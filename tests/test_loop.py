@@ -141,7 +141,7 @@ class _EagerWrapper:
         return self.inner.belief(state)
 
 
-@pytest.mark.slow  # three more compilations (~2 min on a loaded 2-core machine)
+@pytest.mark.slow  # four more compilations (~2-3 min on a loaded 2-core machine)
 def test_single_episode_scan_and_eager_paths(engine, batch):
     """find_stable_grasp (scan, and eager for non-jittable engines) runs the batched step."""
     ep_batch, poses, keys = batch
@@ -157,6 +157,16 @@ def test_single_episode_scan_and_eager_paths(engine, batch):
     vm = run_episodes(keys[:2], engine, MODEL, SC, poses[:2], batch_size=None)
     np.testing.assert_allclose(vm.grasp[:, 0], ep_batch.grasp[:2, 0], atol=1e-3)
     np.testing.assert_allclose(vm.distance[:, 0], ep_batch.distance[:2, 0], atol=1e-3)
+    # one device, no shard_map (the batch above ran on every host device, padded to a multiple)
+    assert len(jax.local_devices()) == 2  # tests/conftest.py
+    one = run_episodes(keys[:3], engine, MODEL, SC, poses[:3], devices=1, keep_beliefs=True)
+    ref = _take(ep_batch._replace(beliefs=None), slice(0, 3))
+    for a, b in zip(jax.tree.leaves(one._replace(beliefs=None)), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-5)
+    np.testing.assert_allclose(one.beliefs.particles["theta0"], ep_batch.beliefs.particles["theta0"][:3],
+                               atol=1e-4)
+    with pytest.raises(ValueError, match="devices"):
+        run_episodes(keys[:2], engine, MODEL, SC, devices=3)
     n = int(eager.n_attempts)
     assert np.all(np.asarray(eager.made) == (np.arange(A) < n))
     assert bool(eager.stable) == bool(eager.p_stable[n - 1] > SC.stability.threshold)
