@@ -4,9 +4,9 @@ Runs :func:`inference.scale_study.closed_loop_study` for every engine on the pap
 once at the paper's true pose and once with true poses drawn from the prior, and writes
 ``benchmarks/closed_loop.json`` (one entry per setting, with machine, versions and wall time)
 and ``benchmarks/closed_loop.md`` (the table the README quotes).  Each finished setting is
-written at once and skipped on the next run (``--fresh`` recomputes), so an interrupted study
-resumes.  Non-jittable engines (NUTS, several seconds an update) get ``--budget-s`` seconds per
-setting and report how many episodes fitted.
+written at once and skipped on the next run (``--fresh`` recomputes the selected settings), so
+an interrupted study resumes.  Non-jittable engines (NUTS, the grid) get ``--budget-s`` seconds
+per setting and report how many episodes fitted.
 """
 
 from __future__ import annotations
@@ -52,6 +52,19 @@ def _write(results: dict) -> None:
         atomic_write_text(OUT_MD, study_table(rows) + "\n")
 
 
+def _git_commit() -> str:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
+                             text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=HERE,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="benchmarks.closed_loop", description=__doc__.split("\n")[0])
     p.add_argument("--episodes", type=int, default=1000)
@@ -60,7 +73,8 @@ def main(argv=None) -> int:
     p.add_argument("--scenario", default="paper")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget-s", type=float, default=900.0, help="per setting, non-jittable engines")
-    p.add_argument("--fresh", action="store_true", help="recompute settings already in the JSON")
+    p.add_argument("--fresh", action="store_true",
+                   help="recompute the selected settings even when they are in the JSON")
     a = p.parse_args(argv)
     engines = [e for e in a.engines.split(",") if e]
     bad = [e for e in engines if e not in ENGINE_NAMES]
@@ -69,11 +83,11 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     sc = load_scenario(a.scenario)
-    results = {} if a.fresh else _load(OUT_JSON)
+    results = _load(OUT_JSON)
     for engine in engines:
         for pose in a.poses.split(","):
             key = f"{sc.name}/{engine}/{pose}/{a.episodes}/{a.seed}"
-            if key in results:
+            if key in results and not a.fresh:
                 print(f"{key}: done ({results[key]['wall_s']:.0f} s), skipped")
                 continue
             columns = (TextColumn(f"{engine} @ {pose}"), BarColumn(),
@@ -88,6 +102,7 @@ def main(argv=None) -> int:
                                       chunk_size=50, time_budget_s=a.budget_s, progress=progress)
             r["date"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
             r["versions"] = package_versions()
+            r["git_commit"] = _git_commit()
             results[key] = r
             _write(results)
             print(f"{key}: {r['episodes_run']} episodes in {r['wall_s']:.0f} s; 2 or 3 attempts "
