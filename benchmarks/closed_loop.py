@@ -83,6 +83,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     sc = load_scenario(a.scenario)
+    commit = _git_commit()  # at the start: the code that runs is the code of this commit
     results = _load(OUT_JSON)
     for engine in engines:
         for pose in a.poses.split(","):
@@ -102,7 +103,7 @@ def main(argv=None) -> int:
                                       chunk_size=50, time_budget_s=a.budget_s, progress=progress)
             r["date"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
             r["versions"] = package_versions()
-            r["git_commit"] = _git_commit()
+            r["git_commit"] = commit
             results[key] = r
             _write(results)
             print(f"{key}: {r['episodes_run']} episodes in {r['wall_s']:.0f} s; 2 or 3 attempts "
