@@ -37,8 +37,8 @@ from numpyro import handlers
 from numpyro.distributions.transforms import biject_to
 
 from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
-from inference.particle_filter import LOG_LIK_FLOOR, prior_log_density_fn
-from models.grasp_model import GraspModel, latent_sites, log_joint_fn, log_likelihood_fn
+from inference.particle_filter import LOG_LIK_FLOOR, attempt_slice, prior_log_density_fn
+from models.grasp_model import GraspModel, latent_sites, log_likelihood_fn
 from models.observations import Observations, validate_buffer
 from models.scenario import Scenario
 
@@ -89,7 +89,6 @@ class SMCEngine:
         self.sites = latent_sites(model, scenario)
         tr = handlers.trace(handlers.seed(model.object_prior, 0)).get_trace(scenario)
         self._transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
-        self._log_joint = log_joint_fn(model, scenario)
         self._log_lik = log_likelihood_fn(model, scenario)
         self._log_prior = prior_log_density_fn(model, scenario)
         self.target_acceptance = scenario.smc.target_acceptance if kernel == "rmh" else max(
@@ -178,33 +177,26 @@ class SMCEngine:
 
     def _assimilate(self, rng_key, state: SMCState, obs: Observations):
         t = state.seen
-        upto_new = obs.upto(t + 1)
-        slots = jnp.arange(obs.capacity)
-
-        def split(z):
-            params, ljac = self.constrain(z)
-            prior, ll = self._slot_log_density(params, upto_new)
-            return prior + ljac, ll
-
-        def one_slot(s):
-            return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, s, 1, axis=0), obs)
-
         if self.kernel == "rmh":
             # gradient-free moves: the earlier attempts one slot at a time in a loop of t trips,
             # so the density costs t + 1 contact evaluations instead of a trace of the whole
             # fixed-capacity buffer (7 at capacity 6) -- the first attempt needs none
             def logprior_fn(z):
                 params, ljac = self.constrain(z)
-                ll = jax.lax.fori_loop(0, t, lambda s, acc: acc + self._log_lik(params, one_slot(s)),
-                                       jnp.zeros(()))
+                ll = jax.lax.fori_loop(
+                    0, t, lambda s, acc: acc + self._log_lik(params, attempt_slice(obs, s)), jnp.zeros(()))
                 return self._log_prior(params) + ljac + ll
         else:  # HMC differentiates the density: a fixed-length masked trace (no while loop)
+            upto_new = obs.upto(t + 1)
+            slots = jnp.arange(obs.capacity)
+
             def logprior_fn(z):
-                prior, ll = split(z)
-                return prior + jnp.sum(jnp.where(slots < t, ll, 0.0))
+                params, ljac = self.constrain(z)
+                prior, ll = self._slot_log_density(params, upto_new)
+                return prior + ljac + jnp.sum(jnp.where(slots < t, ll, 0.0))
 
         # attempt t alone: a one-slot history, so the tempered term evaluates one contact
-        obs_t = one_slot(t)
+        obs_t = attempt_slice(obs, t)
 
         def loglik_fn(z):
             ll = self._log_lik(self.constrain(z)[0], obs_t)
