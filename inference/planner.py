@@ -50,15 +50,10 @@ class PlanResult(NamedTuple):
     candidate_p: jax.Array  # (M,) P(S|G) of each candidate
 
 
-def _stability_matrix(model, scenario, particles, grasp):
-    """``P(S|G_j, O_i)`` for grasps ``(..., 3)`` and particles ``(N,)``: shape ``(..., N)``."""
-    return stability_prob_matrix(model, scenario, particles, grasp)
-
-
 def _objective(model, scenario, particles, w, grasp):
     """``sum_i w_i P(S|G, O_i)`` as one fused multiply-reduce (no ``(M, N)`` matrix in memory:
     1.4x faster than a matrix-vector product on the CPU)."""
-    return jnp.sum(_stability_matrix(model, scenario, particles, grasp) * w, -1)
+    return jnp.sum(stability_prob_matrix(model, scenario, particles, grasp) * w, -1)
 
 
 def expected_stability(model, scenario, particles: dict, log_weights, grasp):

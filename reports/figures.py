@@ -29,7 +29,8 @@ import xarray as xr  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from numpyro import handlers  # noqa: E402
 
-from models import Observations, Scenario, get_model, stability_prob_fn, stability_prob_matrix  # noqa: E402
+from inference.planner import expected_stability  # noqa: E402
+from models import Observations, Scenario, get_model, stability_prob_fn  # noqa: E402
 from reports.io import atomic_write_bytes  # noqa: E402
 
 __all__ = [
@@ -305,9 +306,11 @@ def fig4d_planner(plan, threshold: float = 0.5) -> Figure:
 
 @functools.cache
 def _expected_stability_fn(model, scenario):
+    """Eq. 4 with normalised ``weights``: the planner's :func:`inference.planner.expected_stability`."""
+
     @jax.jit
     def fn(params, weights, grasps):
-        return jnp.sum(stability_prob_matrix(model, scenario, params, grasps) * weights, -1)
+        return expected_stability(model, scenario, params, jnp.log(weights), grasps)
 
     return fn
 
