@@ -49,18 +49,35 @@ def _read_json(path: Path, required: bool):
         raise RunDirError(f"{path}: corrupt JSON ({e})") from None
 
 
-def load_run(run_dir) -> dict:
-    """Validate a run directory and read its small files: scenario, summary, comparison."""
+def _read_record(path: Path, keys) -> dict:
+    """A required JSON object holding every key of ``keys`` (RunDirError naming the file)."""
+    record = _read_json(path, True)
+    if not isinstance(record, dict):
+        raise RunDirError(f"{path}: expected a JSON object")
+    missing = [k for k in keys if k not in record]
+    if missing:
+        raise RunDirError(f"{path}: missing keys {', '.join(missing)}")
+    return record
+
+
+def _open_run_dir(run_dir) -> tuple[Path, Scenario]:
+    """The run directory (it must exist) and its ``scenario.toml``."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunDirError(f"{run_dir}: run directory does not exist")
-    scenario = _load_scenario(run_dir)
-    summary = _read_json(run_dir / "summary.json", True)
-    if not isinstance(summary, dict):
-        raise RunDirError(f"{run_dir / 'summary.json'}: expected a JSON object")
-    missing = [k for k in SUMMARY_KEYS if k not in summary]
-    if missing:
-        raise RunDirError(f"{run_dir / 'summary.json'}: missing keys {', '.join(missing)}")
+    toml_path = run_dir / "scenario.toml"
+    if not toml_path.is_file():
+        raise RunDirError(f"{toml_path}: missing")
+    try:
+        return run_dir, Scenario.from_toml(toml_path.read_text())
+    except (ScenarioError, OSError, UnicodeDecodeError) as e:
+        raise RunDirError(f"{toml_path}: corrupt scenario ({e})") from None
+
+
+def load_run(run_dir) -> dict:
+    """Validate a run directory and read its small files: scenario, summary, comparison."""
+    run_dir, scenario = _open_run_dir(run_dir)
+    summary = _read_record(run_dir / "summary.json", SUMMARY_KEYS)
     for i, a in enumerate(summary["attempts"]):
         gone = [k for k in _ATTEMPT_KEYS if k not in a]
         if gone:
@@ -273,28 +290,10 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
 # --- calibration runs -------------------------------------------------------------------------
 
 
-def _load_scenario(run_dir: Path) -> Scenario:
-    toml_path = run_dir / "scenario.toml"
-    if not toml_path.is_file():
-        raise RunDirError(f"{toml_path}: missing")
-    try:
-        return Scenario.from_toml(toml_path.read_text())
-    except (ScenarioError, OSError, UnicodeDecodeError) as e:
-        raise RunDirError(f"{toml_path}: corrupt scenario ({e})") from None
-
-
 def load_sbc_run(run_dir) -> dict:
     """Validate a calibration run directory; returns ``scenario`` and the ``sbc`` record."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise RunDirError(f"{run_dir}: run directory does not exist")
-    scenario = _load_scenario(run_dir)
-    sbc = _read_json(run_dir / "sbc.json", True)
-    if not isinstance(sbc, dict):
-        raise RunDirError(f"{run_dir / 'sbc.json'}: expected a JSON object")
-    missing = [k for k in SBC_KEYS if k not in sbc]
-    if missing:
-        raise RunDirError(f"{run_dir / 'sbc.json'}: missing keys {', '.join(missing)}")
+    run_dir, scenario = _open_run_dir(run_dir)
+    sbc = _read_record(run_dir / "sbc.json", SBC_KEYS)
     ranks = sbc["ranks"]
     if not (isinstance(ranks, list) and len(ranks) == sbc["replications"]
             and all(isinstance(r, list) and len(r) == len(sbc["sites"]) for r in ranks)):
