@@ -23,6 +23,7 @@ configure()
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn  # noqa: E402
 
+from benchmarks.timing import git_commit  # noqa: E402
 from inference.engines import ENGINE_NAMES  # noqa: E402
 from inference.scale_study import closed_loop_study, study_table  # noqa: E402
 from models import load_scenario  # noqa: E402
@@ -52,19 +53,6 @@ def _write(results: dict) -> None:
         atomic_write_text(OUT_MD, study_table(rows) + "\n")
 
 
-def _git_commit() -> str:
-    import subprocess
-
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
-                             text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=HERE,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="benchmarks.closed_loop", description=__doc__.split("\n")[0])
     p.add_argument("--episodes", type=int, default=1000)
@@ -83,7 +71,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     sc = load_scenario(a.scenario)
-    commit = _git_commit()  # at the start: the code that runs is the code of this commit
+    commit = git_commit(mark_dirty=True) or "unknown"  # at the start: the code that runs
     results = _load(OUT_JSON)
     for engine in engines:
         for pose in a.poses.split(","):

@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks import numpy_baseline as nb  # noqa: E402
 from benchmarks import particles_env  # noqa: E402
-from benchmarks.timing import Figure, compile_and_time, fit_slope, repeat, stats  # noqa: E402
+from benchmarks.timing import Figure, compile_and_time, fit_slope, git_commit, repeat, stats  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).resolve().parent / "results.json"
@@ -567,14 +567,6 @@ def _machine() -> dict:
             "load_avg_at_start": list(os.getloadavg())}
 
 
-def _git_commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                              text=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.TimeoutExpired):
-        return None
-
-
 def _fmt(v, unit=""):
     if v is None:
         return "-"
@@ -650,7 +642,7 @@ def main(argv=None) -> int:
     figs += skipped
     total = time.perf_counter() - started
     results = {
-        "date": date, "quick": args.quick, "groups": only, "git_commit": _git_commit(),
+        "date": date, "quick": args.quick, "groups": only, "git_commit": git_commit(),
         "machine": _machine(), "versions": _versions(), "wall_s": round(total, 1),
         "group_wall_s": group_time,
         "peak_rss_mib_self": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

@@ -3,12 +3,32 @@
 from __future__ import annotations
 
 import math
+import subprocess
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Figure", "stats", "repeat", "compile_and_time", "fit_slope"]
+__all__ = ["Figure", "stats", "repeat", "compile_and_time", "fit_slope", "git_commit"]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def git_commit(mark_dirty: bool = False) -> str | None:
+    """Short hash of ``HEAD`` of the checkout (``None`` when git cannot tell); with
+    ``mark_dirty``, ``+dirty`` is appended when tracked files have uncommitted changes."""
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10)
+
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        if head.returncode != 0 or not head.stdout.strip():
+            return None
+        dirty = mark_dirty and bool(git("status", "--porcelain", "--untracked-files=no").stdout.strip())
+        return head.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 @dataclass
