@@ -350,9 +350,7 @@ def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
     n_dev = default_devices() if devices == "auto" else int(devices)
     if not 1 <= n_dev <= len(jax.local_devices()):
         raise ValueError(f"devices: must be between 1 and {len(jax.local_devices())}, got {devices!r}")
-    if batch_size is None or e < 2:
-        n_dev = 1
-    n_dev = min(n_dev, e)
+    n_dev = 1 if batch_size is None else min(n_dev, e)
     pad = (-e) % n_dev
     if pad:  # repeat the last episode; its copies are dropped below
         keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, 0)])

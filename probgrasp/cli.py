@@ -113,12 +113,12 @@ def demo(
         t0 = time.perf_counter()
         generate_run_figures(stage, engine=name)
         timings["figures_s"] = time.perf_counter() - t0
-        write_json(stage / "timings.json", timings)
+        write_json(stage / "timings.json", timings)  # the report shows the phases before it
         bar.update(task, advance=1, description="report")
         t0 = time.perf_counter()
         build_report(stage)
         timings["report_s"] = time.perf_counter() - t0
-        write_json(stage / "timings.json", timings)  # the report shows the phases before it
+        write_json(stage / "timings.json", timings)
         bar.update(task, advance=1)
     _print_attempts(result["summary"])
     typer.echo(f"run directory: {out}  (report: {out / 'report.html'})")

@@ -62,7 +62,12 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> di
 
 def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: dict,
              progress=None) -> dict:
-    """Run one closed-loop episode and write the run directory contents into ``stage``."""
+    """Run one closed-loop episode and write the run directory contents into ``stage``.
+
+    Returns the summary, the episode, the model and ``episode_s`` (the episode's wall time);
+    the caller writes ``timings.json`` with the other phases (timings live beside the summary
+    so that ``summary.json`` is reproducible bit for bit).
+    """
     from reports.datatree import episode_to_datatrees
     from reports.io import atomic_write_text, save_datatree
 
@@ -77,8 +82,6 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     jax.block_until_ready(episode.p_stable)
     wall = time.perf_counter() - t0
     atomic_write_text(stage / "scenario.toml", scenario.to_toml())
-    # timings live beside the summary so that summary.json is reproducible bit for bit
-    write_json(stage / "timings.json", {"episode_s": wall})
     summary = episode_summary(episode, scenario, engine_name, seed, sites, versions)
     n = summary["n_attempts"]
     bdir = stage / "beliefs" / engine_name
