@@ -24,10 +24,10 @@ configure()
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn  # noqa: E402
 
 from benchmarks.timing import git_commit  # noqa: E402
-from inference.engines import ENGINE_NAMES  # noqa: E402
-from inference.scale_study import closed_loop_study, study_table  # noqa: E402
-from models import load_scenario  # noqa: E402
-from reports.datatree import package_versions  # noqa: E402
+from probgrasp.inference.engines import ENGINE_NAMES  # noqa: E402
+from probgrasp.inference.scale_study import closed_loop_study, study_table  # noqa: E402
+from probgrasp.models import load_scenario  # noqa: E402
+from probgrasp.reports.datatree import package_versions  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 OUT_JSON = HERE / "closed_loop.json"
@@ -45,7 +45,7 @@ def _load(path: Path) -> dict:
 
 
 def _write(results: dict) -> None:
-    from reports.io import atomic_write_text
+    from probgrasp.reports.io import atomic_write_text
 
     atomic_write_text(OUT_JSON, json.dumps(results, indent=1))
     rows = [results[k] for k in sorted(results)]

@@ -93,7 +93,7 @@ def paper_observation(scenario=None, n_attempts: int = 2, seed: int = 0) -> dict
     rows): the data every engine of the SMC/NUTS/particles comparison conditions on.
     """
     if scenario is None:
-        from models import Scenario
+        from probgrasp.models import Scenario
 
         scenario = Scenario()
     p = nb.params_from_scenario(scenario)

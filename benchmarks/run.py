@@ -66,13 +66,13 @@ def _unavailable(group, name, unit, err, target=None):
 
 
 def _scenario():
-    from models import Scenario
+    from probgrasp.models import Scenario
 
     return Scenario()
 
 
 def _observations(scenario, n_attempts):
-    from models import Observations
+    from probgrasp.models import Observations
 
     o = particles_env.paper_observation(scenario, n_attempts)
     return Observations.from_arrays(o["grasps"], o["distances"], o["touched"],
@@ -87,7 +87,7 @@ def _block(x):
 
 
 def bench_contact(cfg) -> list[Figure]:
-    from sim import contact
+    from probgrasp.sim import contact
 
     sc = _scenario()
     shape, gripper = sc.shape, sc.gripper_model
@@ -124,8 +124,8 @@ def bench_contact(cfg) -> list[Figure]:
 
 def bench_pf(cfg) -> list[Figure]:
     try:
-        from inference.particle_filter import ParticleFilterEngine
-        from models import get_model
+        from probgrasp.inference.particle_filter import ParticleFilterEngine
+        from probgrasp.models import get_model
     except ImportError as e:
         return [_unavailable("pf", "PF update", "ms", e)]
     sc = _scenario()
@@ -179,9 +179,9 @@ def bench_pf(cfg) -> list[Figure]:
 
 def bench_episode(cfg) -> list[Figure]:
     try:
-        from inference.loop import default_batch_size, find_stable_grasp, run_episodes
-        from inference.particle_filter import ParticleFilterEngine
-        from models import get_model
+        from probgrasp.inference.loop import default_batch_size, find_stable_grasp, run_episodes
+        from probgrasp.inference.particle_filter import ParticleFilterEngine
+        from probgrasp.models import get_model
     except ImportError as e:
         return [_unavailable("episode", "paper episode", "ms", e, target=("<=", 20.0))]
     sc = _scenario()
@@ -247,21 +247,21 @@ def _moments(belief):
 
 def _make_engine(name, model, sc):
     try:
-        from inference.engines import make_engine
+        from probgrasp.inference.engines import make_engine
 
         return make_engine(name, model, sc)
     except ImportError:
         pass
     if name.startswith("pf-"):
-        from inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import ParticleFilterEngine
 
         return ParticleFilterEngine(model, sc, mode=name[3:])
     if name == "smc":
-        from inference.smc import SMCEngine
+        from probgrasp.inference.smc import SMCEngine
 
         return SMCEngine(model, sc)
     if name == "nuts":
-        from inference.nuts import NUTSEngine
+        from probgrasp.inference.nuts import NUTSEngine
 
         return NUTSEngine(model, sc)
     raise ImportError(name)
@@ -282,7 +282,7 @@ def _accuracy(means, sds, ref_mean, ref_sd):
 
 
 def bench_engines(cfg) -> list[Figure]:
-    from models import get_model
+    from probgrasp.models import get_model
 
     sc = _scenario()
     model = get_model("paper")
@@ -291,7 +291,7 @@ def bench_engines(cfg) -> list[Figure]:
     # reference posterior
     t0 = time.perf_counter()
     try:
-        from inference.grid import grid_posterior
+        from probgrasp.inference.grid import grid_posterior
 
         g = grid_posterior(model, sc, obs)
         ref_mean = np.asarray([g.mean[s] for s in ("x0", "y0", "theta0")], float)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
-from models.observations import Observations
+from probgrasp.models.observations import Observations
 
 __all__ = [
     "Belief",

@@ -38,13 +38,13 @@ from jax.scipy.special import logsumexp
 from numpyro import handlers
 from scipy import stats
 
-from inference.belief import Belief, flat_particles
-from models.grasp_model import GraspModel, joint_model, latent_sites, object_from_params
-from models.grasp_model import tactile_model as gaussian_tactile_model
-from models.observations import Observations
-from models.registry import get_model
-from models.scenario import Scenario
-from sim.sensing import sense
+from probgrasp.inference.belief import Belief, flat_particles
+from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites, object_from_params
+from probgrasp.models.grasp_model import tactile_model as gaussian_tactile_model
+from probgrasp.models.observations import Observations
+from probgrasp.models.registry import get_model
+from probgrasp.models.scenario import Scenario
+from probgrasp.sim.sensing import sense
 
 __all__ = [
     "SBCResult",
@@ -239,7 +239,7 @@ def ranks_of_truth(rng_key, draws, truth):
 
 def _resolve_engine(spec, model, scenario):
     if isinstance(spec, str):
-        from inference.engines import make_engine
+        from probgrasp.inference.engines import make_engine
 
         return make_engine(spec, model, scenario)
     if hasattr(spec, "init") and hasattr(spec, "update") and hasattr(spec, "belief"):

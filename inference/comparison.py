@@ -38,12 +38,12 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro import handlers
 
-from inference.belief import Belief, belief_summary, flat_particles
-from inference.engines import make_engine
-from models.grasp_model import PAPER_MODEL, ObjectState, latent_sites
-from models.observations import Observations
-from models.registry import get_model
-from models.scenario import Scenario, load_scenario
+from probgrasp.inference.belief import Belief, belief_summary, flat_particles
+from probgrasp.inference.engines import make_engine
+from probgrasp.models.grasp_model import PAPER_MODEL, ObjectState, latent_sites
+from probgrasp.models.observations import Observations
+from probgrasp.models.registry import get_model
+from probgrasp.models.scenario import Scenario, load_scenario
 
 __all__ = [
     "DEFAULT_OFFLINE_GRASPS", "offline_sequence", "compare_offline", "compare_closed_loop",
@@ -79,7 +79,7 @@ def offline_sequence(scenario: Scenario, rng_key) -> Observations:
     cap = max(scenario.loop.max_attempts, len(grasps))
     obs = Observations.empty(cap)
     pose = jnp.asarray(scenario.object.true_pose)
-    from sim import sense
+    from probgrasp.sim import sense
 
     for t, g in enumerate(grasps):
         g = jnp.asarray(g, pose.dtype)
@@ -257,7 +257,7 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
     has_grid = tuple(sites) == ("x0", "y0", "theta0")
     for t in range(1, n_att + 1):
         if has_grid:
-            from inference.grid import grid_posterior
+            from probgrasp.inference.grid import grid_posterior
 
             t0 = time.perf_counter()
             refs[t] = grid_posterior(model, scenario, obs.upto(t))
@@ -360,7 +360,7 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
     ``P(S) > threshold``), ``share_truly_stable`` (ground truth of the final grasp),
     ``final_pose_error`` per site (mean absolute), ``wall_s``.
     """
-    from inference.loop import find_stable_grasp, run_episodes
+    from probgrasp.inference.loop import find_stable_grasp, run_episodes
 
     scenario, model = _scenario_and_model(scenario)
     overrides = engine_overrides or {}

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from models.grasp_model import GraspModel
-from models.scenario import Scenario
+from probgrasp.models.grasp_model import GraspModel
+from probgrasp.models.scenario import Scenario
 
 __all__ = ["ENGINE_NAMES", "make_engine"]
 
@@ -17,19 +17,19 @@ def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
     ``chains=2`` ...).  Imports are lazy so that a missing optional engine cannot break the others.
     """
     if name in ("pf-paper", "pf-bayes"):
-        from inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import ParticleFilterEngine
 
         return ParticleFilterEngine(model, scenario, mode=name.removeprefix("pf-"), **overrides)
     if name == "smc":
-        from inference.smc import SMCEngine
+        from probgrasp.inference.smc import SMCEngine
 
         return SMCEngine(model, scenario, **overrides)
     if name == "nuts":
-        from inference.nuts import NUTSEngine
+        from probgrasp.inference.nuts import NUTSEngine
 
         return NUTSEngine(model, scenario, **overrides)
     if name == "grid":
-        from inference.grid import GridEngine
+        from probgrasp.inference.grid import GridEngine
 
         return GridEngine(model, scenario, **overrides)
     raise ValueError(f"engine: unknown engine {name!r}; available: {', '.join(ENGINE_NAMES)}")

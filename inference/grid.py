@@ -42,10 +42,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from inference.belief import Belief
-from models.grasp_model import GraspModel, latent_sites, log_joint_fn
-from models.observations import Observations
-from models.scenario import Scenario
+from probgrasp.inference.belief import Belief
+from probgrasp.models.grasp_model import GraspModel, latent_sites, log_joint_fn
+from probgrasp.models.observations import Observations
+from probgrasp.models.scenario import Scenario
 
 __all__ = ["GridPosterior", "grid_posterior", "GridEngine", "GRID_SITES"]
 

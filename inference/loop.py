@@ -23,11 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import sim
-from inference.belief import Belief, belief_summary, flat_particles
-from inference.planner import PlanResult, expected_stability, plan_relative_motion
-from models import latent_sites
-from models.observations import Observations
+from probgrasp import sim
+from probgrasp.inference.belief import Belief, belief_summary, flat_particles
+from probgrasp.inference.planner import PlanResult, expected_stability, plan_relative_motion
+from probgrasp.models import latent_sites
+from probgrasp.models.observations import Observations
 
 __all__ = [
     "Episode", "find_stable_grasp", "run_episodes", "default_batch_size", "default_devices",

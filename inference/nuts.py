@@ -40,10 +40,10 @@ from numpyro.infer import MCMC, NUTS, Predictive, init_to_sample
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import initialize_model
 
-from inference.belief import Belief
-from models.grasp_model import GraspModel, joint_model, latent_sites
-from models.observations import Observations
-from models.scenario import Scenario
+from probgrasp.inference.belief import Belief
+from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites
+from probgrasp.models.observations import Observations
+from probgrasp.models.scenario import Scenario
 
 __all__ = ["NUTSEngine", "NUTSState", "EXTRA_FIELDS", "RHAT_MAX"]
 

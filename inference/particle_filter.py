@@ -59,10 +59,10 @@ from jax.scipy.special import logsumexp
 from numpyro.infer import Predictive
 from numpyro.infer.util import log_density
 
-from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
-from inference.resampling import get_resampler
-from models import latent_sites, log_likelihood_fn
-from models.observations import Observations, validate_buffer
+from probgrasp.inference.belief import Belief, ess_from_log_weights, normalise_log_weights
+from probgrasp.inference.resampling import get_resampler
+from probgrasp.models import latent_sites, log_likelihood_fn
+from probgrasp.models.observations import Observations, validate_buffer
 
 __all__ = [
     "PFState",

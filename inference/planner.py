@@ -23,9 +23,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from inference.belief import normalise_log_weights
-from inference.resampling import get_resampler
-from models import stability_prob_matrix
+from probgrasp.inference.belief import normalise_log_weights
+from probgrasp.inference.resampling import get_resampler
+from probgrasp.models import stability_prob_matrix
 
 __all__ = [
     "PlanResult",

@@ -23,9 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro import handlers
 
-from models.grasp_model import POSE_SITES
-from models.registry import get_model
-from models.scenario import Scenario
+from probgrasp.models.grasp_model import POSE_SITES
+from probgrasp.models.registry import get_model
+from probgrasp.models.scenario import Scenario
 
 __all__ = ["closed_loop_study", "summarise_episodes", "study_table", "PAPER_CLAIM"]
 
@@ -72,8 +72,8 @@ def closed_loop_study(engine_name, scenario: Scenario, *, episodes: int = 1000, 
         ``episodes_run`` says how many were run.
     progress : callable ``(done, total)``, optional
     """
-    from inference.calibration import _resolve_engine
-    from inference.loop import find_stable_grasp, run_episodes
+    from probgrasp.inference.calibration import _resolve_engine
+    from probgrasp.inference.loop import find_stable_grasp, run_episodes
 
     model = get_model(model or scenario.model) if not hasattr(model, "object_prior") else model
     if not (isinstance(episodes, int) and episodes >= 1):

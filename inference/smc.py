@@ -36,11 +36,11 @@ from jax.scipy.special import logsumexp
 from numpyro import handlers
 from numpyro.distributions.transforms import biject_to
 
-from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
-from inference.particle_filter import LOG_LIK_FLOOR, attempt_slice, prior_log_density_fn
-from models.grasp_model import GraspModel, latent_sites, log_likelihood_fn
-from models.observations import Observations, validate_buffer
-from models.scenario import Scenario
+from probgrasp.inference.belief import Belief, ess_from_log_weights, normalise_log_weights
+from probgrasp.inference.particle_filter import LOG_LIK_FLOOR, attempt_slice, prior_log_density_fn
+from probgrasp.models.grasp_model import GraspModel, latent_sites, log_likelihood_fn
+from probgrasp.models.observations import Observations, validate_buffer
+from probgrasp.models.scenario import Scenario
 
 __all__ = ["SMCEngine", "SMCState", "SMCInfo", "MAX_TEMPERING_STEPS"]
 
@@ -120,7 +120,7 @@ class SMCEngine:
         0), but every term is computed once: the prior/likelihood split of the tempering needs
         both pieces at every move.
         """
-        from models.grasp_model import joint_model
+        from probgrasp.models.grasp_model import joint_model
 
         cap = obs.capacity
         seeded = handlers.substitute(handlers.seed(joint_model, 0), data=params)

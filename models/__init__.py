@@ -1,6 +1,6 @@
 """Declarative NumPyro models of the paper's Section III: prior, P(T|G,O), P(S|G,O)."""
 
-from models.grasp_model import (
+from probgrasp.models.grasp_model import (
     PAPER_MODEL,
     GraspModel,
     ObjectState,
@@ -20,10 +20,10 @@ from models.grasp_model import (
     tactile_model,
     touch_and_distance,
 )
-from models.observations import MeasurementError, Observations
-from models.predictive import posterior_predictive, prior_predictive
-from models.registry import available_models, get_model, register
-from models.scenario import Scenario, ScenarioError, load_scenario
+from probgrasp.models.observations import MeasurementError, Observations
+from probgrasp.models.predictive import posterior_predictive, prior_predictive
+from probgrasp.models.registry import available_models, get_model, register
+from probgrasp.models.scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = [
     "PAPER_MODEL", "GraspModel", "ObjectState", "joint_model", "latent_sites", "likelihood_model",

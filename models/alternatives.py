@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from models.grasp_model import PAPER_MODEL, ObjectState, object_prior, touch_and_distance
-from models.scenario import Scenario
-from sim.geometry import relative_pose
-from sim.shapes import Rectangle
+from probgrasp.models.grasp_model import PAPER_MODEL, ObjectState, object_prior, touch_and_distance
+from probgrasp.models.scenario import Scenario
+from probgrasp.sim.geometry import relative_pose
+from probgrasp.sim.shapes import Rectangle
 
 __all__ = [
     "student_t_tactile_model",

@@ -32,10 +32,10 @@ import numpyro.distributions as dist
 from numpyro import handlers
 from numpyro.infer.util import log_density
 
-from models.observations import Observations
-from models.scenario import Scenario
-from sim.contact import contact
-from sim.geometry import relative_pose
+from probgrasp.models.observations import Observations
+from probgrasp.models.scenario import Scenario
+from probgrasp.sim.contact import contact
+from probgrasp.sim.geometry import relative_pose
 
 __all__ = [
     "ObjectState",

@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import Predictive
 
-from models.grasp_model import GraspModel, joint_model, latent_sites
-from models.observations import Observations
-from models.scenario import Scenario
+from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites
+from probgrasp.models.observations import Observations
+from probgrasp.models.scenario import Scenario
 
 __all__ = ["prior_predictive", "posterior_predictive", "PREDICTIVE_SITES"]
 

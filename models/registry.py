@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from models.alternatives import LOGISTIC_PLATEAU_MODEL, STUDENT_T_MODEL, UNKNOWN_SIZE_MODEL
-from models.grasp_model import PAPER_MODEL, GraspModel
+from probgrasp.models.alternatives import LOGISTIC_PLATEAU_MODEL, STUDENT_T_MODEL, UNKNOWN_SIZE_MODEL
+from probgrasp.models.grasp_model import PAPER_MODEL, GraspModel
 
 __all__ = ["register", "get_model", "available_models"]
 

@@ -188,13 +188,13 @@ class Scenario:
         if self.object.shape == "polygon":
             if len(self.object.vertices) < 3:
                 raise ScenarioError("object.vertices: a polygon needs at least 3 vertices")
-            from sim.shapes import ConvexPolygon
+            from probgrasp.sim.shapes import ConvexPolygon
 
             try:
                 ConvexPolygon(self.object.vertices)
             except ValueError as e:
                 raise ScenarioError(f"object.vertices: {str(e).split(': ', 1)[-1]}") from None
-        from models.registry import available_models
+        from probgrasp.models.registry import available_models
 
         if self.model not in available_models():
             raise ScenarioError(
@@ -208,7 +208,7 @@ class Scenario:
     @property
     def shape(self):
         """The ``sim`` shape object of this scenario."""
-        from sim.shapes import ConvexPolygon, Rectangle
+        from probgrasp.sim.shapes import ConvexPolygon, Rectangle
 
         if self.object.shape == "polygon":
             return ConvexPolygon(self.object.vertices)
@@ -216,7 +216,7 @@ class Scenario:
 
     @property
     def gripper_model(self):
-        from sim.shapes import ParallelJawGripper
+        from probgrasp.sim.shapes import ParallelJawGripper
 
         return ParallelJawGripper(self.gripper.finger_width, self.gripper.max_opening)
 

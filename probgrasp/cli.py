@@ -39,13 +39,13 @@ def _setup_jax():
 
 
 def _versions() -> dict:
-    from reports.datatree import package_versions
+    from probgrasp.reports.datatree import package_versions
 
     return package_versions()
 
 
 def _load(scenario: str, *, seed=None, particles=None, model=None):
-    from models import ScenarioError, load_scenario
+    from probgrasp.models import ScenarioError, load_scenario
 
     sc = load_scenario(scenario)
     changes = {}
@@ -66,7 +66,7 @@ def _load(scenario: str, *, seed=None, particles=None, model=None):
 
 
 def _engine_names(text: str) -> list[str]:
-    from inference.engines import ENGINE_NAMES
+    from probgrasp.inference.engines import ENGINE_NAMES
 
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
@@ -101,8 +101,8 @@ def demo(
     check_destination(out, force=force)
     (name,) = _engine_names(engine)
     from probgrasp.demo import run_demo
-    from reports.figures import generate_run_figures
-    from reports.html import build_report
+    from probgrasp.reports.figures import generate_run_figures
+    from probgrasp.reports.html import build_report
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
@@ -143,7 +143,7 @@ def compare(
 
     sc = _load(scenario, seed=seed, particles=particles)
     names = _engine_names(engines)
-    from models import get_model, latent_sites
+    from probgrasp.models import get_model, latent_sites
 
     if "grid" in names and len(latent_sites(get_model(sc.model), sc)) > 3:
         raise CLIError(f"--engines: the grid engine supports pose-only models; model {sc.model!r} "
@@ -196,8 +196,8 @@ def calibrate(
     check_destination(out, force=force)
     import jax
 
-    from inference.calibration import DEFAULT_GRASPS, plot_sbc, run_sbc
-    from models import get_model
+    from probgrasp.inference.calibration import DEFAULT_GRASPS, plot_sbc, run_sbc
+    from probgrasp.models import get_model
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"SBC {name} on {sc.name}", total=replications)
@@ -209,8 +209,8 @@ def calibrate(
                          grasps=DEFAULT_GRASPS["one" if attempts == 1 else "two"],
                          rng_key=jax.random.key(sc.seed), progress=progress)
         (stage / "scenario.toml").write_text(sc.to_toml())
-        from reports.datatree import package_versions
-        from reports.html import build_sbc_report
+        from probgrasp.reports.datatree import package_versions
+        from probgrasp.reports.html import build_sbc_report
 
         write_json(stage / "sbc.json", {**result.to_dict(), "versions": package_versions()})
         (stage / "figures").mkdir()
@@ -261,7 +261,7 @@ def report(run_dir: Path = typer.Argument(help="a run directory written by demo/
     """Rebuild report.html and report.md from a saved run directory alone."""
     if not run_dir.is_dir():
         raise CLIError(f"RUN_DIR: {run_dir} is not a directory")
-    from reports.html import build_report
+    from probgrasp.reports.html import build_report
 
     html, md = build_report(run_dir)
     typer.echo(f"wrote {html} and {md}")
@@ -270,8 +270,8 @@ def report(run_dir: Path = typer.Argument(help="a run directory written by demo/
 @app.command()
 def scenarios():
     """List the shipped scenarios and the registered grasp models."""
-    from models import available_models, load_scenario
-    from models.scenario import builtin_scenarios
+    from probgrasp.models import available_models, load_scenario
+    from probgrasp.models.scenario import builtin_scenarios
 
     for name in builtin_scenarios():
         typer.echo(f"{name:18s} {load_scenario(name).description}")
@@ -279,12 +279,12 @@ def scenarios():
 
 
 def _known_errors():
-    from models import MeasurementError, ScenarioError
+    from probgrasp.models import MeasurementError, ScenarioError
     from probgrasp.rundir import RunDirError
 
     errs = [CLIError, ScenarioError, MeasurementError, RunDirError]
     try:
-        from reports.html import RunDirError as ReportRunDirError
+        from probgrasp.reports.html import RunDirError as ReportRunDirError
 
         errs.append(ReportRunDirError)
     except ImportError:  # pragma: no cover

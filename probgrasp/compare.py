@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from models import Scenario, get_model, latent_sites
+from probgrasp.models import Scenario, get_model, latent_sites
 from probgrasp.rundir import RunDirError, read_json, write_json
 
 __all__ = ["run_compare", "comparison_table"]
@@ -41,8 +41,8 @@ def _prepare(out: Path, scenario: Scenario, *, force: bool, resume: bool) -> Non
 
 
 def _save_beliefs(out, name, scenario, model, beliefs, seed):
-    from reports.datatree import belief_to_datatree
-    from reports.io import save_datatree
+    from probgrasp.reports.datatree import belief_to_datatree
+    from probgrasp.reports.io import save_datatree
 
     bdir = out / "beliefs" / name
     bdir.mkdir(parents=True, exist_ok=True)
@@ -54,7 +54,7 @@ def _save_beliefs(out, name, scenario, model, beliefs, seed):
 
 
 def _offline_unit(out, scenario, model, name, replicates, progress):
-    from inference.comparison import compare_offline
+    from probgrasp.inference.comparison import compare_offline
 
     beliefs = {}
 
@@ -69,7 +69,7 @@ def _offline_unit(out, scenario, model, name, replicates, progress):
 
 
 def _closed_unit(scenario, name, seeds, progress):
-    from inference.comparison import compare_closed_loop
+    from probgrasp.inference.comparison import compare_closed_loop
 
     return compare_closed_loop(scenario, [name], seeds=tuple(range(scenario.seed, scenario.seed + seeds)),
                                progress=progress)
@@ -77,7 +77,7 @@ def _closed_unit(scenario, name, seeds, progress):
 
 def _summary(scenario, model, records, versions) -> dict:
     """A ``summary.json`` for the report: the offline sequence with the grid's belief."""
-    from inference.comparison import offline_sequence
+    from probgrasp.inference.comparison import offline_sequence
 
     sites = list(latent_sites(model, scenario))
     obs = offline_sequence(scenario, jax.random.fold_in(jax.random.key(scenario.seed), 0))
@@ -90,7 +90,7 @@ def _summary(scenario, model, records, versions) -> dict:
                 return r["value"]
         return None
 
-    from sim import grasp_outcome, stability_tolerance
+    from probgrasp.sim import grasp_outcome, stability_tolerance
 
     truth = np.asarray(grasp_outcome(
         scenario.shape, scenario.gripper_model, obs.grasp[:n], np.asarray(scenario.object.true_pose),
@@ -210,8 +210,8 @@ def _fmt(v):
 def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicates: int,
                 force: bool, resume: bool, progress=None, versions=None):
     """Run (or resume) the comparison into ``out``; returns the printed table."""
-    from reports.figures import generate_run_figures
-    from reports.html import build_report
+    from probgrasp.reports.figures import generate_run_figures
+    from probgrasp.reports.html import build_report
 
     out = Path(out)
     model = get_model(scenario.model)
@@ -232,7 +232,7 @@ def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicate
         write_json(path, recs)
         records += recs
     write_json(out / "comparison.json", records)
-    from reports.io import atomic_write_text
+    from probgrasp.reports.io import atomic_write_text
 
     atomic_write_text(out / "comparison.md", comparison_markdown(records))
     write_json(out / "summary.json", _summary(scenario, model, records, versions or {}))

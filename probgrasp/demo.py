@@ -8,9 +8,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from inference.engines import make_engine
-from inference.loop import find_stable_grasp
-from models import get_model, latent_sites
+from probgrasp.inference.engines import make_engine
+from probgrasp.inference.loop import find_stable_grasp
+from probgrasp.models import get_model, latent_sites
 from probgrasp.rundir import write_json
 
 __all__ = ["run_demo", "episode_summary"]
@@ -68,8 +68,8 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     the caller writes ``timings.json`` with the other phases (timings live beside the summary
     so that ``summary.json`` is reproducible bit for bit).
     """
-    from reports.datatree import episode_to_datatrees
-    from reports.io import atomic_write_text, save_datatree
+    from probgrasp.reports.datatree import episode_to_datatrees
+    from probgrasp.reports.io import atomic_write_text, save_datatree
 
     model = get_model(scenario.model)
     sites = latent_sites(model, scenario)

@@ -59,7 +59,7 @@ def staged_run_dir(out: Path, *, force: bool):
 
 def write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file, then rename); NaN/inf are refused, not written."""
-    from reports.io import atomic_write_text
+    from probgrasp.reports.io import atomic_write_text
 
     atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 

@@ -37,9 +37,9 @@ import xarray as xr
 from numpyro.infer import Predictive
 from numpyro.infer.util import log_likelihood as numpyro_log_likelihood
 
-from inference.belief import Belief, ess_from_log_weights, normalise_log_weights
-from models import Observations, Scenario, get_model, joint_model, latent_sites
-from models.predictive import posterior_predictive
+from probgrasp.inference.belief import Belief, ess_from_log_weights, normalise_log_weights
+from probgrasp.models import Observations, Scenario, get_model, joint_model, latent_sites
+from probgrasp.models.predictive import posterior_predictive
 
 __all__ = [
     "belief_to_datatree",

@@ -157,7 +157,7 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
 
 def diagnose_run(run_dir) -> list[DiagnosticsResult]:
     """:func:`diagnose` for every ``beliefs/<engine>/attempt-<t>.nc`` of a run directory."""
-    from reports.io import load_datatree
+    from probgrasp.reports.io import load_datatree
 
     out = []
     for path in sorted(Path(run_dir, "beliefs").glob("*/attempt-*.nc"), key=_belief_key):

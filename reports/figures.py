@@ -29,9 +29,9 @@ import xarray as xr  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from numpyro import handlers  # noqa: E402
 
-from inference.planner import expected_stability  # noqa: E402
-from models import Observations, Scenario, get_model, stability_prob_fn  # noqa: E402
-from reports.io import atomic_write_bytes  # noqa: E402
+from probgrasp.inference.planner import expected_stability  # noqa: E402
+from probgrasp.models import Observations, Scenario, get_model, stability_prob_fn  # noqa: E402
+from probgrasp.reports.io import atomic_write_bytes  # noqa: E402
 
 __all__ = [
     "CAPTIONS",
@@ -543,7 +543,7 @@ def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = Fa
     """
     import json
 
-    from reports.io import load_datatree
+    from probgrasp.reports.io import load_datatree
 
     run_dir = Path(run_dir)
     fig_dir = run_dir / "figures"

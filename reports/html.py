@@ -20,9 +20,9 @@ from pathlib import Path
 
 import jinja2
 
-from models import Scenario, ScenarioError
-from reports import diagnostics as diag
-from reports.io import atomic_write_text
+from probgrasp.models import Scenario, ScenarioError
+from probgrasp.reports import diagnostics as diag
+from probgrasp.reports.io import atomic_write_text
 
 __all__ = ["RunDirError", "build_report", "build_sbc_report", "load_run", "SUMMARY_KEYS", "SBC_KEYS"]
 
@@ -248,7 +248,7 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     Returns ``(html_path, md_path)``; raises :class:`RunDirError` when the run directory is
     missing a file or one is corrupt.
     """
-    from reports.figures import generate_run_figures
+    from probgrasp.reports.figures import generate_run_figures
 
     if (Path(run_dir) / "sbc.json").is_file() and not (Path(run_dir) / "summary.json").exists():
         return build_sbc_report(run_dir, force_figures=force_figures)
@@ -308,7 +308,7 @@ def build_sbc_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Pat
     set-up, and the rank figure ``figures/sbc.png`` (made from ``sbc.json`` when missing or
     when ``force_figures``) embedded as a data URI.
     """
-    from inference.calibration import plot_sbc
+    from probgrasp.inference.calibration import plot_sbc
 
     run = load_sbc_run(run_dir)
     run_dir, r, sc = run["run_dir"], run["sbc"], run["scenario"]

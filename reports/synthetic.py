@@ -18,12 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import MCMC, NUTS, Predictive
 
-from inference.belief import Belief, belief_summary, normalise_log_weights
-from models import Observations, Scenario, get_model, joint_model, log_joint_fn
-from reports.datatree import belief_to_datatree, package_versions
-from reports.figures import _expected_stability_fn
-from reports.io import atomic_write_text, save_datatree
-from sim import grasp_outcome, sense, stability_tolerance
+from probgrasp.inference.belief import Belief, belief_summary, normalise_log_weights
+from probgrasp.models import Observations, Scenario, get_model, joint_model, log_joint_fn
+from probgrasp.reports.datatree import belief_to_datatree, package_versions
+from probgrasp.reports.figures import _expected_stability_fn
+from probgrasp.reports.io import atomic_write_text, save_datatree
+from probgrasp.sim import grasp_outcome, sense, stability_tolerance
 
 __all__ = ["FakePlan", "importance_belief", "nuts_belief", "make_synthetic_run"]
 

@@ -1,7 +1,7 @@
 """The 2D world of the paper's Section IV, in pure JAX."""
 
-from sim.contact import Contact, contact, contact_distances, long_side_distances
-from sim.geometry import (
+from probgrasp.sim.contact import Contact, contact, contact_distances, long_side_distances
+from probgrasp.sim.geometry import (
     compose,
     inverse,
     relative_pose,
@@ -10,8 +10,8 @@ from sim.geometry import (
     wrap_deg,
     wrap_half_turn,
 )
-from sim.sensing import grasp_outcome, sense, stability_tolerance
-from sim.shapes import ConvexPolygon, ParallelJawGripper, Rectangle
+from probgrasp.sim.sensing import grasp_outcome, sense, stability_tolerance
+from probgrasp.sim.shapes import ConvexPolygon, ParallelJawGripper, Rectangle
 
 __all__ = [
     "Contact", "contact", "contact_distances", "long_side_distances", "compose", "inverse",

@@ -1,4 +1,4 @@
-"""Throughput of :func:`sim.contact` (issue #6): ``python -m sim.bench_contact [--n 4000000]``.
+"""Throughput of :func:`sim.contact` (issue #6): ``python -m probgrasp.sim.bench_contact [--n 4000000]``.
 
 A developer tool, not part of the package API (the benchmark suite is ``benchmarks/``).  Times
 ``jit(contact)`` over ``n`` object poses with one grasp, float32, ``block_until_ready``, and
@@ -33,8 +33,8 @@ def main(argv=None):
     import jax
     import jax.numpy as jnp
 
-    from sim.contact import contact
-    from sim.shapes import ConvexPolygon, ParallelJawGripper, Rectangle
+    from probgrasp.sim.contact import contact
+    from probgrasp.sim.shapes import ConvexPolygon, ParallelJawGripper, Rectangle
 
     n = args.n
     rng = np.random.default_rng(0)
@@ -52,7 +52,7 @@ def main(argv=None):
         rows.append((name, wall, cpu, best))
     try:
         from benchmarks import numpy_baseline as nb
-        from models import Scenario
+        from probgrasp.models import Scenario
 
         params = nb.params_from_scenario(Scenario())
         m = min(n, 1_000_000)

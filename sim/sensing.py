@@ -7,8 +7,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from sim.contact import contact
-from sim.geometry import relative_pose
+from probgrasp.sim.contact import contact
+from probgrasp.sim.geometry import relative_pose
 
 __all__ = ["sense", "grasp_outcome", "stability_tolerance"]
 

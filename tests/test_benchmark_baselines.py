@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from benchmarks import numpy_baseline as nb
-from models import Observations, Scenario, get_model, log_joint_fn
-from sim import contact
+from probgrasp.models import Observations, Scenario, get_model, log_joint_fn
+from probgrasp.sim import contact
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from inference.belief import Belief
-from inference.calibration import (
+from probgrasp.inference.belief import Belief
+from probgrasp.inference.calibration import (
     DEFAULT_GRASPS,
     MiscalibratedEngine,
     SBCResult,
@@ -25,7 +25,7 @@ from inference.calibration import (
     sbc_records,
     simulate_dataset,
 )
-from models import Scenario, get_model
+from probgrasp.models import Scenario, get_model
 
 MODEL = get_model("paper")
 # SMC's SBC runs only in the slow tests, at the paper's N = 2000 and R = 500 (one and two
@@ -111,7 +111,7 @@ def test_sim_and_model_simulators_agree():
 def pf_bayes():
     # the paper's N = 2000: at N = 500 SBC with R = 200 *does* see the Monte Carlo error of the
     # resample-move filter in x0/y0 (measured p = 0.007/0.04, 0.002/0.004 at two seeds)
-    from inference.particle_filter import ParticleFilterEngine
+    from probgrasp.inference.particle_filter import ParticleFilterEngine
 
     return ParticleFilterEngine(MODEL, Scenario(), mode="bayes")
 
@@ -172,9 +172,9 @@ def test_sbc_has_power_against_an_overconfident_belief(prior_engine):
 def test_engines_are_calibrated_at_paper_size(engine, attempts):
     sc = Scenario()  # the paper's N = 2000
     if engine == "smc":
-        e = pytest.importorskip("inference.smc").SMCEngine(MODEL, sc)
+        e = pytest.importorskip("probgrasp.inference.smc").SMCEngine(MODEL, sc)
     else:
-        from inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import ParticleFilterEngine
 
         e = ParticleFilterEngine(MODEL, sc, mode="bayes")
     res = run_sbc(e, MODEL, sc, replications=500, num_draws=L, grasps=DEFAULT_GRASPS[attempts],
@@ -203,7 +203,7 @@ def test_bad_arguments_are_named():
 def test_closed_loop_summary_counts_hand_built_episodes():
     # closed-loop study summary (inference.scale_study) on four hand-built episodes, A = 6:
     # stable after 2 (truly), stable after 3 (falsely), never stable (cap), stable after 1 (truly)
-    from inference.scale_study import summarise_episodes
+    from probgrasp.inference.scale_study import summarise_episodes
 
     a = SCENARIO.loop.max_attempts
     n = np.array([2, 3, a, 1])
@@ -229,7 +229,7 @@ def test_closed_loop_summary_counts_hand_built_episodes():
 def test_calibration_run_directory_gets_its_own_report(sbc_pf_bayes, tmp_path):
     """``probgrasp report`` on a calibrate run directory: verdicts, set-up, embedded figure."""
     from probgrasp.cli import main
-    from reports.html import RunDirError, build_report
+    from probgrasp.reports.html import RunDirError, build_report
 
     run = tmp_path / "calibrate"
     run.mkdir()

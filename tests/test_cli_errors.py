@@ -10,8 +10,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from models import Scenario
 from probgrasp.cli import main
+from probgrasp.models import Scenario
 
 _capsys = None
 

@@ -4,15 +4,15 @@ import jax
 import numpy as np
 import pytest
 
-from inference.comparison import (
+from probgrasp.inference.comparison import (
     DEFAULT_OFFLINE_GRASPS,
     compare_closed_loop,
     compare_offline,
     energy_distance,
     offline_sequence,
 )
-from inference.engines import ENGINE_NAMES, make_engine
-from models import Scenario, get_model, load_scenario
+from probgrasp.inference.engines import ENGINE_NAMES, make_engine
+from probgrasp.models import Scenario, get_model, load_scenario
 
 SMALL = {"smc.n_particles": 300, "nuts.warmup": 150, "nuts.samples": 150, "nuts.chains": 2,
          "filter.n_particles": 300}

@@ -33,8 +33,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim import ConvexPolygon, ParallelJawGripper, Rectangle, contact, long_side_distances
-from sim.contact import raw_distances
+from probgrasp.sim import ConvexPolygon, ParallelJawGripper, Rectangle, contact, long_side_distances
+from probgrasp.sim.contact import raw_distances
 
 SPACING = 0.004
 DS = 1e-4
@@ -254,7 +254,7 @@ def _unambiguous(name, grasp, pose, raw):
 @settings(max_examples=60, deadline=None)
 @given(shape_name, pose3, pose3, pose3)
 def test_invariant_under_common_rigid_motion(name, grasp, pose, motion):
-    from sim.geometry import compose
+    from probgrasp.sim.geometry import compose
 
     g, p, m = (jnp.asarray(x, jnp.float32) for x in (grasp, pose, motion))
     a = _JIT_C[name](g, p)
@@ -356,7 +356,7 @@ _X64_SCRIPT = textwrap.dedent(
     """
     import sys, numpy as np, jax, jax.numpy as jnp
     assert jax.config.jax_enable_x64
-    from sim import contact, Rectangle, ConvexPolygon, ParallelJawGripper
+    from probgrasp.sim import contact, Rectangle, ConvexPolygon, ParallelJawGripper
     d = np.load(sys.argv[1])
     g, p = jnp.asarray(d["grasp"]), jnp.asarray(d["pose"])
     assert g.dtype == jnp.float64

@@ -24,9 +24,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from jax.scipy.special import logsumexp
 
-from inference.belief import ess_from_log_weights, flat_particles
-from models import Observations, Scenario, get_model, log_joint_fn
-from sim import contact
+from probgrasp.inference.belief import ess_from_log_weights, flat_particles
+from probgrasp.models import Observations, Scenario, get_model, log_joint_fn
+from probgrasp.sim import contact
 
 MODEL = get_model("paper")
 N = 128  # small populations: invariants, not accuracy
@@ -40,16 +40,16 @@ FAST = {"max_examples": 5, "deadline": None, "derandomize": True, "database": No
 
 def _make(name, scenario):
     if name.startswith("pf-"):
-        from inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import ParticleFilterEngine
 
         return ParticleFilterEngine(MODEL, scenario, mode=name[3:])
     if name == "smc":
-        return pytest.importorskip("inference.smc").SMCEngine(MODEL, scenario)
+        return pytest.importorskip("probgrasp.inference.smc").SMCEngine(MODEL, scenario)
     if name == "nuts":
-        return pytest.importorskip("inference.nuts").NUTSEngine(MODEL, scenario, chains=2, warmup=60,
+        return pytest.importorskip("probgrasp.inference.nuts").NUTSEngine(MODEL, scenario, chains=2, warmup=60,
                                                                 samples=60)
     if name == "grid":
-        return pytest.importorskip("inference.grid").GridEngine(MODEL, scenario, n_samples=N)
+        return pytest.importorskip("probgrasp.inference.grid").GridEngine(MODEL, scenario, n_samples=N)
     raise ValueError(name)
 
 
@@ -146,7 +146,7 @@ def _run_sequence(name, engine, update, seq, key, check_flags, scenario=SCENARIO
 
 
 def test_floor_matches_the_particle_filter():
-    from inference.particle_filter import LOG_LIK_FLOOR
+    from probgrasp.inference.particle_filter import LOG_LIK_FLOOR
 
     assert LOG_LIK_FLOOR == FLOOR
 
@@ -172,7 +172,7 @@ def scenarios(draw):
 
 
 def _scenario_example(name, scenario, grasps, seed):
-    from sim import sense
+    from probgrasp.sim import sense
 
     engine = _make(name, scenario)
     update = jax.jit(engine.update) if engine.jittable else engine.update

@@ -6,7 +6,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.geometry import compose, inverse, relative_pose, rotation, transform_points, wrap_deg, wrap_half_turn
+from probgrasp.sim.geometry import (
+    compose,
+    inverse,
+    relative_pose,
+    rotation,
+    transform_points,
+    wrap_deg,
+    wrap_half_turn,
+)
 
 # float32 arithmetic on coordinates up to ~10 and angles up to 360 deg: 1e-4 absolute is
 # ~100 ulps at that scale, far below any geometric error we care about.

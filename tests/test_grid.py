@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
-from inference.grid import GridEngine, grid_posterior
-from models import Observations, Scenario, get_model, load_scenario
-from sim import sense
+from probgrasp.inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
+from probgrasp.inference.grid import GridEngine, grid_posterior
+from probgrasp.models import Observations, Scenario, get_model, load_scenario
+from probgrasp.sim import sense
 
 
 def linear_obs(scenario, grasps=((0.0, 0.0, 0.0), (0.1, -0.2, -10.0)), seed=0):

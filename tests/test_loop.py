@@ -5,11 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import sim
-from inference.loop import find_stable_grasp, narrative_stats, run_episodes
-from inference.particle_filter import ParticleFilterEngine
-from inference.planner import expected_stability
-from models import Scenario, get_model
+from probgrasp import sim
+from probgrasp.inference.loop import find_stable_grasp, narrative_stats, run_episodes
+from probgrasp.inference.particle_filter import ParticleFilterEngine
+from probgrasp.inference.planner import expected_stability
+from probgrasp.models import Scenario, get_model
 
 # Test-sized filter and planner (the paper's N = 2000 / 500 are measured in benchmarks and in
 # the slow test below): 500 / 200 keep the compiled episode cheap on two CPU cores.

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from jax.scipy.special import logsumexp
 
-from inference.belief import ess_from_log_weights, flat_particles
-from models import MeasurementError, Observations, Scenario, get_model
+from probgrasp.inference.belief import ess_from_log_weights, flat_particles
+from probgrasp.models import MeasurementError, Observations, Scenario, get_model
 
 MODEL = get_model("paper")
 N = 256  # small populations: these tests are about flags and finiteness, not accuracy
@@ -90,11 +90,11 @@ def test_a_valid_measurement_is_stored_unchanged():
 
 def _engine(name):
     if name.startswith("pf-"):
-        from inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import ParticleFilterEngine
 
         return ParticleFilterEngine(MODEL, SCENARIO, mode=name[3:])
     if name == "smc":
-        return pytest.importorskip("inference.smc").SMCEngine(MODEL, SCENARIO)
+        return pytest.importorskip("probgrasp.inference.smc").SMCEngine(MODEL, SCENARIO)
     raise ValueError(name)
 
 
@@ -154,7 +154,7 @@ def test_impossible_measurement_is_reported_and_recovered(engines, name):
     b = _check_belief(engine, state)
     assert bool(np.all(np.asarray(b.collapsed))), "collapse not reported in Belief.collapsed"
     if name.startswith("pf-"):
-        from inference.particle_filter import COLLAPSE_ESS_FRACTION
+        from probgrasp.inference.particle_filter import COLLAPSE_ESS_FRACTION
 
         # documented recovery: the likelihood was tempered (0 < beta < 1) so that the ESS kept at
         # least COLLAPSE_ESS_FRACTION of its value N before the update (bisection on beta: the
@@ -182,7 +182,7 @@ def test_nan_in_a_traced_buffer_never_reaches_the_belief(engines, name):
 def test_pf_ignores_a_measurement_no_particle_can_score():
     # PF documented strategy: no particle with a finite likelihood -> beta = 0, the measurement
     # is ignored and the belief is the prior particle set with uniform weights.
-    from inference.particle_filter import ParticleFilterEngine
+    from probgrasp.inference.particle_filter import ParticleFilterEngine
 
     engine = ParticleFilterEngine(MODEL, SCENARIO, mode="bayes")
     s0 = engine.init(jax.random.PRNGKey(0))

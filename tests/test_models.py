@@ -11,7 +11,7 @@ import pytest
 from jax.scipy.special import logsumexp
 from scipy import stats
 
-from models import (
+from probgrasp.models import (
     Observations,
     Scenario,
     get_model,
@@ -25,8 +25,8 @@ from models import (
     stability_prob_matrix,
     touch_and_distance,
 )
-from models.grasp_model import PAPER_MODEL
-from sim import sense
+from probgrasp.models.grasp_model import PAPER_MODEL
+from probgrasp.sim import sense
 
 SC = Scenario()
 POSE_SITES = ("x0", "y0", "theta0")

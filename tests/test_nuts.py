@@ -7,11 +7,11 @@ import pytest
 from jax_compiles import logged_compiles
 from test_grid import linear_obs, paper_first_grasp
 
-from inference.belief import belief_summary
-from inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
-from inference.grid import grid_posterior
-from inference.nuts import NUTSEngine
-from models import Scenario, get_model, load_scenario
+from probgrasp.inference.belief import belief_summary
+from probgrasp.inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
+from probgrasp.inference.grid import grid_posterior
+from probgrasp.inference.nuts import NUTSEngine
+from probgrasp.models import Scenario, get_model, load_scenario
 
 SITES = ("x0", "y0", "theta0")
 

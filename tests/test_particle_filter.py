@@ -5,16 +5,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import sim
-from inference.belief import belief_summary
-from inference.particle_filter import (
+from probgrasp import sim
+from probgrasp.inference.belief import belief_summary
+from probgrasp.inference.particle_filter import (
     COLLAPSE_ESS_FRACTION,
     ParticleFilterEngine,
     _tempered_target,
     attempt_log_likelihood,
     prior_log_density_fn,
 )
-from models import Observations, Scenario, get_model, log_joint_fn, log_likelihood_fn
+from probgrasp.models import Observations, Scenario, get_model, log_joint_fn, log_likelihood_fn
 
 SC = Scenario()
 MODEL = get_model("paper")
@@ -66,7 +66,7 @@ def _summaries(eng, st):
 
 
 def test_bayes_matches_grid_posterior_first_grasp(bayes, bayes_first_grasp):
-    from inference.grid import grid_posterior
+    from probgrasp.inference.grid import grid_posterior
 
     eng, _, _ = bayes
     obs, st, info = bayes_first_grasp
@@ -260,7 +260,7 @@ def test_unknown_size_model_has_size_particles():
 
 
 def test_eager_update_refuses_a_malformed_buffer():
-    from models import MeasurementError
+    from probgrasp.models import MeasurementError
 
     eng = ParticleFilterEngine(MODEL, SC, mode="bayes", n_particles=16)
     obs = _append(Observations.empty(SC.loop.max_attempts), (0.0, 0.0, 0.0), (np.nan, 1.0))

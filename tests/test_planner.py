@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from inference.planner import expected_stability, plan_deterministic, plan_relative_motion
-from models import Scenario, get_model
+from probgrasp.inference.planner import expected_stability, plan_deterministic, plan_relative_motion
+from probgrasp.models import Scenario, get_model
 
 SC = Scenario()
 MODEL = get_model("paper")

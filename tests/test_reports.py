@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from inference.belief import Belief, normalise_log_weights
-from models import Observations, Scenario, get_model, log_joint_fn
-from reports import diagnostics as diag
-from reports.datatree import belief_to_datatree
-from reports.io import atomic_write_text, load_datatree, save_datatree
-from reports.synthetic import importance_belief
+from probgrasp.inference.belief import Belief, normalise_log_weights
+from probgrasp.models import Observations, Scenario, get_model, log_joint_fn
+from probgrasp.reports import diagnostics as diag
+from probgrasp.reports.datatree import belief_to_datatree
+from probgrasp.reports.io import atomic_write_text, load_datatree, save_datatree
+from probgrasp.reports.synthetic import importance_belief
 
 C, D = 2, 1000
 SC = Scenario()
@@ -34,7 +34,7 @@ SITES = ("x0", "y0", "theta0")
 @pytest.fixture(scope="module")
 def obs():
     # one centred grasp of the paper's rectangle at its true pose: readings from sim.contact
-    from sim import contact
+    from probgrasp.sim import contact
 
     c = contact(SC.shape, SC.gripper_model, jnp.zeros(3), jnp.asarray(SC.object.true_pose))
     return Observations.empty(SC.loop.max_attempts).append(jnp.zeros(3), c.distance, c.touched)
@@ -153,7 +153,7 @@ def test_memoised_load_sees_rewrites_and_hands_out_copies(tmp_path, weighted):
 
 
 def test_atomic_write_keeps_old_file_on_failure(tmp_path):
-    from reports.io import atomic_path
+    from probgrasp.reports.io import atomic_path
 
     p = atomic_write_text(tmp_path / "a.txt", "old")
     with pytest.raises(RuntimeError), atomic_path(p) as tmp:
@@ -230,7 +230,7 @@ def test_weight_collapse_and_smc_acceptance_flags(obs):
 
 
 def test_fig3_densities_come_from_the_model():
-    from reports.figures import stability_profiles, tactile_density
+    from probgrasp.reports.figures import stability_profiles, tactile_density
 
     off, dens = tactile_density(SC)
     # oracle: the paper's Gaussian contact noise (scipy), and it integrates to ~1 over +-5 sd
@@ -254,8 +254,8 @@ def built_run(tmp_path_factory):
     """
     import fcntl
 
-    from reports.html import build_report
-    from reports.synthetic import make_synthetic_run
+    from probgrasp.reports.html import build_report
+    from probgrasp.reports.synthetic import make_synthetic_run
 
     root = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
@@ -308,7 +308,7 @@ def test_report_is_self_contained(report, run_dir):
     ("rm beliefs", "beliefs"),
 ])
 def test_broken_run_dir_raises_naming_the_file(report, run_dir, tmp_path, damage, named):
-    from reports.html import RunDirError, build_report
+    from probgrasp.reports.html import RunDirError, build_report
 
     copy = tmp_path / "copy"
     shutil.copytree(run_dir, copy)
@@ -367,7 +367,7 @@ def test_report_renders_in_headless_chromium(report):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["pf-paper", "pf-bayes", "smc", "nuts", "grid"])
 def test_real_engine_datatree_round_trip(tmp_path, obs, name):
-    from inference.engines import make_engine
+    from probgrasp.inference.engines import make_engine
 
     small = {"pf-paper": {"n_particles": 500}, "pf-bayes": {"n_particles": 500},
              "smc": {"n_particles": 500}, "nuts": {"chains": 2, "warmup": 200, "samples": 200},
@@ -392,10 +392,10 @@ def test_real_engine_datatree_round_trip(tmp_path, obs, name):
 
 @pytest.mark.slow
 def test_report_from_a_real_particle_filter_episode(tmp_path):
-    from inference.engines import make_engine
-    from inference.loop import find_stable_grasp
-    from reports.datatree import episode_to_datatrees
-    from reports.html import build_report
+    from probgrasp.inference.engines import make_engine
+    from probgrasp.inference.loop import find_stable_grasp
+    from probgrasp.reports.datatree import episode_to_datatrees
+    from probgrasp.reports.html import build_report
 
     engine = make_engine("pf-paper", MODEL, SC, n_particles=500)
     ep = find_stable_grasp(jax.random.PRNGKey(0), engine, MODEL, SC)

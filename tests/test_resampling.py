@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from inference.resampling import RESAMPLERS, get_resampler, residual, systematic
+from probgrasp.inference.resampling import RESAMPLERS, get_resampler, residual, systematic
 
 N = 20
 REPS = 4000

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from models import MeasurementError, Observations, Scenario, ScenarioError, load_scenario
-from models.scenario import builtin_scenarios
+from probgrasp.models import MeasurementError, Observations, Scenario, ScenarioError, load_scenario
+from probgrasp.models.scenario import builtin_scenarios
 
 SHIPPED = ("paper", "precise-sensor", "three-directions", "student-t", "logistic-plateau", "unknown-size")
 

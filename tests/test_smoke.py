@@ -1,6 +1,6 @@
 import jax.numpy as jnp
 
-from models import Scenario, get_model, latent_sites
+from probgrasp.models import Scenario, get_model, latent_sites
 
 
 def test_paper_model_sites():
@@ -8,7 +8,7 @@ def test_paper_model_sites():
 
 
 def test_demo_stub_runs():
-    from sim import contact
+    from probgrasp.sim import contact
 
     sc = Scenario()
     c = contact(sc.shape, sc.gripper_model, jnp.zeros(3), jnp.asarray(sc.object.true_pose))
