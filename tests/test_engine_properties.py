@@ -39,18 +39,10 @@ FAST = {"max_examples": 5, "deadline": None, "derandomize": True, "database": No
 
 
 def _make(name, scenario):
-    if name.startswith("pf-"):
-        from probgrasp.inference.particle_filter import ParticleFilterEngine
+    from probgrasp.inference.engines import make_engine
 
-        return ParticleFilterEngine(MODEL, scenario, mode=name[3:])
-    if name == "smc":
-        return pytest.importorskip("probgrasp.inference.smc").SMCEngine(MODEL, scenario)
-    if name == "nuts":
-        return pytest.importorskip("probgrasp.inference.nuts").NUTSEngine(MODEL, scenario, chains=2, warmup=60,
-                                                                samples=60)
-    if name == "grid":
-        return pytest.importorskip("probgrasp.inference.grid").GridEngine(MODEL, scenario, n_samples=N)
-    raise ValueError(name)
+    overrides = {"nuts": {"chains": 2, "warmup": 60, "samples": 60}, "grid": {"n_samples": N}}
+    return make_engine(name, MODEL, scenario, **overrides.get(name, {}))
 
 
 _CACHE = {}
