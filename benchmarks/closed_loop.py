@@ -24,7 +24,7 @@ configure()
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn  # noqa: E402
 
 from benchmarks.timing import git_commit  # noqa: E402
-from probgrasp.inference.engines import ENGINE_NAMES  # noqa: E402
+from probgrasp.inference.engines import available_engines  # noqa: E402
 from probgrasp.inference.scale_study import closed_loop_study, study_table  # noqa: E402
 from probgrasp.models import load_scenario  # noqa: E402
 from probgrasp.reports.datatree import package_versions  # noqa: E402
@@ -65,9 +65,9 @@ def main(argv=None) -> int:
                    help="recompute the selected settings even when they are in the JSON")
     a = p.parse_args(argv)
     engines = [e for e in a.engines.split(",") if e]
-    bad = [e for e in engines if e not in ENGINE_NAMES]
+    bad = [e for e in engines if e not in available_engines()]
     if bad or a.episodes < 1:
-        print(f"engines: unknown {bad}; available {ENGINE_NAMES}" if bad else "episodes: must be >= 1",
+        print(f"engines: unknown {bad}; available {available_engines()}" if bad else "episodes: must be >= 1",
               file=sys.stderr)
         return 2
     sc = load_scenario(a.scenario)

@@ -219,7 +219,7 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
     Parameters
     ----------
     scenario : Scenario or name
-    engines : list of names from ``inference.engines.ENGINE_NAMES``
+    engines : list of names from ``probgrasp.inference.engines.available_engines()``
     replicates : int
         Independent runs of each particle engine (PF, SMC), used as chains for R-hat.
     engine_overrides : dict name -> kwargs, optional

@@ -1,35 +1,145 @@
-"""Engine factory: a name (CLI ``--engine``, comparison lists) -> an :class:`inference.belief.Engine`."""
+"""The engine registry: a name (CLI ``--engine``, comparison lists, sweep files) -> an engine.
+
+The five shipped engines are registered here; a user's engine registers from their own module
+with :func:`register_engine` (a ``--plugin`` file or module) or through the entry-point group
+``probgrasp.engines`` (``name = "package.module:factory"``, loaded the first time the registry
+is read).  A factory is called as ``factory(model, scenario, **overrides)`` and returns an
+object meeting :mod:`probgrasp.inference.contract`.  This module is the only place that knows
+engine names; every caller asks the engine itself (``engine.kind``, ``engine.has_evidence`` ...).
+"""
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 from probgrasp.models.grasp_model import GraspModel
 from probgrasp.models.scenario import Scenario
 
-__all__ = ["ENGINE_NAMES", "make_engine"]
+__all__ = ["EngineSpec", "register_engine", "make_engine", "available_engines", "engine_spec",
+           "BUILTIN_ENGINES", "ENTRY_POINT_GROUP"]
 
-ENGINE_NAMES = ("pf-paper", "pf-bayes", "smc", "nuts", "grid")
+ENTRY_POINT_GROUP = "probgrasp.engines"
+
+
+class EngineSpec(NamedTuple):
+    """A registered engine: its name, factory and a one-line description."""
+
+    name: str
+    factory: Callable
+    description: str
+    source: str  # "builtin", "plugin" or "entry point <value>"
+
+
+_REGISTRY: dict[str, EngineSpec] = {}
+_entry_points_loaded = False
+
+
+def register_engine(name: str, factory: Callable, *, description: str = "", replace: bool = False,
+                    source: str = "plugin") -> EngineSpec:
+    """Register ``factory(model, scenario, **overrides) -> engine`` under ``name``.
+
+    Refuses to shadow a registered name unless ``replace``; returns the spec.  May be used as a
+    plain call from a plugin module.
+    """
+    if not isinstance(name, str) or not name or any(c.isspace() or c == "," for c in name):
+        raise ValueError(f"engine: a name must be a non-empty string without spaces or commas, "
+                         f"got {name!r}")
+    if not callable(factory):
+        raise TypeError(f"engine {name!r}: the factory must be callable, got {factory!r}")
+    if name in _REGISTRY and not replace and _REGISTRY[name].factory is not factory:
+        raise ValueError(f"engine: an engine named {name!r} is already registered")
+    spec = EngineSpec(name, factory, description or (factory.__doc__ or "").strip().split("\n")[0],
+                      source)
+    _REGISTRY[name] = spec
+    return spec
+
+
+def _load_entry_points() -> None:
+    global _entry_points_loaded
+    if _entry_points_loaded:
+        return
+    _entry_points_loaded = True
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name in _REGISTRY:
+            continue
+        try:
+            obj = ep.load()
+        except Exception as e:  # noqa: BLE001 - a broken third-party plugin must be named, not crash
+            raise ImportError(f"engine plugin {ep.name!r} ({ep.value}): cannot be loaded: {e}") from e
+        if callable(obj):
+            register_engine(ep.name, obj, source=f"entry point {ep.value}")
+
+
+def available_engines() -> tuple[str, ...]:
+    """Registered engine names (shipped first, then plugins)."""
+    _load_entry_points()
+    return tuple(_REGISTRY)
+
+
+def engine_spec(name: str) -> EngineSpec:
+    _load_entry_points()
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"engine: unknown engine {name!r}; available: {', '.join(_REGISTRY)}") from None
 
 
 def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
     """Build engine ``name`` for ``model`` and ``scenario``.
 
-    ``overrides`` go to the engine's constructor (``n_particles=500``, ``kernel="hmc"``,
-    ``chains=2`` ...).  Imports are lazy so that a missing optional engine cannot break the others.
+    ``overrides`` go to the engine's factory (``n_particles=500``, ``kernel="hmc"``,
+    ``chains=2`` ...).  Unknown names raise ``ValueError`` listing the registered engines.
     """
-    if name in ("pf-paper", "pf-bayes"):
-        from probgrasp.inference.particle_filter import ParticleFilterEngine
+    try:
+        spec = engine_spec(name)
+    except KeyError as e:
+        raise ValueError(e.args[0]) from None
+    return spec.factory(model, scenario, **overrides)
 
-        return ParticleFilterEngine(model, scenario, mode=name.removeprefix("pf-"), **overrides)
-    if name == "smc":
-        from probgrasp.inference.smc import SMCEngine
 
-        return SMCEngine(model, scenario, **overrides)
-    if name == "nuts":
-        from probgrasp.inference.nuts import NUTSEngine
+# --- the shipped engines (imports are lazy so one broken optional engine cannot break the others)
 
-        return NUTSEngine(model, scenario, **overrides)
-    if name == "grid":
-        from probgrasp.inference.grid import GridEngine
 
-        return GridEngine(model, scenario, **overrides)
-    raise ValueError(f"engine: unknown engine {name!r}; available: {', '.join(ENGINE_NAMES)}")
+def _pf_paper(model, scenario, **kw):
+    """Hand-written particle filter, the paper's Alg. 1 (re-weigh, resample, jitter to convergence)."""
+    from probgrasp.inference.particle_filter import ParticleFilterEngine
+
+    return ParticleFilterEngine(model, scenario, mode="paper", **kw)
+
+
+def _pf_bayes(model, scenario, **kw):
+    """Hand-written resample-move particle filter (Bayes-correct; random-walk rejuvenation)."""
+    from probgrasp.inference.particle_filter import ParticleFilterEngine
+
+    return ParticleFilterEngine(model, scenario, mode="bayes", **kw)
+
+
+def _smc(model, scenario, **kw):
+    """BlackJAX adaptive tempered SMC within each attempt."""
+    from probgrasp.inference.smc import SMCEngine
+
+    return SMCEngine(model, scenario, **kw)
+
+
+def _nuts(model, scenario, **kw):
+    """NumPyro NUTS chains on the whole history."""
+    from probgrasp.inference.nuts import NUTSEngine
+
+    return NUTSEngine(model, scenario, **kw)
+
+
+def _grid(model, scenario, **kw):
+    """Dense-grid reference posterior over the pose (pose-only models)."""
+    from probgrasp.inference.grid import GridEngine
+
+    return GridEngine(model, scenario, **kw)
+
+
+for _name, _factory in (("pf-paper", _pf_paper), ("pf-bayes", _pf_bayes), ("smc", _smc),
+                        ("nuts", _nuts), ("grid", _grid)):
+    register_engine(_name, _factory, source="builtin")
+
+BUILTIN_ENGINES = tuple(_REGISTRY)

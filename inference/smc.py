@@ -38,7 +38,7 @@ from numpyro.distributions.transforms import biject_to
 
 from probgrasp.inference.belief import Belief, ess_from_log_weights, normalise_log_weights
 from probgrasp.inference.particle_filter import LOG_LIK_FLOOR, attempt_slice, prior_log_density_fn
-from probgrasp.models.grasp_model import GraspModel, latent_sites, log_likelihood_fn
+from probgrasp.models.grasp_model import ATTEMPT_PLATES, GraspModel, latent_sites, log_likelihood_fn
 from probgrasp.models.observations import Observations, validate_buffer
 from probgrasp.models.scenario import Scenario
 
@@ -131,7 +131,8 @@ class SMCEngine:
             if site["type"] != "sample":
                 continue
             lp = site["fn"].log_prob(site["value"])
-            frames = [f for f in site["cond_indep_stack"] if f.size == cap]
+            # by name: the finger plate has size 2 too, and capacity 2 is a valid loop cap
+            frames = [f for f in site["cond_indep_stack"] if f.name in ATTEMPT_PLATES]
             if not site["is_observed"] or not frames:
                 prior = prior + jnp.sum(lp)
                 continue

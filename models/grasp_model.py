@@ -38,6 +38,7 @@ from probgrasp.sim.contact import contact
 from probgrasp.sim.geometry import relative_pose
 
 __all__ = [
+    "ATTEMPT_PLATES",
     "ObjectState",
     "GraspModel",
     "object_prior",
@@ -172,6 +173,10 @@ class GraspModel:
     def latent_sites(self, scenario: Scenario) -> tuple[str, ...]:
         return latent_sites(self, scenario)
 
+
+# Plates indexed by attempt slot: a model's per-attempt observed sites live in one of these
+# (engines that split the likelihood by attempt, e.g. SMC's HMC kernel, select them by name)
+ATTEMPT_PLATES = ("attempt", "outcome")
 
 PAPER_MODEL = GraspModel(
     "paper", "The paper's models: Gaussian contact noise, factorised Gaussian stability."

@@ -66,14 +66,14 @@ def _load(scenario: str, *, seed=None, particles=None, model=None):
 
 
 def _engine_names(text: str) -> list[str]:
-    from probgrasp.inference.engines import ENGINE_NAMES
+    from probgrasp.inference.engines import available_engines
 
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
         raise CLIError("--engines: give at least one engine")
     for n in names:
-        if n not in ENGINE_NAMES:
-            raise CLIError(f"--engine(s): unknown engine {n!r}; choose from {', '.join(ENGINE_NAMES)}")
+        if n not in available_engines():
+            raise CLIError(f"--engine(s): unknown engine {n!r}; choose from {', '.join(available_engines())}")
     return names
 
 

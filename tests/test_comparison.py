@@ -11,7 +11,7 @@ from probgrasp.inference.comparison import (
     energy_distance,
     offline_sequence,
 )
-from probgrasp.inference.engines import ENGINE_NAMES, make_engine
+from probgrasp.inference.engines import BUILTIN_ENGINES, make_engine
 from probgrasp.models import Scenario, get_model, load_scenario
 
 SMALL = {"smc.n_particles": 300, "nuts.warmup": 150, "nuts.samples": 150, "nuts.chains": 2,
@@ -40,7 +40,7 @@ def test_energy_distance_oracle():
 
 
 def test_make_engine_names():
-    assert ENGINE_NAMES == ("pf-paper", "pf-bayes", "smc", "nuts", "grid")
+    assert BUILTIN_ENGINES == ("pf-paper", "pf-bayes", "smc", "nuts", "grid")
     with pytest.raises(ValueError, match="unknown engine"):
         make_engine("mcmc", get_model("paper"), Scenario())
 

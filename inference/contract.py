@@ -1,0 +1,185 @@
+"""The engine contract: what a belief-update engine declares, returns and records.
+
+This module is the reference for engine authors.  Everything that drives engines -- the closed
+loop (:mod:`probgrasp.inference.loop`), the comparison and calibration studies, the DataTree
+conversion, the diagnostics and the figures -- reads only what is written here, never an
+engine's name.  An engine registered by name (:func:`probgrasp.inference.engines.register_engine`,
+or the ``probgrasp.engines`` entry-point group, or a ``--plugin`` module) works with all of them.
+
+What an engine declares (class or instance attributes)
+------------------------------------------------------
+``name`` : str
+    The registry name (``--engine NAME``); stored with every result.
+``jittable`` : bool
+    ``init``/``update``/``belief`` are pure JAX functions that may be traced (``jit``, ``vmap``
+    over replicates and episodes, ``lax.scan`` over attempts).  Otherwise the callers drive the
+    engine eagerly (a Python loop over attempts).
+``has_evidence`` : bool
+    ``update`` returns an estimate of ``log p(T_t | T_1:t-1)`` in
+    ``EngineInfo.log_evidence_increment`` and ``Belief.log_evidence`` is the running sum.
+``kind`` : :data:`KINDS`
+    ``"weighted"``: one run is one weighted (or resampled) particle set; its health is read
+    from the weights and the genealogy (Kish ESS before resampling, distinct ancestors), and
+    chain diagnostics (R-hat, bulk ESS) exist only across *independent replicates*.
+    ``"mcmc"``: one run holds several Markov chains; R-hat, bulk ESS and trace plots apply.
+    ``"exact"``: independent draws from a reference posterior (the dense grid); the comparison
+    uses an ``exact`` engine as its reference and no sampling diagnostic applies.
+``records`` : frozenset of str
+    The :class:`EngineInfo` fields the engine fills; the others hold their "not recorded"
+    value (``NaN`` for the float fields).  Reports show only recorded fields.
+``extra_dims`` : dict, optional
+    ``name -> dims`` of every array in ``EngineInfo.extra`` (e.g. ``{"tempering": ("step",)}``);
+    the DataTree conversion stores them in ``sample_stats`` with these dims (a leading
+    ``chain`` dim is added for stacked replicates).
+
+What an engine provides
+-----------------------
+``init(rng_key) -> state``
+    The belief before any attempt (draws from ``model.object_prior``).
+``update(rng_key, state, obs) -> (state, EngineInfo)``
+    Assimilate every attempt of the history ``obs`` (a fixed-capacity
+    :class:`probgrasp.models.Observations`) that the state has not seen yet -- normally the
+    newest, slot ``obs.count - 1``.  A concrete buffer is validated first
+    (:func:`probgrasp.models.observations.validate_buffer`).  Numerical failure is reported in
+    the info (``collapsed``, ``converged``), never as NaN in the belief.
+``belief(state) -> Belief``
+    The particles with leading ``(chain, draw)`` shape (:class:`probgrasp.inference.belief.Belief`).
+
+What callers may rely on
+------------------------
+* The info type is the same for every engine and its fields have the same meaning; for a
+  jittable engine its shapes do not depend on the data (so infos stack under ``scan``/``vmap``).
+* A new measurement never changes shapes, so it never recompiles a jittable engine.
+* ``collapsed`` follows one rule for weighted engines (:func:`degenerate`): a reading no
+  particle explains, or an ESS before resampling / a number of distinct ancestors below
+  :func:`collapse_threshold` (1 % of the particles or 20, whichever is larger).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, NamedTuple, Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+
+__all__ = [
+    "EngineInfo",
+    "Engine",
+    "KINDS",
+    "INFO_FIELDS",
+    "blank_info",
+    "collapse_threshold",
+    "degenerate",
+    "distinct_count",
+    "COLLAPSE_FRACTION",
+    "COLLAPSE_MIN_PARTICLES",
+]
+
+KINDS = ("weighted", "mcmc", "exact")
+COLLAPSE_FRACTION = 0.01  # of N: below this ESS / distinct ancestors a weighted belief is collapsed
+COLLAPSE_MIN_PARTICLES = 20  # ... or below this many, whichever is larger
+
+
+class EngineInfo(NamedTuple):
+    """What one ``update`` did; one type with the same field names for every engine.
+
+    Every field is a scalar per update (an array of shape ``()``; stacked replicates or
+    episodes add leading axes).  ``NaN`` in a float field means "not recorded by this engine"
+    (see ``Engine.records``), never a numerical failure.
+    """
+
+    log_evidence_increment: Any  # log p(T_new | T_old) estimate; 0 where has_evidence is False
+    ess_before_resampling: Any  # Kish ESS 1/sum(w^2) after weighing by the new attempt, before resampling
+    distinct_ancestors: Any  # particles of the population before the update with descendants after it
+    distinct_particles: Any  # distinct particle values at the end of the update (after any move)
+    max_weight: Any  # largest normalised weight after weighing, before resampling
+    acceptance: Any  # mean acceptance of the MCMC moves
+    steps: Any  # inner steps: tempering steps, Alg. 1 iterations, MH moves, leapfrog steps, passes
+    collapsed: Any  # bool: weight collapse or degeneracy (see degenerate)
+    converged: Any  # bool: the inner loop reached its goal (schedule at 1, Alg. 1 converged, R-hat ok)
+    extra: dict  # engine-specific arrays, dims in Engine.extra_dims
+
+
+INFO_FIELDS = tuple(f for f in EngineInfo._fields if f != "extra")
+
+
+@runtime_checkable
+class Engine(Protocol):
+    """A belief-update engine (see the module docstring for the full contract)."""
+
+    name: str
+    jittable: bool
+    has_evidence: bool
+    kind: Literal["weighted", "mcmc", "exact"]
+    records: frozenset
+    extra_dims: dict
+
+    def init(self, rng_key) -> Any: ...
+
+    def update(self, rng_key, state, obs) -> tuple[Any, EngineInfo]: ...
+
+    def belief(self, state): ...
+
+
+def blank_info(extra: dict | None = None, **fields) -> EngineInfo:
+    """An :class:`EngineInfo` with every field "not recorded" except those given.
+
+    Float fields default to NaN (``log_evidence_increment`` to 0), ``steps`` to 0,
+    ``collapsed`` to False and ``converged`` to True.
+    """
+    nan = jnp.full((), jnp.nan, jnp.float32)
+    base = dict(
+        log_evidence_increment=jnp.zeros((), jnp.float32), ess_before_resampling=nan,
+        distinct_ancestors=nan, distinct_particles=nan, max_weight=nan, acceptance=nan,
+        steps=jnp.zeros((), jnp.int32), collapsed=jnp.zeros((), bool),
+        converged=jnp.ones((), bool), extra={} if extra is None else dict(extra),
+    )
+    unknown = set(fields) - set(base)
+    if unknown:
+        raise TypeError(f"blank_info: unknown EngineInfo fields {sorted(unknown)}")
+    base.update(fields)
+    return EngineInfo(**base)
+
+
+def collapse_threshold(n_particles: int) -> float:
+    """ESS / distinct-ancestor count below which ``n_particles`` weighted particles are collapsed."""
+    return float(max(COLLAPSE_FRACTION * n_particles, COLLAPSE_MIN_PARTICLES))
+
+
+def degenerate(ess_before, distinct_ancestors, n_particles: int):
+    """The degeneracy half of the collapse rule: ESS or distinct ancestors below the threshold."""
+    thr = collapse_threshold(n_particles)
+    return (jnp.asarray(ess_before) < thr) | (jnp.asarray(distinct_ancestors) < thr)
+
+
+def distinct_count(index, n: int | None = None):
+    """Number of distinct values in an integer array ``index`` with values in ``[0, n)`` (jittable)."""
+    n = index.shape[0] if n is None else n
+    return jnp.sum(jnp.zeros((n,), jnp.int32).at[index].max(1)).astype(jnp.float32)
+
+
+def distinct_rows(x):
+    """Number of distinct rows of ``x`` ``(N, D)`` (jittable: lexicographic sort, count changes)."""
+    x = jnp.asarray(x)
+    order = jnp.lexsort(tuple(x[:, i] for i in range(x.shape[1] - 1, -1, -1)))
+    xs = x[order]
+    changes = jnp.any(xs[1:] != xs[:-1], axis=1)
+    return (1 + jnp.sum(changes)).astype(jnp.float32)
+
+
+def as_float(x) -> float:
+    """A recorded info field as a Python float (NaN stays NaN)."""
+    v = jax.device_get(x)
+    try:
+        return float(v)
+    except TypeError:
+        return float(jnp.mean(jnp.asarray(v)))
+
+
+def is_recorded(value) -> bool:
+    """False for the "not recorded" marker (NaN)."""
+    try:
+        return not math.isnan(float(value))
+    except (TypeError, ValueError):
+        return True
