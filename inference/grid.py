@@ -20,8 +20,10 @@ Choice of bounds and resolution (documented rule, all automatic):
    that under-resolves a feature puts its mass in one cell per line, so the estimated width
    collapses and the next pass refines further (at most 8x per pass).
 3. Stop when the lattice spacing is within 1.25x of the requested spacing on every axis, or
-   after ``MAX_PASSES``.  If the requested lattice exceeds ``max_points``, all spacings grow by
-   the same factor and ``GridPosterior.resolution_limited`` is set.
+   after ``MAX_PASSES`` (then ``GridPosterior.pass_cap_reached`` is set and the result is the
+   last lattice evaluated, coarser than requested).  If the requested lattice exceeds
+   ``max_points``, all spacings grow by the same factor and ``GridPosterior.resolution_limited``
+   is set.
 
 Quadrature is the midpoint rule: cell weight ``p(O_cell, T) * cell volume``.  For smooth
 unimodal bumps the lattice sum converges much faster than the spacing (Poisson summation: the
@@ -78,6 +80,9 @@ class GridPosterior(NamedTuple):
     bounds: tuple  # ((lo, hi),) * 3 lattice edges
     passes: int
     resolution_limited: bool
+    # the refinement stopped at MAX_PASSES before its stopping rule held: the moments are those
+    # of the last lattice evaluated, which may be coarser than ``resolution`` asks for
+    pass_cap_reached: bool = False
 
     @property
     def n_points(self) -> int:
@@ -101,7 +106,7 @@ class GridPosterior(NamedTuple):
             "mean": dict(self.mean), "sd": dict(self.sd),
             "mass_theta0_positive": self.mass_theta0_positive, "log_evidence": self.log_evidence,
             "n_points": self.n_points, "spacing": self.spacing, "passes": self.passes,
-            "resolution_limited": self.resolution_limited,
+            "resolution_limited": self.resolution_limited, "pass_cap_reached": self.pass_cap_reached,
         }
 
 
@@ -213,11 +218,11 @@ def grid_posterior(model: GraspModel, scenario: Scenario, obs: Observations, *, 
 
     if spacing is not None and bounds is not None:
         dims, h = lattice(lo, hi, spacing)
-        passes, limited = 1, False
+        passes, limited, capped = 1, False, False
         lp = _evaluate(model, scenario, obs, lo, h, dims)
     else:
         h = (hi - lo) / COARSE_POINTS if spacing is None else spacing
-        limited, passes = False, 0
+        limited, passes, capped = False, 0, False
         while passes < MAX_PASSES:
             passes += 1
             dims, h = lattice(lo, hi, h)
@@ -226,6 +231,7 @@ def grid_posterior(model: GraspModel, scenario: Scenario, obs: Observations, *, 
                 dims, h = lattice(lo, hi, h)
                 limited = True
             lp = _evaluate(model, scenario, obs, lo, h, dims)
+            evaluated = (lo, h, dims, limited)  # the lattice lp lives on
             rel, _ = _weights(lp)
             keep = rel > -MASS_LOG_CUT
             new_lo, new_hi = lo.copy(), hi.copy()
@@ -249,10 +255,13 @@ def grid_posterior(model: GraspModel, scenario: Scenario, obs: Observations, *, 
                 break
             lo, hi, h = new_lo, new_hi, np.minimum(want, (new_hi - new_lo) / 8)
             limited = False
-    return _summarise(lp, lo, h, dims, passes, limited)
+        else:
+            capped = True  # no break: the cap ran out with the next lattice already chosen
+        lo, h, dims, limited = evaluated  # summarise the last lattice evaluated, not the next one
+    return _summarise(lp, lo, h, dims, passes, limited, capped)
 
 
-def _summarise(lp, lo, h, dims, passes, limited) -> GridPosterior:
+def _summarise(lp, lo, h, dims, passes, limited, capped=False) -> GridPosterior:
     rel, top = _weights(lp)
     w = np.exp(rel)
     z = w.sum()
@@ -275,7 +284,7 @@ def _summarise(lp, lo, h, dims, passes, limited) -> GridPosterior:
         axes=axes, log_weights=log_w, marginals=marg, mean=mean, sd=sd,
         mass_theta0_positive=mass_pos, log_evidence=log_ev, spacing=tuple(float(x) for x in h),
         bounds=tuple((float(lo[a]), float(lo[a] + dims[a] * h[a])) for a in range(3)),
-        passes=passes, resolution_limited=bool(limited),
+        passes=passes, resolution_limited=bool(limited), pass_cap_reached=bool(capped),
     )
 
 

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from probgrasp.inference import grid as grid_module
 from probgrasp.inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
 from probgrasp.inference.grid import GridEngine, grid_posterior
 from probgrasp.models import Observations, Scenario, get_model, load_scenario
@@ -124,3 +125,53 @@ def test_grid_halving_spacing_on_the_tilted_ridge(name):
     w = np.exp(gp.log_weights)
     edge = w[[0, -1]].sum() + w[:, [0, -1]].sum() + w[:, :, [0, -1]].sum()
     assert edge < 1e-6
+
+
+def test_grid_pass_cap_summarises_the_evaluated_lattice(monkeypatch):
+    """Cap exhaustion: the result is the last lattice evaluated, and it says so.
+
+    The refinement loop chooses the next lattice (origin, spacing) at the end of every pass that
+    does not stop; when ``MAX_PASSES`` ran out the summary used to pair the last pass's
+    log-densities with that *next* lattice's origin/spacing/shape (moments off by 1-9 sd, log Z
+    by 3 nats on this case) with no flag.
+    """
+    sc = load_scenario("paper")
+    model = get_model("paper")
+    obs = paper_first_grasp(sc)
+    ref = grid_posterior(model, sc, obs)  # default rule: converges, uncapped
+    assert ref.passes >= 2 and not ref.pass_cap_reached and not ref.summary()["pass_cap_reached"]
+
+    monkeypatch.setattr(grid_module, "MAX_PASSES", 1)
+    capped = grid_posterior(model, sc, obs)
+    assert capped.passes == 1 and capped.pass_cap_reached and capped.summary()["pass_cap_reached"]
+    # the lattice reported is the coarse pass that was evaluated: prior mean +- 6 sd, 48 cells
+    mu, sd0 = np.asarray(sc.prior.mean), np.asarray(sc.prior.sigma_init)
+    np.testing.assert_allclose(capped.spacing, 12 * sd0 / grid_module.COARSE_POINTS, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(capped.bounds), np.stack([mu - 6 * sd0, mu + 6 * sd0], -1),
+                               rtol=1e-12, atol=1e-12)
+    assert capped.log_weights.shape == (grid_module.COARSE_POINTS,) * 3
+    # ... and it is the same posterior as asking for that lattice explicitly (same code path on
+    # the same cells: equal to round-off)
+    explicit = grid_posterior(model, sc, obs, spacing=capped.spacing, bounds=capped.bounds)
+    for s in ("x0", "y0", "theta0"):
+        assert abs(explicit.mean[s] - capped.mean[s]) < 1e-12 * (1 + abs(explicit.mean[s])), s
+        assert abs(explicit.sd[s] - capped.sd[s]) < 1e-12 * explicit.sd[s], s
+    assert abs(explicit.log_evidence - capped.log_evidence) < 1e-12
+
+    # Against the well-resolved reference.  The coarse cells (0.075, 0.075, 1.5) are 0.94, 0.25
+    # and 0.11 marginal sds; the lines summed over for each marginal are resolved (x0 and theta0
+    # lines: 1.7 and 1.3 cells per conditional sd), so the Poisson-summation error of the
+    # midpoint rule is ~exp(-2 pi^2 * 0.94^2) ~ 3e-8 relative on y0, the worst axis.  The
+    # bound is then float32 round-off of the log-density, which the halving tests above allow
+    # 1e-3 sd / 1e-3 relative / 1e-3 nats for; the same here (measured: < 1e-6 everywhere).
+    for s in ("x0", "y0", "theta0"):
+        assert abs(capped.mean[s] - ref.mean[s]) < 1e-3 * ref.sd[s], s
+        assert abs(capped.sd[s] / ref.sd[s] - 1) < 1e-3, s
+    assert abs(capped.mass_theta0_positive - ref.mass_theta0_positive) < 1e-3
+    assert abs(capped.log_evidence - ref.log_evidence) < 1e-3
+
+    # a capped pass that was also resolution-limited keeps that flag (it used to be reset for
+    # the next pass before the loop ran out): 48^3 cells > 2^16
+    small = grid_posterior(model, sc, obs, max_points=2**16)
+    assert small.pass_cap_reached and small.resolution_limited
+    assert small.n_points < grid_module.COARSE_POINTS**3
