@@ -1,24 +1,69 @@
-"""Grasp models selectable by name (scenario ``model = "..."``, CLI ``--model``)."""
+"""Grasp models selectable by name (scenario ``model = "..."``, CLI ``--model``).
+
+The shipped models are registered here; a user's model registers from their own module with
+:func:`register` (a ``--plugin`` file or module) or through the entry-point group
+``probgrasp.models`` (``name = "package.module:MODEL"`` naming a :class:`GraspModel`, or
+``name = "package.module"`` naming a module that calls :func:`register` when imported), loaded
+the first time the registry is read.
+"""
 
 from __future__ import annotations
+
+from types import ModuleType
 
 from probgrasp.models.alternatives import LOGISTIC_PLATEAU_MODEL, STUDENT_T_MODEL, UNKNOWN_SIZE_MODEL
 from probgrasp.models.grasp_model import PAPER_MODEL, GraspModel
 
-__all__ = ["register", "get_model", "available_models"]
+__all__ = ["register", "get_model", "available_models", "BUILTIN_MODELS", "ENTRY_POINT_GROUP"]
+
+ENTRY_POINT_GROUP = "probgrasp.models"
 
 _REGISTRY: dict[str, GraspModel] = {}
+_entry_points_loaded = False
 
 
 def register(model: GraspModel, *, replace: bool = False) -> GraspModel:
-    """Add ``model`` under ``model.name``; refuses to shadow a name unless ``replace``."""
-    if model.name in _REGISTRY and not replace:
+    """Add ``model`` under ``model.name``; returns it.
+
+    Registering the same model again is a no-op (a plugin file may be imported by several
+    commands of one process); a *different* model under a registered name is refused unless
+    ``replace``.
+    """
+    if not isinstance(model, GraspModel):
+        raise TypeError(f"model: register() takes a GraspModel, got {type(model).__name__}")
+    if not isinstance(model.name, str) or not model.name or any(c.isspace() or c == "," for c in model.name):
+        raise ValueError(f"model: a name must be a non-empty string without spaces or commas, "
+                         f"got {model.name!r}")
+    old = _REGISTRY.get(model.name)
+    if old is not None and not replace and old != model:
         raise ValueError(f"model: a model named {model.name!r} is already registered")
     _REGISTRY[model.name] = model
     return model
 
 
+def _load_entry_points() -> None:
+    global _entry_points_loaded
+    if _entry_points_loaded:
+        return
+    _entry_points_loaded = True  # before loading: a plugin may read the registry on import
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name in _REGISTRY:
+            continue
+        try:
+            obj = ep.load()
+        except Exception as e:  # noqa: BLE001 - a broken third-party plugin must be named, not crash
+            raise ImportError(f"model plugin {ep.name!r} ({ep.value}): cannot be loaded: {e}") from e
+        if isinstance(obj, GraspModel):
+            register(obj)
+        elif not isinstance(obj, ModuleType):
+            raise ImportError(f"model plugin {ep.name!r} ({ep.value}): expected a GraspModel or a "
+                              f"module that registers one, got {type(obj).__name__}")
+
+
 def get_model(name: str) -> GraspModel:
+    _load_entry_points()
     try:
         return _REGISTRY[name]
     except KeyError:
@@ -28,8 +73,12 @@ def get_model(name: str) -> GraspModel:
 
 
 def available_models() -> tuple[str, ...]:
+    """Registered model names (shipped first, then plugins)."""
+    _load_entry_points()
     return tuple(_REGISTRY)
 
 
 for _m in (PAPER_MODEL, STUDENT_T_MODEL, LOGISTIC_PLATEAU_MODEL, UNKNOWN_SIZE_MODEL):
     register(_m)
+
+BUILTIN_MODELS = tuple(_REGISTRY)
