@@ -1,5 +1,10 @@
 """The ``probgrasp`` command line: ``demo``, ``compare``, ``report``, ``calibrate``, ``scenarios``.
 
+Every command takes ``--plugin PATH.py|module.name`` (repeatable): a user's module that
+registers models and engines (:mod:`probgrasp.plugins`), imported before the scenario is read.
+Commands that write a run directory record the plugins in ``OUT/plugins.json``; ``report``
+loads them again from there.
+
 Bad input never produces a traceback: every known error becomes one line on stderr
 (``error: <field>: <what is wrong>``) and exit status 2; an existing run directory is never
 replaced without ``--force``.  JAX is configured (host devices for parallel NUTS chains,
@@ -30,6 +35,21 @@ class CLIError(Exception):
 @app.callback()
 def _root():
     """Probabilistic sensor-based grasping (the paper's framework, NumPyro/BlackJAX/ArviZ)."""
+
+
+_PLUGIN_HELP = ("a .py file or an importable module that registers models/engines "
+                "(repeatable; loaded before the scenario is read)")
+
+
+def _plugin_option():
+    return typer.Option(None, "--plugin", help=_PLUGIN_HELP, metavar="PATH.py|module.name")
+
+
+def _plugins(specs) -> list[dict]:
+    """Import the ``--plugin`` modules (and the installed entry points); their records."""
+    from probgrasp.plugins import load_plugins
+
+    return load_plugins(list(specs or ()))
 
 
 def _setup_jax():
@@ -92,11 +112,14 @@ def demo(
     particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
     out: Path = typer.Option("runs/demo", help="run directory to write"),  # noqa: B008
     force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
+    plugin: list[str] = _plugin_option(),  # noqa: B008
 ):
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
     _setup_jax()
+    from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import check_destination, staged_run_dir, write_json
 
+    plugins = _plugins(plugin)
     sc = _load(scenario, seed=seed, particles=particles)
     check_destination(out, force=force)
     (name,) = _engine_names(engine)
@@ -106,6 +129,7 @@ def demo(
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
+        write_plugins_json(stage, plugins)
         t0 = time.perf_counter()
         result = run_demo(sc, name, sc.seed, stage, versions=_versions())
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
@@ -135,12 +159,15 @@ def compare(
     out: Path = typer.Option("runs/compare", help="run directory to write"),  # noqa: B008
     force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
     resume: bool = typer.Option(False, "--resume", help="continue an interrupted run in --out"),
+    plugin: list[str] = _plugin_option(),  # noqa: B008
 ):
     """Compare engines against the grid posterior: offline sequence and closed loop."""
     _setup_jax()
     from probgrasp.compare import run_compare
+    from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import check_destination
 
+    plugins = _plugins(plugin)
     sc = _load(scenario, seed=seed, particles=particles)
     names = _engine_names(engines)
     from probgrasp.models import get_model, latent_sites
@@ -163,6 +190,7 @@ def compare(
 
         table = run_compare(sc, names, out, seeds=seeds, replicates=replicates, force=force,
                             resume=resume, progress=progress, versions=_versions())
+    write_plugins_json(out, plugins)  # after run_compare: --force empties out first
     from rich.console import Console
 
     Console(width=200).print(table)
@@ -180,11 +208,14 @@ def calibrate(
     particles: int = typer.Option(None, help="particle count of PF and SMC"),
     out: Path = typer.Option("runs/calibrate", help="run directory to write"),  # noqa: B008
     force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
+    plugin: list[str] = _plugin_option(),  # noqa: B008
 ):
     """Simulation-based calibration (Talts et al. 2018) of one engine: rank ECDF with a 99% band."""
     _setup_jax()
+    from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import check_destination, staged_run_dir, write_json
 
+    plugins = _plugins(plugin)
     sc = _load(scenario, seed=seed, particles=particles)
     (name,) = _engine_names(engine)
     if replications < 10:
@@ -201,6 +232,7 @@ def calibrate(
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"SBC {name} on {sc.name}", total=replications)
+        write_plugins_json(stage, plugins)
 
         def progress(done, total=None, *_):
             bar.update(task, completed=done, total=total or replications)
@@ -257,10 +289,23 @@ def _print_attempts(summary: dict) -> None:
 
 
 @app.command()
-def report(run_dir: Path = typer.Argument(help="a run directory written by demo/compare/calibrate")):  # noqa: B008
-    """Rebuild report.html and report.md from a saved run directory alone."""
+def report(
+    run_dir: Path = typer.Argument(help="a run directory written by demo/compare/calibrate"),  # noqa: B008
+    plugin: list[str] = _plugin_option(),  # noqa: B008
+):
+    """Rebuild report.html and report.md from a saved run directory alone.
+
+    The plugins recorded in RUN_DIR/plugins.json are loaded first (after any --plugin given,
+    which may stand in for a recorded file that has moved).
+    """
     if not run_dir.is_dir():
         raise CLIError(f"RUN_DIR: {run_dir} is not a directory")
+    _setup_jax()  # before a plugin imports jax
+    from probgrasp.plugins import load_recorded_plugins
+
+    _plugins(plugin)
+    load_recorded_plugins(run_dir, replacements=bool(plugin),
+                          warn=lambda msg: typer.echo(f"warning: {msg}", err=True))
     from probgrasp.reports.html import build_report
 
     html, md = build_report(run_dir)
@@ -268,21 +313,26 @@ def report(run_dir: Path = typer.Argument(help="a run directory written by demo/
 
 
 @app.command()
-def scenarios():
-    """List the shipped scenarios and the registered grasp models."""
+def scenarios(plugin: list[str] = _plugin_option()):  # noqa: B008
+    """List the shipped scenarios, the registered grasp models and the registered engines."""
+    _setup_jax()  # before a plugin imports jax
+    _plugins(plugin)
+    from probgrasp.inference.engines import available_engines
     from probgrasp.models import available_models, load_scenario
     from probgrasp.models.scenario import builtin_scenarios
 
     for name in builtin_scenarios():
         typer.echo(f"{name:18s} {load_scenario(name).description}")
     typer.echo("models: " + ", ".join(available_models()))
+    typer.echo("engines: " + ", ".join(available_engines()))
 
 
 def _known_errors():
     from probgrasp.models import MeasurementError, ScenarioError
+    from probgrasp.plugins import PluginError
     from probgrasp.rundir import RunDirError
 
-    errs = [CLIError, ScenarioError, MeasurementError, RunDirError]
+    errs = [CLIError, ScenarioError, MeasurementError, RunDirError, PluginError]
     try:
         from probgrasp.reports.html import RunDirError as ReportRunDirError
 

@@ -69,8 +69,16 @@ def _open_run_dir(run_dir) -> tuple[Path, Scenario]:
     if not toml_path.is_file():
         raise RunDirError(f"{toml_path}: missing")
     try:
-        return run_dir, Scenario.from_toml(toml_path.read_text())
-    except (ScenarioError, OSError, UnicodeDecodeError) as e:
+        text = toml_path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise RunDirError(f"{toml_path}: unreadable ({e})") from None
+    try:
+        return run_dir, Scenario.from_toml(text)
+    except ScenarioError as e:
+        if str(e).startswith("model: unknown model"):
+            # a well-formed scenario naming a model that no loaded plugin registers
+            raise RunDirError(f"{toml_path}: {e} (a plugin model? load the plugin that registers "
+                              "it with --plugin FILE.py|module.name)") from None
         raise RunDirError(f"{toml_path}: corrupt scenario ({e})") from None
 
 
