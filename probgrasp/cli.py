@@ -107,7 +107,8 @@ def _progress():
 @app.command()
 def demo(
     scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
-    engine: str = typer.Option("pf-paper", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid"),
+    engine: str = typer.Option("pf-paper", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid, "
+                               "or a plugin's"),
     seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
     particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
     out: Path = typer.Option("runs/demo", help="run directory to write"),  # noqa: B008
@@ -199,7 +200,8 @@ def compare(
 
 @app.command()
 def calibrate(
-    engine: str = typer.Option(..., help="engine to calibrate: pf-paper, pf-bayes, smc, nuts, grid"),
+    engine: str = typer.Option(..., help="engine to calibrate: pf-paper, pf-bayes, smc, nuts, grid, "
+                               "or a plugin's"),
     scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
     replications: int = typer.Option(200, help="SBC replications (prior draw, data, posterior)"),
     draws: int = typer.Option(99, help="posterior draws per replication (ranks in 0..draws)"),

@@ -136,6 +136,17 @@ def test_demo_with_plugin_engine(outside):
     assert len(json.loads((outside / "run" / "plugins.json").read_text())) == 1
 
 
+def test_calibrate_with_plugin_model_and_engine(outside):
+    proc = run_cli(outside, "calibrate", "--plugin", PLUGIN, "--scenario", "finger-bias.toml",
+                   "--engine", "prior-is", "--replications", 10, "--draws", 9, "--particles", 200,
+                   "--out", "cal")
+    assert_ok(proc)
+    sbc = json.loads((outside / "cal" / "sbc.json").read_text())
+    assert sbc["engine"] == "prior-is" and {"bias1", "bias2"} <= set(sbc["sites"])
+    assert json.loads((outside / "cal" / "plugins.json").read_text())[0]["spec"] == PLUGIN
+    assert_ok(run_cli(outside, "report", "cal"))
+
+
 @pytest.mark.slow
 def test_compare_with_plugin_engine(outside):
     proc = run_cli(outside, "compare", "--plugin", PLUGIN, "--engines", "prior-is,smc", "--seeds", 2,
