@@ -1,4 +1,4 @@
-"""The belief type every engine returns, the engine interface, and weighted statistics.
+"""The belief type every engine returns, and weighted statistics.
 
 A :class:`Belief` is a set of particles of the object attributes ``O`` with a leading
 ``(chain, draw)`` layout shared by every engine:
@@ -7,19 +7,20 @@ A :class:`Belief` is a set of particles of the object attributes ``O`` with a le
   replicate, ``log_weights`` normalised within each row;
 * MCMC (NUTS): one row per chain, uniform ``log_weights``.
 
-Engines implement :class:`Engine`; the closed grasp loop (``inference.loop``) and the
-comparison (``inference.comparison``) talk to engines only through it.
+Engines meet the contract of :mod:`probgrasp.inference.contract` (re-exported here as
+:class:`Engine`); whether a belief's ``log_evidence`` is an estimate is a static property of
+the engine (``engine.has_evidence``), not of the belief.
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Protocol
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
-from probgrasp.models.observations import Observations
+from probgrasp.inference.contract import Engine
 
 __all__ = [
     "Belief",
@@ -40,8 +41,7 @@ class Belief(NamedTuple):
 
     particles: dict  # site name -> (C, D) array
     log_weights: jax.Array  # (C, D), logsumexp over D is 0 for each chain
-    log_evidence: jax.Array  # (C,) running log p(T_1:t) estimate; NaN-free, 0 if not estimated
-    has_evidence: bool  # static: whether the engine estimates the evidence
+    log_evidence: jax.Array  # (C,) running log p(T_1:t) estimate; NaN-free (see engine.has_evidence)
     collapsed: jax.Array  # (C,) bool: the last update saw weight collapse (and recovered)
 
     @property
@@ -58,14 +58,12 @@ class Belief(NamedTuple):
         )
 
     @classmethod
-    def from_weighted(cls, particles, log_weights, log_evidence=0.0, collapsed=False,
-                      has_evidence=True) -> Belief:
+    def from_weighted(cls, particles, log_weights, log_evidence=0.0, collapsed=False) -> Belief:
         """One weighted particle set ``(N,)`` as a single-chain belief."""
         return cls(
             particles={k: v[None] for k, v in particles.items()},
             log_weights=normalise_log_weights(log_weights)[None],
             log_evidence=jnp.reshape(jnp.asarray(log_evidence, jnp.float32), (1,)),
-            has_evidence=has_evidence,
             collapsed=jnp.reshape(jnp.asarray(collapsed), (1,)),
         )
 
@@ -77,27 +75,8 @@ class Belief(NamedTuple):
             particles=dict(draws),
             log_weights=jnp.full(shape, -jnp.log(shape[1])),
             log_evidence=jnp.zeros(shape[:1]),
-            has_evidence=False,
             collapsed=jnp.zeros(shape[:1], bool),
         )
-
-
-class Engine(Protocol):
-    """A belief-update engine: the interface of the closed loop and the comparison.
-
-    ``obs`` always holds the whole history; the newest attempt is slot ``obs.count - 1``.
-    Engines with ``jittable = True`` can be traced (``jit``, ``vmap`` over episodes, ``scan``
-    over attempts); the others (NUTS through ``numpyro.infer.MCMC``) are driven eagerly.
-    """
-
-    name: str
-    jittable: bool
-
-    def init(self, rng_key) -> Any: ...
-
-    def update(self, rng_key, state, obs: Observations) -> tuple[Any, Any]: ...
-
-    def belief(self, state) -> Belief: ...
 
 
 # --- statistics -------------------------------------------------------------------------

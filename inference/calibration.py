@@ -311,7 +311,7 @@ def run_sbc(engine_name_or_factory, model, scenario: Scenario, *, replications: 
     alpha : float
         False-alarm rate per coordinate of the simultaneous ECDF test.
     draws : "auto", "resample" or "thin"
-        How the ``L`` draws are taken; ``auto`` thins non-jittable (MCMC) engines.
+        How the ``L`` draws are taken; ``auto`` thins MCMC engines (``kind = "mcmc"``).
     simulator : "auto", "sim" or "model"
         See :func:`simulate_dataset`; ``auto`` uses ``sim`` for the Gaussian tactile model.
     chunk_size : int, optional
@@ -327,7 +327,8 @@ def run_sbc(engine_name_or_factory, model, scenario: Scenario, *, replications: 
     if grasps.shape[0] > scenario.loop.max_attempts:
         raise ValueError(f"grasps: {grasps.shape[0]} attempts exceed loop.max_attempts")
     engine = _resolve_engine(engine_name_or_factory, model, scenario)
-    how = draws if draws != "auto" else ("resample" if engine.jittable else "thin")
+    # autocorrelated MCMC draws are thinned; particle sets and exact draws are resampled
+    how = draws if draws != "auto" else ("thin" if engine.kind == "mcmc" else "resample")
     if simulator == "auto":
         simulator = "sim" if model.tactile_model is gaussian_tactile_model else "model"
     rng_key = jax.random.PRNGKey(scenario.seed) if rng_key is None else rng_key
@@ -486,7 +487,9 @@ class MiscalibratedEngine:
         self.engine = engine
         self.sd_factor = float(sd_factor)
         self.name = f"{engine.name}-sdx{sd_factor:g}"
-        self.jittable = engine.jittable
+        # the rest of the contract is the wrapped engine's
+        for attr in ("jittable", "has_evidence", "kind", "records", "extra_dims"):
+            setattr(self, attr, getattr(engine, attr))
 
     def init(self, rng_key):
         return self.engine.init(rng_key)

@@ -39,6 +39,7 @@ import numpyro.distributions as dist
 from numpyro import handlers
 
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
+from probgrasp.inference.contract import INFO_FIELDS, sample_stats
 from probgrasp.inference.engines import make_engine
 from probgrasp.models.grasp_model import PAPER_MODEL, ObjectState, latent_sites
 from probgrasp.models.observations import Observations
@@ -120,12 +121,11 @@ def _stack_beliefs(beliefs: list[Belief]) -> Belief:
         particles={k: jnp.concatenate([b.particles[k] for b in beliefs]) for k in beliefs[0].particles},
         log_weights=jnp.concatenate([b.log_weights for b in beliefs]),
         log_evidence=jnp.concatenate([b.log_evidence for b in beliefs]),
-        has_evidence=beliefs[0].has_evidence,
         collapsed=jnp.concatenate([b.collapsed for b in beliefs]),
     )
 
 
-def _belief_metrics(rng_key, belief: Belief, sites, ref, ref_draws):
+def _belief_metrics(rng_key, belief: Belief, sites, ref, ref_draws, has_evidence: bool):
     """Records ``(metric, value, site)`` of one belief against the grid reference (or None)."""
     from arviz_stats.base import array_stats
 
@@ -170,7 +170,7 @@ def _belief_metrics(rng_key, belief: Belief, sites, ref, ref_draws):
         out.append(("energy_distance", energy_distance(x, y), None))
     else:
         out.append(("energy_distance", None, None))
-    if belief.has_evidence:
+    if has_evidence:
         le = np.asarray(belief.log_evidence, np.float64)
         out.append(("log_evidence", float(le.mean()), None))
         out.append(("log_evidence_sd", float(le.std()), None))
@@ -188,8 +188,7 @@ def _uniform(belief: Belief) -> bool:
 def _pool(belief: Belief) -> Belief:
     parts, lw = flat_particles(belief)
     return Belief(particles={k: v[None] for k, v in parts.items()}, log_weights=lw[None],
-                  log_evidence=belief.log_evidence[:1], has_evidence=belief.has_evidence,
-                  collapsed=belief.collapsed[:1])
+                  log_evidence=belief.log_evidence[:1], collapsed=belief.collapsed[:1])
 
 
 # --- offline ---------------------------------------------------------------------------------
@@ -213,7 +212,8 @@ def _belief_rows(engine, states, replicates) -> Belief:
 
 
 def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, progress=None,
-                    engine_overrides: dict | None = None, on_belief=None) -> list[dict]:
+                    engine_overrides: dict | None = None, on_belief=None,
+                    references=None) -> list[dict]:
     """Feed one recorded attempt sequence to every engine and score it against the grid.
 
     Parameters
@@ -226,7 +226,10 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
         Passed to ``make_engine`` (e.g. ``{"smc": {"n_particles": 500}}``).
     on_belief : callable ``(engine, attempt, belief, obs, sample_stats)``, optional
         Receives every engine's belief after each attempt (replicates as chains) so a caller
-        can keep them (``probgrasp compare`` saves them as DataTrees); the grid's is a sample.
+        can keep them (``probgrasp compare`` saves them as DataTrees).
+    references : output of :func:`reference_posteriors`, optional
+        The grid reference of this sequence, computed once by the caller and shared between
+        calls (one call per engine in ``probgrasp compare``); computed here otherwise.
     """
     scenario, model = _scenario_and_model(scenario)
     overrides = engine_overrides or {}
@@ -252,39 +255,13 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
             r["site"] = site
         records.append(r)
 
-    # reference posteriors
-    refs, ref_draws = [None] * (n_att + 1), [None] * (n_att + 1)
-    has_grid = tuple(sites) == ("x0", "y0", "theta0")
+    # reference posteriors (the dense grid, pose-only models): records under "reference"
+    refs, ref_draws = references if references is not None else reference_posteriors(
+        model, scenario, obs, key, rec=rec)
     for t in range(1, n_att + 1):
-        if has_grid:
-            from probgrasp.inference.grid import grid_posterior
-
-            t0 = time.perf_counter()
-            refs[t] = grid_posterior(model, scenario, obs.upto(t))
-            wall = time.perf_counter() - t0
-            ref_draws[t] = refs[t].sample(jax.random.fold_in(key, 1000 + t), ENERGY_DRAWS)
-            rec("grid", t, "run_s", wall)
-            if on_belief is not None and "grid" in engines:
-                n = len(next(iter(ref_draws[t].values())))
-                on_belief("grid", t, Belief(
-                    particles={k: jnp.asarray(v)[None] for k, v in ref_draws[t].items()},
-                    log_weights=jnp.full((1, n), -np.log(n)),
-                    log_evidence=jnp.full((1,), refs[t].log_evidence, jnp.float32),
-                    has_evidence=True, collapsed=jnp.zeros((1,), bool),
-                ), obs.upto(t), None)
-            rec("grid", t, "log_evidence", refs[t].log_evidence)
-            rec("grid", t, "n_points", refs[t].n_points)
-            rec("grid", t, "mass_theta0_positive", refs[t].mass_theta0_positive)
-            for s in sites:
-                rec("grid", t, "mean", refs[t].mean[s], s)
-                rec("grid", t, "sd", refs[t].sd[s], s)
-        tick(f"{scenario.name}: grid attempt {t}")
+        tick(f"{scenario.name}: reference attempt {t}")
 
     for name in engines:
-        if name == "grid":
-            for t in range(1, n_att + 1):
-                tick(f"{scenario.name}: grid (reference) attempt {t}")
-            continue
         engine = make_engine(name, model, scenario, **overrides.get(name, {}))
         ekey = jax.random.fold_in(key, zlib.crc32(name.encode()) % 2**31)  # reproducible (not hash())
         if engine.jittable:
@@ -305,13 +282,9 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
                 run_s = time.perf_counter() - t0
                 belief = _belief_rows(engine, states, replicates)
                 if on_belief is not None:
-                    on_belief(name, t, belief, o, None)
+                    on_belief(name, t, belief, o, sample_stats(engine, info))
                 _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
-                            jax.random.fold_in(ekey, 77 + t))
-                if name == "smc":
-                    rec(name, t, "tempering_steps", float(np.mean(np.asarray(info.n_steps))))
-                    rec(name, t, "acceptance_rate",
-                        float(np.mean(np.asarray(info.acceptance)[:, 0])))
+                            jax.random.fold_in(ekey, 77 + t), engine, info)
                 tick(f"{scenario.name}: {name} attempt {t}")
         else:
             state = engine.init(ekey)
@@ -330,23 +303,49 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
                     compile_s = max(first - run_s, 0.0)
                 belief = engine.belief(state)
                 if on_belief is not None:
-                    stats = engine.sample_stats(state, info) if hasattr(engine, "sample_stats") else None
-                    on_belief(name, t, belief, o, stats)
+                    on_belief(name, t, belief, o, sample_stats(engine, info))
                 _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
-                            jax.random.fold_in(ekey, 77 + t))
-                if isinstance(info, dict) and "divergences" in info:
-                    rec(name, t, "divergences", float(np.sum(info["divergences"])))
-                    rec(name, t, "converged", float(info["converged"]))
-                    rec(name, t, "step_size", float(np.mean(info["step_size"])))
+                            jax.random.fold_in(ekey, 77 + t), engine, info)
                 tick(f"{scenario.name}: {name} attempt {t}")
     return records
 
 
-def _record_all(rec, name, t, belief, sites, ref, ref_draws, compile_s, run_s, key):
-    for metric, value, site in _belief_metrics(key, belief, sites, ref, ref_draws):
+def reference_posteriors(model, scenario, obs, key, rec=None):
+    """The dense-grid reference after each attempt of ``obs`` (``None`` for models that are not
+    pose-only) and ``ENERGY_DRAWS`` draws from each; ``rec(engine, attempt, metric, value, site)``
+    receives its records under the engine label ``"reference"``."""
+    sites = latent_sites(model, scenario)
+    n_att = int(obs.count)
+    refs, ref_draws = [None] * (n_att + 1), [None] * (n_att + 1)
+    if tuple(sites) != ("x0", "y0", "theta0"):
+        return refs, ref_draws
+    from probgrasp.inference.grid import grid_posterior
+
+    for t in range(1, n_att + 1):
+        t0 = time.perf_counter()
+        refs[t] = grid_posterior(model, scenario, obs.upto(t))
+        wall = time.perf_counter() - t0
+        ref_draws[t] = refs[t].sample(jax.random.fold_in(key, 1000 + t), ENERGY_DRAWS)
+        if rec is not None:
+            rec("reference", t, "run_s", wall)
+            rec("reference", t, "log_evidence", refs[t].log_evidence)
+            rec("reference", t, "n_points", refs[t].n_points)
+            rec("reference", t, "mass_theta0_positive", refs[t].mass_theta0_positive)
+            for s in sites:
+                rec("reference", t, "mean", refs[t].mean[s], s)
+                rec("reference", t, "sd", refs[t].sd[s], s)
+    return refs, ref_draws
+
+
+def _record_all(rec, name, t, belief, sites, ref, ref_draws, compile_s, run_s, key, engine, info):
+    for metric, value, site in _belief_metrics(key, belief, sites, ref, ref_draws, engine.has_evidence):
         rec(name, t, metric, value, site)
     rec(name, t, "compile_s", compile_s)
     rec(name, t, "run_s", run_s)
+    # the engine's own diagnostics, as the contract records them (mean over replicates)
+    for field in INFO_FIELDS:
+        if field in engine.records and field != "log_evidence_increment":
+            rec(name, t, f"info_{field}", float(np.mean(np.asarray(getattr(info, field), np.float64))))
 
 
 # --- closed loop -----------------------------------------------------------------------------

@@ -30,7 +30,9 @@ What an engine declares (class or instance attributes)
 ``extra_dims`` : dict, optional
     ``name -> dims`` of every array in ``EngineInfo.extra`` (e.g. ``{"tempering": ("step",)}``);
     the DataTree conversion stores them in ``sample_stats`` with these dims (a leading
-    ``chain`` dim is added for stacked replicates).
+    ``chain`` dim is added for stacked replicates).  A ``step`` dim is a fixed-size buffer of
+    which only the first ``EngineInfo.steps`` entries are meaningful (jittable engines cannot
+    return ragged arrays); :func:`sample_stats` trims it.
 
 What an engine provides
 -----------------------
@@ -50,9 +52,10 @@ What callers may rely on
 * The info type is the same for every engine and its fields have the same meaning; for a
   jittable engine its shapes do not depend on the data (so infos stack under ``scan``/``vmap``).
 * A new measurement never changes shapes, so it never recompiles a jittable engine.
-* ``collapsed`` follows one rule for weighted engines (:func:`degenerate`): a reading no
-  particle explains, or an ESS before resampling / a number of distinct ancestors below
-  :func:`collapse_threshold` (1 % of the particles or 20, whichever is larger).
+* ``collapsed`` follows one rule for weighted engines: ``unexplained`` (a reading no particle
+  explains: its best log-likelihood is below ``LOG_LIK_FLOOR``), or (:func:`degenerate`) an
+  ESS before resampling / a number of distinct ancestors below :func:`collapse_threshold`
+  (1 % of the particles or 20, whichever is larger).
 """
 
 from __future__ import annotations
@@ -89,14 +92,15 @@ class EngineInfo(NamedTuple):
     (see ``Engine.records``), never a numerical failure.
     """
 
-    log_evidence_increment: Any  # log p(T_new | T_old) estimate; 0 where has_evidence is False
+    log_evidence_increment: Any  # log p(T_new | T_old) estimate; not an evidence where has_evidence is False
     ess_before_resampling: Any  # Kish ESS 1/sum(w^2) after weighing by the new attempt, before resampling
     distinct_ancestors: Any  # particles of the population before the update with descendants after it
     distinct_particles: Any  # distinct particle values at the end of the update (after any move)
     max_weight: Any  # largest normalised weight after weighing, before resampling
     acceptance: Any  # mean acceptance of the MCMC moves
     steps: Any  # inner steps: tempering steps, Alg. 1 iterations, MH moves, leapfrog steps, passes
-    collapsed: Any  # bool: weight collapse or degeneracy (see degenerate)
+    unexplained: Any  # bool: no particle explains the new reading (weight collapse; tempered in or skipped)
+    collapsed: Any  # bool: unexplained, or degenerate (see degenerate)
     converged: Any  # bool: the inner loop reached its goal (schedule at 1, Alg. 1 converged, R-hat ok)
     extra: dict  # engine-specific arrays, dims in Engine.extra_dims
 
@@ -126,13 +130,13 @@ def blank_info(extra: dict | None = None, **fields) -> EngineInfo:
     """An :class:`EngineInfo` with every field "not recorded" except those given.
 
     Float fields default to NaN (``log_evidence_increment`` to 0), ``steps`` to 0,
-    ``collapsed`` to False and ``converged`` to True.
+    ``unexplained`` and ``collapsed`` to False and ``converged`` to True.
     """
     nan = jnp.full((), jnp.nan, jnp.float32)
     base = dict(
         log_evidence_increment=jnp.zeros((), jnp.float32), ess_before_resampling=nan,
         distinct_ancestors=nan, distinct_particles=nan, max_weight=nan, acceptance=nan,
-        steps=jnp.zeros((), jnp.int32), collapsed=jnp.zeros((), bool),
+        steps=jnp.zeros((), jnp.int32), unexplained=jnp.zeros((), bool), collapsed=jnp.zeros((), bool),
         converged=jnp.ones((), bool), extra={} if extra is None else dict(extra),
     )
     unknown = set(fields) - set(base)
@@ -183,3 +187,37 @@ def is_recorded(value) -> bool:
         return not math.isnan(float(value))
     except (TypeError, ValueError):
         return True
+
+
+def sample_stats(engine, info: EngineInfo) -> dict:
+    """The recorded info of one update as ArviZ ``sample_stats`` entries ``name -> (dims, array)``.
+
+    Contract fields the engine records keep their names (scalars, or ``("chain",)`` for stacked
+    replicates); ``extra`` arrays get ``engine.extra_dims`` (plus a leading ``chain`` dim when
+    they carry one more axis).  Reads only the contract, never the engine's name.
+    """
+    import numpy as np
+
+    out = {}
+    for field in INFO_FIELDS:
+        if field not in engine.records:
+            continue
+        v = np.asarray(getattr(info, field))
+        if v.ndim > 1:
+            raise ValueError(f"sample_stats: {field} has shape {v.shape}; expected () or (chains,)")
+        out[field] = (("chain",) * v.ndim, v)
+    dims_of = getattr(engine, "extra_dims", {}) or {}
+    for name, value in (info.extra or {}).items():
+        v = np.asarray(value)
+        dims = tuple(dims_of.get(name, ()))
+        lead = v.ndim - len(dims)
+        if lead == 1:
+            dims = ("chain", *dims)
+        elif lead != 0:
+            raise ValueError(f"sample_stats: extra {name!r} has shape {v.shape}; engine.extra_dims "
+                             f"declares {dims}")
+        if "step" in dims:
+            k = int(np.max(np.asarray(info.steps)))
+            v = np.take(v, np.arange(min(k, v.shape[dims.index("step")])), axis=dims.index("step"))
+        out[name] = (dims, v)
+    return out

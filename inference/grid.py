@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from probgrasp.inference.belief import Belief
+from probgrasp.inference.contract import blank_info
 from probgrasp.models.grasp_model import GraspModel, latent_sites, log_joint_fn
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
@@ -295,15 +296,20 @@ class GridState(NamedTuple):
 
 
 class GridEngine:
-    """The grid reference as an :class:`inference.belief.Engine` (eager, not jittable).
+    """The grid reference under the engine contract (``kind = "exact"``, eager, not jittable).
 
     ``belief`` is ``n_samples`` draws from the lattice posterior (one chain, equal weights) with
-    the grid's log-evidence.
+    the grid's log-evidence.  ``EngineInfo``: ``steps`` = lattice passes, ``converged`` = the
+    refinement stopped by its rule (not by the pass cap), ``log_evidence_increment`` the change
+    in the lattice log-evidence; ``extra``: ``n_points``, ``resolution_limited``.
     """
 
     name = "grid"
     jittable = False
     has_evidence = True
+    kind = "exact"
+    records = frozenset({"log_evidence_increment", "steps", "converged"})
+    extra_dims = {"n_points": (), "resolution_limited": ()}
 
     def __init__(self, model: GraspModel, scenario: Scenario, n_samples: int | None = None,
                  **grid_kwargs):
@@ -321,9 +327,13 @@ class GridEngine:
     def update(self, rng_key, state: GridState, obs: Observations):
         post = grid_posterior(self.model, self.scenario, obs, **self.grid_kwargs)
         draws = post.sample(rng_key, self.n_samples)
-        info = {"n_points": post.n_points, "passes": post.passes,
-                "resolution_limited": post.resolution_limited, "spacing": post.spacing,
-                "log_evidence": post.log_evidence}
+        capped = bool(post.pass_cap_reached)
+        info = blank_info(
+            log_evidence_increment=np.asarray(post.log_evidence - state.log_evidence, np.float32),
+            steps=np.asarray(post.passes, np.int32), converged=np.asarray(not capped),
+            extra={"n_points": np.asarray(post.n_points, np.int64),
+                   "resolution_limited": np.asarray(post.resolution_limited)},
+        )
         return GridState(post, draws, post.log_evidence), info
 
     def belief(self, state: GridState) -> Belief:
@@ -331,11 +341,6 @@ class GridEngine:
         return Belief(
             particles={k: v[None] for k, v in state.particles.items()},
             log_weights=jnp.full((1, n), -math.log(n)),
-            log_evidence=jnp.full((1,), state.log_evidence, jnp.float32),
-            has_evidence=True,  # before any attempt log p() = 0, which is exact
+            log_evidence=jnp.full((1,), state.log_evidence, jnp.float32),  # 0 before any attempt: exact
             collapsed=jnp.zeros((1,), bool),
         )
-
-    def sample_stats(self, state: GridState, info) -> dict:
-        return {"n_points": (("chain",), np.asarray([info["n_points"]])),
-                "log_evidence": (("chain",), np.asarray([info["log_evidence"]]))}

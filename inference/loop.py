@@ -1,5 +1,9 @@
 """The closed grasp loop of the paper's Fig. 2 / Alg. 1, for any engine.
 
+Engines are driven only through the engine contract (:mod:`probgrasp.inference.contract`):
+``engine.jittable`` picks the driver, and the :class:`EngineInfo` of every update is recorded
+in ``Episode.info`` (its fields stacked over the attempt axis).
+
 One attempt (:func:`attempt_step`) is: plan (Alg. 2, phases 2/5) -> grasp at the *true* pose
 with ``sim.sense`` (phase 3) -> append to the history -> ``engine.update`` -> ``P(S|G,O)`` of
 the grasp just made under the updated belief (Alg. 1 line 13, phase 4) -> stop when it exceeds
@@ -40,7 +44,9 @@ class Episode(NamedTuple):
 
     Sites of ``mean``/``sd`` follow ``models.latent_sites``.  ``p_stable`` is ``P(S|G_t, O)``
     of attempt ``t``'s grasp under the belief *after* its update; ``planned_p`` the planner's
-    value before it.  ``beliefs`` has a leading axis ``A + 1`` (index 0 = initial belief;
+    value before it.  ``info`` is the engine's :class:`EngineInfo` of each attempt's update
+    (fields stacked over ``A``; ``extra`` is kept only with the beliefs).
+    ``beliefs`` has a leading axis ``A + 1`` (index 0 = initial belief;
     slots after the stop repeat the final belief) or is ``None``.
     """
 
@@ -53,7 +59,7 @@ class Episode(NamedTuple):
     mean: jax.Array  # (A, S)
     sd: jax.Array  # (A, S)
     mass_theta0_positive: jax.Array  # (A,)
-    ess: jax.Array  # (A,)
+    ess: jax.Array  # (A,) Kish ESS of the belief after the update (N after a resampling)
     collapsed: jax.Array  # (A,) bool
     made: jax.Array  # (A,) bool
     n_attempts: jax.Array  # ()
@@ -63,6 +69,7 @@ class Episode(NamedTuple):
     obs: Observations
     beliefs: Belief | None
     plans: PlanResult  # stacked over A
+    info: object = None  # EngineInfo stacked over A
 
 
 class _Carry(NamedTuple):
@@ -106,8 +113,13 @@ def _belief_fields(belief: Belief):
     return (belief.particles, belief.log_weights, belief.log_evidence, belief.collapsed)
 
 
+def _info_record(info, keep_extra: bool):
+    """The info fields the episode keeps: the contract's scalars, ``extra`` with the beliefs."""
+    return info._replace(extra=info.extra if keep_extra else {})
+
+
 def attempt_step(rng_key, carry: _Carry, t, *, engine, model, scenario, true_pose,
-                 plan_and_grasp=_plan_and_grasp, assess=_assess):
+                 plan_and_grasp=_plan_and_grasp, assess=_assess, keep_extra: bool = True):
     """One attempt of the loop (engine-agnostic).  Returns ``(carry, record)``.
 
     ``plan_and_grasp`` and ``assess`` are the pure pieces; the eager driver passes jitted
@@ -118,12 +130,13 @@ def attempt_step(rng_key, carry: _Carry, t, *, engine, model, scenario, true_pos
     parts, lw = flat_particles(belief)
     plan, distance, touched, obs = plan_and_grasp(k_plan, model, scenario, parts, lw, carry.obs,
                                                   true_pose)
-    state, _ = engine.update(k_upd, carry.state, obs)
+    state, info = engine.update(k_upd, carry.state, obs)
     new_belief = engine.belief(state)
     rec = assess(model, scenario, new_belief, plan.grasp, true_pose)
     done = rec["p_stable"] > scenario.stability.threshold
     rec = dict(rec, grasp=plan.grasp, planned_p=plan.p_stable, distance=distance, touched=touched,
-               plan=plan, made=jnp.ones((), bool), belief=_belief_fields(new_belief))
+               plan=plan, made=jnp.ones((), bool), belief=_belief_fields(new_belief),
+               info=_info_record(info, keep_extra))
     return _Carry(state, obs, done), rec
 
 
@@ -135,7 +148,7 @@ def _episode_scan(rng_key, true_pose, *, engine, model, scenario, keep_beliefs):
     belief0 = engine.belief(state0)
     carry0 = _Carry(state0, Observations.empty(a), jnp.zeros((), bool))
     step = functools.partial(attempt_step, engine=engine, model=model, scenario=scenario,
-                             true_pose=true_pose)
+                             true_pose=true_pose, keep_extra=keep_beliefs)
 
     rec_shape = jax.eval_shape(lambda c: step(k_loop, c, 0)[1], carry0)
 
@@ -184,15 +197,14 @@ def _finish(recs, carry, belief0, model, scenario, true_pose, keep_beliefs):
         ess=recs["ess"], collapsed=recs["collapsed"], made=made, n_attempts=n,
         stable=recs["p_stable"][last] > scenario.stability.threshold,
         truly_stable=recs["true_outcome"][last] & (n > 0),
-        final_pose_error=err, obs=carry.obs, beliefs=beliefs, plans=recs["plan"],
+        final_pose_error=err, obs=carry.obs, beliefs=beliefs, plans=recs["plan"], info=recs["info"],
     )
 
 
-def _to_episode(out: dict, has_evidence: bool) -> Episode:
+def _to_episode(out: dict) -> Episode:
     out = dict(out)
     if out["beliefs"] is not None:
-        parts, lw, le, col = out["beliefs"]
-        out["beliefs"] = Belief(parts, lw, le, has_evidence, col)
+        out["beliefs"] = Belief(*out["beliefs"])
     return Episode(**out)
 
 
@@ -238,20 +250,7 @@ def default_devices() -> int:
 def _eager_pieces(model, scenario):
     plan = jax.jit(_plan_and_grasp, static_argnums=(1, 2))
     assess = jax.jit(_assess, static_argnums=(0, 1))
-
-    def assess_any(model, scenario, belief, grasp, true_pose):
-        # Belief carries a static bool; pass arrays through jit and rebuild inside
-        return assess(model, scenario, belief._replace(has_evidence=False), grasp, true_pose)
-
-    return plan, assess_any
-
-
-def _has_evidence(engine) -> bool:
-    """The engine's static ``Belief.has_evidence`` (attribute, else one eager init)."""
-    value = getattr(engine, "has_evidence", None)
-    if value is None:
-        value = bool(engine.belief(engine.init(jax.random.key(0))).has_evidence)
-    return bool(value)
+    return plan, assess
 
 
 def find_stable_grasp(rng_key, engine, model, scenario, true_pose=None, *,
@@ -275,7 +274,7 @@ def find_stable_grasp(rng_key, engine, model, scenario, true_pose=None, *,
         raise ValueError(f"true_pose: expected shape (3,), got {true_pose.shape}")
     if engine.jittable:
         out = _compiled(engine, model, scenario, keep_beliefs, False)(rng_key, true_pose)
-        return _to_episode(out, _has_evidence(engine))
+        return _to_episode(out)
     return _eager_episode(rng_key, engine, model, scenario, true_pose, keep_beliefs)
 
 
@@ -290,7 +289,8 @@ def _eager_episode(rng_key, engine, model, scenario, true_pose, keep_beliefs):
     recs = []
     for t in range(a):
         carry, rec = attempt_step(k_loop, carry, t, engine=engine, model=model, scenario=scenario,
-                                  true_pose=true_pose, plan_and_grasp=plan, assess=assess)
+                                  true_pose=true_pose, plan_and_grasp=plan, assess=assess,
+                                  keep_extra=keep_beliefs)
         recs.append(rec)
         if bool(carry.done):
             break
@@ -301,7 +301,7 @@ def _eager_episode(rng_key, engine, model, scenario, true_pose, keep_beliefs):
     if not keep_beliefs:
         stacked.pop("belief")
     out = _finish(stacked, carry, belief0, model, scenario, true_pose, keep_beliefs)
-    return _to_episode(out, bool(belief0.has_evidence))
+    return _to_episode(out)
 
 
 def default_batch_size() -> int | None:
@@ -358,7 +358,7 @@ def run_episodes(rng_keys, engine, model, scenario, true_poses=None, *,
     out = _compiled(engine, model, scenario, keep_beliefs, batch_size or True, n_dev)(keys, true_poses)
     if pad:
         out = jax.tree.map(lambda a: a[:e], out)
-    return _to_episode(out, _has_evidence(engine))
+    return _to_episode(out)
 
 
 def narrative_stats(ep: Episode) -> dict:

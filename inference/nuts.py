@@ -19,10 +19,13 @@ Two drivers, same kernel (``numpyro`` NUTS with its step-size and diagonal mass 
     numpyro documents that ``jit_model_args`` has no effect for parallel chains; hence the
     default.
 
-Failure is reported, never hidden: ``info`` carries divergences, split R-hat and bulk ESS per
-site, and a ``converged`` flag (no divergences, R-hat < 1.05).  NUTS is a local sampler: with a
-precise sensor its chains lock into one ``theta0`` mode each, which shows up as R-hat >> 1 and as
-per-chain mode masses of 0 or 1 (``info["chain_mass_theta0_positive"]``).
+Failure is reported, never hidden: the :class:`~probgrasp.inference.contract.EngineInfo` of an
+update carries the mean acceptance and leapfrog steps, a ``converged`` flag (no divergences,
+split R-hat < 1.05 on every site) and, in ``extra``, the divergences, step size and the
+per-chain draw statistics (``diverging``, ``energy``, ...) for ArviZ's ``sample_stats``.
+NUTS is a local sampler: with a precise sensor its chains lock into one ``theta0`` mode each,
+which shows up as R-hat >> 1 and as per-chain mode masses of 0 or 1
+(``info.extra["chain_mass_theta0_positive"]``).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from numpyro.infer.hmc import hmc
 from numpyro.infer.util import initialize_model
 
 from probgrasp.inference.belief import Belief
+from probgrasp.inference.contract import blank_info
 from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
@@ -58,11 +62,19 @@ class NUTSState(NamedTuple):
 
 
 class NUTSEngine:
-    """NUTS (``numpyro.infer.MCMC``) on ``joint_model(model, scenario, obs)``."""
+    """NUTS (``numpyro.infer.MCMC``) on ``joint_model(model, scenario, obs)`` (engine contract)."""
 
     name = "nuts"
     jittable = False
     has_evidence = False
+    kind = "mcmc"
+    records = frozenset({"acceptance", "steps", "converged"})
+    extra_dims = {
+        "divergences": ("chain",), "step_size": ("chain",), "r_hat_max": (), "ess_bulk_min": (),
+        "chain_mass_theta0_positive": ("chain",), "diverging": ("chain", "draw"),
+        "energy": ("chain", "draw"), "n_steps": ("chain", "draw"),
+        "acceptance_rate": ("chain", "draw"), "step_size_draw": ("chain", "draw"),
+    }
 
     def __init__(self, model: GraspModel, scenario: Scenario, chains: int | None = None,
                  warmup: int | None = None, samples: int | None = None,
@@ -150,37 +162,32 @@ class NUTSEngine:
         extra = {k: np.asarray(v) for k, v in extra.items()}
         return NUTSState(draws, extra), self.diagnostics(draws, extra)
 
-    def diagnostics(self, draws: dict, extra: dict) -> dict:
-        """Divergences, acceptance, step size, R-hat/ESS per site and a convergence verdict."""
+    def diagnostics(self, draws: dict, extra: dict):
+        """The update's :class:`EngineInfo`: acceptance, leapfrog steps and a convergence verdict
+        (no divergences, split R-hat below :data:`RHAT_MAX` on every site)."""
         x = {s: np.asarray(v, np.float64) for s, v in draws.items()}
-        rhat = {s: float(split_gelman_rubin(v)) if self.chains > 1 else float("nan")
-                for s, v in x.items()}
-        ess = {s: float(effective_sample_size(v)) for s, v in x.items()}
+        rhat = [float(split_gelman_rubin(v)) for v in x.values()] if self.chains > 1 else []
         div = np.asarray(extra["diverging"]).sum(-1)
-        finite_rhat = [r for r in rhat.values() if np.isfinite(r)]
+        finite_rhat = [r for r in rhat if np.isfinite(r)]
         converged = bool(div.sum() == 0 and all(r < RHAT_MAX for r in finite_rhat))
-        info = {
-            "divergences": div.astype(int),  # (chains,)
-            "accept_prob": np.asarray(extra["accept_prob"]).mean(-1),
+        more = {
+            "divergences": div.astype(np.int64),  # (chains,)
             "step_size": np.asarray(extra["adapt_state.step_size"])[:, -1],
-            "num_steps": np.asarray(extra["num_steps"]).mean(-1),
-            "r_hat": rhat, "ess_bulk": ess, "converged": converged,
+            "r_hat_max": np.asarray(max(finite_rhat) if finite_rhat else np.nan),
+            "ess_bulk_min": np.asarray(min(float(effective_sample_size(v)) for v in x.values())),
+            "diverging": np.asarray(extra["diverging"]),
+            "energy": np.asarray(extra["energy"]),
+            "n_steps": np.asarray(extra["num_steps"]),
+            "acceptance_rate": np.asarray(extra["accept_prob"]),
+            "step_size_draw": np.asarray(extra["adapt_state.step_size"]),
         }
         if "theta0" in x:
-            info["chain_mass_theta0_positive"] = (x["theta0"] > 0).mean(-1)
-        return info
+            more["chain_mass_theta0_positive"] = (x["theta0"] > 0).mean(-1)
+        return blank_info(
+            acceptance=np.asarray(np.mean(extra["accept_prob"]), np.float32),
+            steps=np.asarray(np.round(np.mean(extra["num_steps"])), np.int32),
+            converged=np.asarray(converged), extra=more,
+        )
 
     def belief(self, state: NUTSState) -> Belief:
         return Belief.from_draws({s: jnp.asarray(v) for s, v in state.draws.items()})
-
-    def sample_stats(self, state: NUTSState, info) -> dict:
-        if state.extra is None:
-            return {}
-        e = state.extra
-        return {
-            "diverging": (("chain", "draw"), np.asarray(e["diverging"])),
-            "energy": (("chain", "draw"), np.asarray(e["energy"])),
-            "n_steps": (("chain", "draw"), np.asarray(e["num_steps"])),
-            "acceptance_rate": (("chain", "draw"), np.asarray(e["accept_prob"])),
-            "step_size": (("chain", "draw"), np.asarray(e["adapt_state.step_size"])),
-        }

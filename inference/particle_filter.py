@@ -1,5 +1,9 @@
 """Hand-written particle filter over the NumPyro grasp model (paper Alg. 1, lines 7-12).
 
+Both modes are steps of the shared sequential Monte Carlo skeleton
+(:mod:`probgrasp.inference.sequential`): this file holds only what makes them different, the
+``attempt`` step of each mode.
+
 The filter weighs particles with the log-density of the *same* NumPyro model every engine uses
 (vmapped over particles): the log-likelihood of attempt ``t`` is
 ``log_joint(params, obs_t) - log_joint(params, obs_t with no attempt)`` on a one-slot slice of
@@ -44,91 +48,75 @@ a finite likelihood the measurement is ignored (``beta = 0``).  In paper mode a 
 measurement is applied once (one weigh-resample-jitter pass, no repetition until convergence).
 The exponent is kept in the state and the Bayes-mode MCMC target uses the same tempered
 likelihood, so weights and moves stay consistent.  ``collapsed`` is set in state and info;
-weights are never NaN.
+weights are never NaN.  The reported ``collapsed`` flag (state, belief, info) is the engine
+contract's rule (:mod:`probgrasp.inference.contract`): this weight collapse, or an ESS before
+resampling or a number of distinct ancestors below ``max(1 % of N, 20)``.
+
+Diagnostics (``EngineInfo``): ``ess_before_resampling`` is the Kish ESS of the first weighing by
+the new attempt (before any resampling); ``distinct_ancestors`` counts the particles of the
+population before the update that have descendants after it, through every resampling of the
+update (paper mode resamples once per Alg. 1 iteration, so the genealogy is composed);
+``distinct_particles`` (Bayes mode) the distinct particle values after the Metropolis moves.
+Paper mode jitters every particle with continuous noise, so its particles are distinct by
+construction and it does not record ``distinct_particles``.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 from numpyro.infer import Predictive
-from numpyro.infer.util import log_density
 
-from probgrasp.inference.belief import Belief, ess_from_log_weights, normalise_log_weights
+from probgrasp.inference.belief import ess_from_log_weights, normalise_log_weights
+from probgrasp.inference.contract import blank_info, degenerate, distinct_count
 from probgrasp.inference.resampling import get_resampler
-from probgrasp.models import latent_sites, log_likelihood_fn
-from probgrasp.models.observations import Observations, validate_buffer
+from probgrasp.inference.sequential import (
+    LOG_LIK_FLOOR,
+    ParticleState,
+    SequentialEngine,
+    attempt_slice,
+    distinct_values,
+    max_weight,
+    prior_log_density_fn,
+    resample,
+    unexplained,
+    weighted_moments,
+)
+from probgrasp.models import latent_sites
 
 __all__ = [
-    "PFState",
-    "PFInfo",
     "ParticleFilterEngine",
     "LOG_LIK_FLOOR",
     "COLLAPSE_ESS_FRACTION",
     "POSE_SITES",
     "jitter_scales",
-    "attempt_slice",
     "attempt_log_likelihood",
     "prior_log_density_fn",
 ]
 
 POSE_SITES = ("x0", "y0", "theta0")
-LOG_LIK_FLOOR = -100.0
 COLLAPSE_ESS_FRACTION = 0.5
 _BISECTION_STEPS = 30
-
-
-class PFState(NamedTuple):
-    """Particle-filter state (no PRNG key)."""
-
-    particles: dict  # site -> (N,)
-    log_weights: jax.Array  # (N,) normalised
-    log_evidence: jax.Array  # () running log p(T_1:t) estimate (Bayes mode; paper: first weighings)
-    collapsed: jax.Array  # () bool: the last update saw weight collapse (and recovered)
-    n_assimilated: jax.Array  # () int32: attempts of the history already in the belief
-    exponents: jax.Array  # (A,) likelihood exponent per attempt (1, or < 1 after a collapse)
-
-
-class PFInfo(NamedTuple):
-    """What one update did (for the newest attempt when several were assimilated)."""
-
-    log_evidence_increment: jax.Array  # () log p(T_t | T_1:t-1) estimate (sum if several)
-    ess_before: jax.Array  # () ESS after weighing, before resampling
-    ess_after: jax.Array  # () ESS at the end of the update
-    resampled: jax.Array  # () bool
-    acceptance_rate: jax.Array  # () mean MH acceptance (Bayes mode; 0 in paper mode)
-    collapsed: jax.Array  # () bool
-    temper: jax.Array  # () exponent applied to the newest likelihood
-    iterations: jax.Array  # () int: Alg. 1 inner iterations (paper) / MH steps (bayes)
-    converged: jax.Array  # () bool: Alg. 1 inner loop converged before the cap (bayes: True)
-    max_log_lik: jax.Array  # () largest log-likelihood increment over particles
-    ancestors: jax.Array  # (N,) int32: indices of the last resampling (identity if none)
 
 
 # --- model evaluation ------------------------------------------------------------------------
 
 
-def attempt_slice(obs: Observations, t) -> Observations:
-    """A one-slot history holding only attempt ``t`` of ``obs`` (traced ``t`` allowed)."""
-    return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, t, 1, axis=0), obs)
-
-
-def _empty_like(obs1: Observations) -> Observations:
+def _empty_like(obs1):
     return obs1._replace(mask=jnp.zeros_like(obs1.mask), outcome_mask=jnp.zeros_like(obs1.outcome_mask))
 
 
-def attempt_log_likelihood(log_joint, params, obs: Observations, t, log_prior=None):
+def attempt_log_likelihood(log_joint, params, obs, t, log_prior=None):
     """``log P(T_t, S_t | G_t, O=params)`` of attempt ``t`` from the model's log-joint.
 
     ``log_joint(params, obs_t) - log_prior(params)``; ``log_prior`` defaults to the log-joint
-    of an empty history (the same number; passing the prior's own log-density skips one
-    masked contact evaluation).  ``-inf`` (never NaN) where the particle lies outside the
-    prior's support or the model gives no finite density.
+    of an empty history (the same number).  ``-inf`` (never NaN) where the particle lies
+    outside the prior's support or the model gives no finite density.  (A test oracle for the
+    engines' faster likelihood-only path.)
     """
     obs1 = attempt_slice(obs, t)
     lp1 = log_joint(params, obs1)
@@ -137,32 +125,12 @@ def attempt_log_likelihood(log_joint, params, obs: Observations, t, log_prior=No
     return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
 
 
-def prior_log_density_fn(model, scenario):
-    """``fn(params) -> log p(O = params)`` of ``model.object_prior`` (no tactile terms)."""
-
-    def fn(params):
-        lp, _ = log_density(model.object_prior, (scenario,), {}, params)
-        return lp
-
-    return fn
-
-
-def _attempt_ll(log_lik, log_prior, params, obs: Observations, t):
-    """:func:`attempt_log_likelihood` from the likelihood alone: ``log_lik(params, obs_t)``,
-    ``-inf`` outside the prior's support or where it is not a number.  The engines' fast path:
-    the prior enters once (its support), not twice."""
-    ll = log_lik(params, attempt_slice(obs, t))
-    ll = jnp.where(jnp.isfinite(log_prior(params)), ll, -jnp.inf)
-    return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
-
-
-def _tempered_target(log_lik, log_prior, params, obs: Observations, exponents):
+def _tempered_target(log_lik, log_prior, params, obs, exponents):
     """``log prior + sum_t beta_t log P(T_t|G_t,O)`` over recorded attempts.
 
     With every ``beta_t = 1`` this is ``log_joint(params, obs)`` (the attempts are
     conditionally independent given ``O``); a collapsed attempt enters with its tempered
-    exponent.  ``log_lik(params, obs)`` is :func:`models.log_likelihood_fn`, ``log_prior``
-    :func:`prior_log_density_fn`.
+    exponent.
     """
     cap = obs.capacity
     lp_prior = log_prior(params)
@@ -200,13 +168,6 @@ def _unstack(x, sites):
     return {s: x[..., i] for i, s in enumerate(sites)}
 
 
-def _weighted_moments(x, log_weights):
-    w = jnp.exp(normalise_log_weights(log_weights))
-    mean = jnp.sum(w[:, None] * x, 0)
-    var = jnp.sum(w[:, None] * jnp.square(x - mean), 0)
-    return mean, jnp.sqrt(jnp.maximum(var, 0.0))
-
-
 def _collapse_exponent(log_weights, ll):
     """Detect weight collapse for increment ``ll`` and pick the tempering exponent.
 
@@ -215,8 +176,7 @@ def _collapse_exponent(log_weights, ll):
     ll = jnp.where(jnp.isnan(ll), -jnp.inf, ll)
     finite = jnp.isfinite(ll)
     total = logsumexp(log_weights + ll)
-    max_ll = jnp.max(jnp.where(finite, ll, -jnp.inf))
-    collapsed = ~jnp.isfinite(total) | (max_ll < LOG_LIK_FLOOR)
+    collapsed = ~jnp.isfinite(total) | unexplained(ll)
     ll_safe = jnp.where(finite, ll, -jnp.inf)
     ess0 = ess_from_log_weights(jnp.where(jnp.any(finite), jnp.where(finite, log_weights, -jnp.inf),
                                           log_weights))
@@ -249,12 +209,6 @@ def _apply_increment(log_weights, ll, beta):
     log_z = logsumexp(unnorm)
     log_z = jnp.where(jnp.isfinite(log_z), log_z, 0.0)
     return normalise_log_weights(unnorm), log_z
-
-
-def _resample(resampler, rng_key, particles, log_weights):
-    n = log_weights.shape[0]
-    idx = resampler(rng_key, jnp.exp(normalise_log_weights(log_weights)), n)
-    return jax.tree.map(lambda v: v[idx], particles), idx
 
 
 def _jitter(rng_key, particles, scales, sites):
@@ -306,8 +260,8 @@ def _rwmh(rng_key, x, log_weights, logp, target_fn, n_steps, floor_sd):
 # --- the engine ------------------------------------------------------------------------------
 
 
-class ParticleFilterEngine:
-    """Particle filter engine (``Engine`` protocol), paper (Alg. 1) or Bayes mode.
+class ParticleFilterEngine(SequentialEngine):
+    """Particle filter engine (engine contract), paper (Alg. 1) or Bayes mode.
 
     Parameters
     ----------
@@ -317,11 +271,18 @@ class ParticleFilterEngine:
     n_particles : int, optional
         Default ``scenario.filter.n_particles``.
     resampler : str or callable, optional
-        Name in :data:`inference.resampling.RESAMPLERS` or a function
+        Name in :data:`probgrasp.inference.resampling.RESAMPLERS` or a function
         ``(rng_key, weights, num_samples) -> indices``; default ``scenario.filter.resampler``.
+
+    The engine-specific carry of the state is the likelihood exponent of every attempt slot
+    (``(A,)``: 1, or < 1 after a collapse).  ``EngineInfo.extra``: ``ess_after`` (ESS at the end
+    of the update), ``resampled``, ``temper`` (the newest likelihood's exponent),
+    ``max_log_lik`` (best log-likelihood increment over particles), ``ancestors`` (``(N,)``
+    ancestor in the population before the update of every particle after it).
     """
 
-    jittable = True
+    extra_dims = {"ess_after": (), "resampled": (), "temper": (), "max_log_lik": (),
+                  "ancestors": ("particle",)}
 
     def __init__(self, model, scenario, mode: str = "paper", n_particles: int | None = None,
                  resampler=None):
@@ -330,125 +291,65 @@ class ParticleFilterEngine:
         n = scenario.filter.n_particles if n_particles is None else n_particles
         if not (isinstance(n, int | np.integer) and n >= 2):
             raise ValueError(f"n_particles: must be an integer >= 2, got {n!r}")
-        self.model, self.scenario, self.mode, self.n_particles = model, scenario, mode, int(n)
+        super().__init__(model, scenario, int(n))
+        self.mode = mode
         self.resampler = get_resampler(scenario.filter.resampler if resampler is None else resampler)
         self.name = f"pf-{mode}"
         self.has_evidence = mode == "bayes"  # paper mode re-weighs: no evidence estimate
-        self.sites = latent_sites(model, scenario)
+        common = {"ess_before_resampling", "distinct_ancestors", "max_weight", "steps", "collapsed",
+                  "converged"}
+        self.records = frozenset(common | ({"log_evidence_increment", "acceptance", "distinct_particles"}
+                                           if mode == "bayes" else set()))
         self.scales = jitter_scales(model, scenario, self.sites)
-        self._log_lik = log_likelihood_fn(model, scenario)
-        self._log_prior = prior_log_density_fn(model, scenario)
         self._capacity = scenario.loop.max_attempts
 
-    # hashing by identity keeps jit caches keyed on this engine object
     def __repr__(self):
         return f"ParticleFilterEngine({self.model.name!r}, mode={self.mode!r}, n={self.n_particles})"
 
-    # -- Engine protocol ----------------------------------------------------------------
-    def init(self, rng_key) -> PFState:
-        """Draw ``N`` particles from ``model.object_prior`` (Alg. 1 line 1)."""
-        draws = Predictive(self.model.object_prior, num_samples=self.n_particles)(rng_key, self.scenario)
-        particles = {s: jnp.asarray(draws[s]) for s in self.sites}
+    # -- skeleton hooks ------------------------------------------------------------------
+    def init_carry(self):
+        return jnp.ones((self._capacity,))  # likelihood exponent per attempt slot
+
+    def prepare(self, state, obs):
+        return state._replace(carry=_fit_exponents(state.carry, obs.capacity))
+
+    def finish(self, state):
+        return state._replace(carry=_fit_exponents(state.carry, self._capacity))
+
+    def blank_info(self, state):
         n = self.n_particles
-        return PFState(
-            particles=particles,
-            log_weights=jnp.full((n,), -math.log(n)),
-            log_evidence=jnp.zeros(()),
-            collapsed=jnp.zeros((), bool),
-            n_assimilated=jnp.zeros((), jnp.int32),
-            exponents=jnp.ones((self._capacity,)),
+        return blank_info(
+            ess_before_resampling=ess_from_log_weights(state.log_weights),
+            distinct_ancestors=jnp.asarray(float(n)), max_weight=max_weight(state.log_weights),
+            acceptance=jnp.asarray(jnp.nan if self.mode == "paper" else 0.0),
+            distinct_particles=jnp.asarray(jnp.nan if self.mode == "paper" else float(n)),
+            extra=dict(ess_after=ess_from_log_weights(state.log_weights), resampled=jnp.zeros((), bool),
+                       temper=jnp.ones(()), max_log_lik=jnp.zeros(()),
+                       ancestors=jnp.arange(n, dtype=jnp.int32)),
         )
 
-    def update(self, rng_key, state: PFState, obs: Observations):
-        """Assimilate every attempt of ``obs`` not yet in the belief (normally the newest).
+    def attempt(self, rng_key, state, obs, t):
+        if self.mode == "paper":
+            return self._paper_attempt(rng_key, state, obs, t)
+        return self._bayes_attempt(rng_key, state, obs, t)
 
-        A concrete (not traced) buffer is validated first and a malformed recorded attempt
-        raises :class:`models.MeasurementError` naming the field; under ``jit`` a bad reading
-        is handled as weight collapse instead (see the module docstring).
-        """
-        validate_buffer(obs)
-        exponents = self._fit_exponents(state.exponents, obs.capacity)
-        state = state._replace(exponents=exponents)
-        count = jnp.asarray(obs.count, jnp.int32)
-        info0 = self._blank_info()
-
-        def cond(carry):
-            st, _, _ = carry
-            return st.n_assimilated < count
-
-        def body(carry):
-            st, info, total = carry
-            t = st.n_assimilated
-            key = jax.random.fold_in(rng_key, t)
-            if self.mode == "paper":
-                st, info = self._paper_attempt(key, st, obs, t)
-            else:
-                st, info = self._bayes_attempt(key, st, obs, t)
-            return st._replace(n_assimilated=t + 1), info, total + info.log_evidence_increment
-
-        state, info, total = jax.lax.while_loop(cond, body, (state, info0, jnp.zeros(())))
-        state = state._replace(exponents=self._fit_exponents(state.exponents, self._capacity))
-        return state, info._replace(log_evidence_increment=total)
-
-    def belief(self, state: PFState) -> Belief:
-        return Belief.from_weighted(
-            state.particles, state.log_weights, state.log_evidence, state.collapsed,
-            has_evidence=self.has_evidence,
-        )
-
-    def sample_stats(self, state: PFState, info: PFInfo) -> dict:
-        """ArviZ-style ``sample_stats`` of one update (one chain)."""
-        def one(x, dtype=None):
-            return np.asarray(x, dtype=dtype).reshape(1)
-
-        return {
-            "log_weights": (("chain", "draw"), np.asarray(state.log_weights)[None]),
-            "ancestors": (("chain", "draw"), np.asarray(info.ancestors)[None]),
-            "log_marginal_likelihood": (("chain",), one(state.log_evidence)),
-            "log_evidence_increment": (("chain",), one(info.log_evidence_increment)),
-            "ess_before": (("chain",), one(info.ess_before)),
-            "ess": (("chain",), one(info.ess_after)),
-            "resampled": (("chain",), one(info.resampled, bool)),
-            "acceptance_rate": (("chain",), one(info.acceptance_rate)),
-            "collapsed": (("chain",), one(info.collapsed, bool)),
-            "temper": (("chain",), one(info.temper)),
-            "iterations": (("chain",), one(info.iterations, np.int64)),
-            "converged": (("chain",), one(info.converged, bool)),
-        }
-
-    # -- internals ---------------------------------------------------------------------
-    def _fit_exponents(self, exponents, capacity):
-        a = exponents.shape[0]
-        if a == capacity:
-            return exponents
-        if a > capacity:
-            return exponents[:capacity]
-        return jnp.concatenate([exponents, jnp.ones((capacity - a,), exponents.dtype)])
-
-    def _blank_info(self) -> PFInfo:
+    # -- the two steps -------------------------------------------------------------------
+    def _collapsed(self, weight_collapse, ess_before, ancestors):
         n = self.n_particles
-        z = jnp.zeros(())
-        return PFInfo(
-            log_evidence_increment=z, ess_before=jnp.full((), float(n)), ess_after=jnp.full((), float(n)),
-            resampled=jnp.zeros((), bool), acceptance_rate=z, collapsed=jnp.zeros((), bool),
-            temper=jnp.ones(()), iterations=jnp.zeros((), jnp.int32), converged=jnp.ones((), bool),
-            max_log_lik=z, ancestors=jnp.arange(n, dtype=jnp.int32),
-        )
+        return weight_collapse | degenerate(ess_before, distinct_count(ancestors, n), n)
 
-    def _loglik(self, particles, obs, t):
-        return jax.vmap(lambda p: _attempt_ll(self._log_lik, self._log_prior, p, obs, t))(particles)
-
-    def _bayes_attempt(self, key, st: PFState, obs, t):
+    def _bayes_attempt(self, key, st: ParticleState, obs, t):
         """Resample-move SMC step for attempt ``t`` (Bayes mode)."""
         k_res, k_mh = jax.random.split(key)
         n = self.n_particles
-        ll = self._loglik(st.particles, obs, t)
-        collapsed, beta, ll = _collapse_exponent(st.log_weights, ll)
+        ll = self.attempt_log_likelihood(st.particles, obs, t)
+        weight_collapse, beta, ll = _collapse_exponent(st.log_weights, ll)
         lw, log_z = _apply_increment(st.log_weights, ll, beta)
-        exponents = st.exponents.at[t].set(beta)
+        exponents = st.carry.at[t].set(beta)
         ess_before = ess_from_log_weights(lw)
+        w_max = max_weight(lw)
         do_res = ess_before < self.scenario.filter.ess_threshold * n
-        res_parts, idx = _resample(self.resampler, k_res, st.particles, lw)
+        res_parts, idx = resample(self.resampler, k_res, st.particles, lw)
         particles = jax.tree.map(lambda a, b: jnp.where(do_res, a, b), res_parts, st.particles)
         lw = jnp.where(do_res, jnp.full((n,), -math.log(n)), lw)
         idx = jnp.where(do_res, idx, jnp.arange(n, dtype=jnp.int32))
@@ -466,40 +367,46 @@ class ParticleFilterEngine:
             floor = jnp.asarray([1e-3 * self.scales[s] for s in self.sites])
             x, _, acc = _rwmh(k_mh, x, lw, logp, target, steps, floor)
             particles = _unstack(x, self.sites)
-        info = PFInfo(
-            log_evidence_increment=log_z, ess_before=ess_before, ess_after=ess_from_log_weights(lw),
-            resampled=do_res, acceptance_rate=acc, collapsed=collapsed, temper=beta,
-            iterations=jnp.asarray(steps, jnp.int32), converged=jnp.ones((), bool),
-            max_log_lik=jnp.max(ll), ancestors=idx,
+        collapsed = self._collapsed(weight_collapse, ess_before, idx)
+        info = blank_info(
+            log_evidence_increment=log_z, ess_before_resampling=ess_before,
+            distinct_ancestors=distinct_count(idx, n),
+            distinct_particles=distinct_values(particles[self.sites[0]]), max_weight=w_max,
+            acceptance=acc, steps=jnp.asarray(steps, jnp.int32), unexplained=weight_collapse,
+            collapsed=collapsed,
+            converged=jnp.ones((), bool),
+            extra=dict(ess_after=ess_from_log_weights(lw), resampled=do_res, temper=beta,
+                       max_log_lik=jnp.max(ll), ancestors=idx),
         )
         st = st._replace(particles=particles, log_weights=lw, log_evidence=st.log_evidence + log_z,
-                         collapsed=collapsed, exponents=exponents)
+                         collapsed=collapsed, carry=exponents)
         return st, info
 
-    def _paper_attempt(self, key, st: PFState, obs, t):
+    def _paper_attempt(self, key, st: ParticleState, obs, t):
         """Alg. 1 lines 7-12 for attempt ``t``: weigh, resample, jitter until converged."""
         n = self.n_particles
         sites = self.sites
         fs = self.scenario.filter
         jit_sd = jnp.asarray([self.scales[s] for s in sites])
-        ll0 = self._loglik(st.particles, obs, t)
-        collapsed, beta, ll0 = _collapse_exponent(st.log_weights, ll0)
+        ll0 = self.attempt_log_likelihood(st.particles, obs, t)
+        weight_collapse, beta, ll0 = _collapse_exponent(st.log_weights, ll0)
 
         def weigh(particles, ll=None):
-            ll = self._loglik(particles, obs, t) if ll is None else ll
+            ll = self.attempt_log_likelihood(particles, obs, t) if ll is None else ll
             ll = jnp.where(jnp.isnan(ll), -jnp.inf, ll)
             lw, log_z = _apply_increment(jnp.full((n,), -math.log(n)), ll, beta)
             return lw, log_z, ll
 
         def iterate(k, particles, lw):
             k_res, k_jit = jax.random.split(jax.random.fold_in(key, k))
-            res, idx = _resample(self.resampler, k_res, particles, lw)
+            res, idx = resample(self.resampler, k_res, particles, lw)
             return _jitter(k_jit, res, self.scales, sites), idx
 
-        mean_prev, _ = _weighted_moments(_stack(st.particles, sites), st.log_weights)
+        mean_prev, _ = weighted_moments(_stack(st.particles, sites), st.log_weights)
         lw, log_z, _ = weigh(st.particles, ll0)
         ess_first = ess_from_log_weights(lw)
-        mean_k, sd_k = _weighted_moments(_stack(st.particles, sites), lw)
+        w_max = max_weight(lw)
+        mean_k, sd_k = weighted_moments(_stack(st.particles, sites), lw)
 
         def converged_test(m_new, m_old, sd, lw):
             se = sd / jnp.sqrt(ess_from_log_weights(lw))
@@ -509,29 +416,40 @@ class ParticleFilterEngine:
         particles, idx = iterate(0, st.particles, lw)
 
         def cond(c):
-            k, _, _, _, conv = c
+            k, _, _, _, _, conv = c
             # a collapsed (tempered) measurement is applied once: repeating it would drag the
             # cloud towards a reading no particle explains
-            return (k < fs.max_iterations) & ~conv & ~collapsed
+            return (k < fs.max_iterations) & ~conv & ~weight_collapse
 
         def body(c):
-            k, particles, m_old, _, _ = c
+            k, particles, m_old, _, anc, _ = c
             lw, _, _ = weigh(particles)
-            m_new, sd = _weighted_moments(_stack(particles, sites), lw)
+            m_new, sd = weighted_moments(_stack(particles, sites), lw)
             conv = converged_test(m_new, m_old, sd, lw)
             particles, idx = iterate(k, particles, lw)
-            return k + 1, particles, m_new, idx, conv
+            return k + 1, particles, m_new, idx, anc[idx], conv
 
-        k, particles, _, idx, conv = jax.lax.while_loop(
-            cond, body, (jnp.ones((), jnp.int32), particles, mean_k, idx, conv)
+        k, particles, _, idx, anc, conv = jax.lax.while_loop(
+            cond, body, (jnp.ones((), jnp.int32), particles, mean_k, idx, idx, conv)
         )
-        lw_final = jnp.full((n,), -math.log(n))
-        info = PFInfo(
-            log_evidence_increment=log_z, ess_before=ess_first, ess_after=jnp.asarray(float(n)),
-            resampled=jnp.ones((), bool), acceptance_rate=jnp.zeros(()), collapsed=collapsed,
-            temper=beta, iterations=k, converged=conv, max_log_lik=jnp.max(ll0), ancestors=idx,
+        collapsed = self._collapsed(weight_collapse, ess_first, anc)
+        info = blank_info(
+            log_evidence_increment=log_z, ess_before_resampling=ess_first,
+            distinct_ancestors=distinct_count(anc, n), max_weight=w_max, steps=k,
+            unexplained=weight_collapse, collapsed=collapsed, converged=conv,
+            extra=dict(ess_after=jnp.asarray(float(n)), resampled=jnp.ones((), bool), temper=beta,
+                       max_log_lik=jnp.max(ll0), ancestors=anc),
         )
-        st = st._replace(particles=particles, log_weights=lw_final,
+        st = st._replace(particles=particles, log_weights=jnp.full((n,), -math.log(n)),
                          log_evidence=st.log_evidence + log_z, collapsed=collapsed,
-                         exponents=st.exponents.at[t].set(beta))
+                         carry=st.carry.at[t].set(beta))
         return st, info
+
+
+def _fit_exponents(exponents, capacity):
+    a = exponents.shape[0]
+    if a == capacity:
+        return exponents
+    if a > capacity:
+        return exponents[:capacity]
+    return jnp.concatenate([exponents, jnp.ones((capacity - a,), exponents.dtype)])

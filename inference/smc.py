@@ -19,86 +19,79 @@ particle variance as inverse mass matrix and an adapted step size instead.
 The whole update is one jitted function (``lax.while_loop`` over tempering steps) with the
 measurements as arguments: a new attempt never recompiles it, and it can run under ``vmap``.
 Latent sites are moved in unconstrained space (``numpyro`` ``biject_to`` of each site's support).
+
+The engine is the adaptive-tempering step of the shared sequential Monte Carlo skeleton
+(:mod:`probgrasp.inference.sequential`), which supplies the prior draw, the loop over pending
+attempts and the collapse rule.  Diagnostics (``EngineInfo``): ``ess_before_resampling`` is the
+smallest Kish ESS any tempering step's resampling saw (about ``target_ess * N`` by construction;
+lower when the buffer ran out and the rest of the likelihood was applied in one importance step);
+``distinct_ancestors`` composes the ancestor indices of every resampling of the update;
+``extra`` holds the schedule (``tempering``), the acceptance and ESS fraction per step, in buffers
+of :data:`MAX_TEMPERING_STEPS` of which the first ``steps`` entries are used.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import blackjax
 import blackjax.smc.adaptive_tempered as adaptive_tempered
 import blackjax.smc.resampling as bj_resampling
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.scipy.special import logsumexp
 from numpyro import handlers
 from numpyro.distributions.transforms import biject_to
 
-from probgrasp.inference.belief import Belief, ess_from_log_weights, normalise_log_weights
-from probgrasp.inference.particle_filter import LOG_LIK_FLOOR, attempt_slice, prior_log_density_fn
-from probgrasp.models.grasp_model import ATTEMPT_PLATES, GraspModel, latent_sites, log_likelihood_fn
-from probgrasp.models.observations import Observations, validate_buffer
+from probgrasp.inference.belief import ess_from_log_weights, normalise_log_weights
+from probgrasp.inference.contract import blank_info, degenerate, distinct_count
+from probgrasp.inference.sequential import (
+    ParticleState,
+    SequentialEngine,
+    attempt_slice,
+    distinct_values,
+    max_weight,
+    unexplained,
+)
+from probgrasp.models.grasp_model import ATTEMPT_PLATES, GraspModel
+from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
 
-__all__ = ["SMCEngine", "SMCState", "SMCInfo", "MAX_TEMPERING_STEPS"]
+__all__ = ["SMCEngine", "MAX_TEMPERING_STEPS"]
 
 MAX_TEMPERING_STEPS = 64  # buffer size of the recorded schedule; reaching it is reported
 
 
-class SMCState(NamedTuple):
-    """Population after the attempts seen so far (positions unconstrained, ``(N, D)``)."""
+class SMCEngine(SequentialEngine):
+    """Sequential adaptive tempered SMC under the engine contract (jittable).
 
-    position: jax.Array  # (N, D)
-    log_weights: jax.Array  # (N,) normalised
-    log_evidence: jax.Array  # () running log p(T_1:t)
-    scale: jax.Array  # () adapted proposal scale (rmh) / step size (hmc)
-    seen: jax.Array  # () int: attempts assimilated
-    collapsed: jax.Array  # () bool: the last update saw weight collapse or did not converge
-
-
-class SMCInfo(NamedTuple):
-    """Diagnostics of the last assimilated attempt (fixed-size buffers + count)."""
-
-    schedule: jax.Array  # (K,) tempering parameters l_1..l_n, padded with 1
-    acceptance: jax.Array  # (K,) mean acceptance of the moves at each step (NaN-free, 0 pad)
-    ess: jax.Array  # (K,) ESS fraction after each reweighting (0 pad)
-    n_steps: jax.Array  # () tempering steps used
-    log_evidence_increment: jax.Array  # () log p(T_t | T_1:t-1)
-    ess_final: jax.Array  # () ESS (particles) of the final population
-    not_converged: jax.Array  # () bool: the schedule buffer ran out before l = 1
-    collapsed: jax.Array  # () bool: a step kept < 10% of the target ESS, or the reading was unexplained
-
-
-class SMCEngine:
-    """Sequential adaptive tempered SMC as an :class:`inference.belief.Engine` (jittable)."""
+    The engine-specific carry of the state is the adapted proposal scale (rmh) / step size (hmc).
+    """
 
     name = "smc"
-    jittable = True
     has_evidence = True
+    records = frozenset({"log_evidence_increment", "ess_before_resampling", "distinct_ancestors",
+                         "distinct_particles", "max_weight", "acceptance", "steps", "collapsed",
+                         "converged"})
+    extra_dims = {"tempering": ("step",), "acceptance_step": ("step",), "ess_step": ("step",),
+                  "ess_final": ()}
 
     def __init__(self, model: GraspModel, scenario: Scenario, kernel: str | None = None,
                  n_particles: int | None = None, mcmc_steps: int | None = None):
         kernel = kernel or scenario.smc.kernel
         if kernel not in ("rmh", "hmc"):
             raise ValueError(f"smc.kernel: must be 'rmh' or 'hmc', got {kernel!r}")
-        self.model, self.scenario, self.kernel = model, scenario, kernel
-        self.n_particles = int(n_particles or scenario.smc.n_particles)
+        super().__init__(model, scenario, int(n_particles or scenario.smc.n_particles))
+        self.kernel = kernel
         self.mcmc_steps = int(mcmc_steps or scenario.smc.mcmc_steps)
-        self.sites = latent_sites(model, scenario)
         tr = handlers.trace(handlers.seed(model.object_prior, 0)).get_trace(scenario)
         self._transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
-        self._log_lik = log_likelihood_fn(model, scenario)
-        self._log_prior = prior_log_density_fn(model, scenario)
         self.target_acceptance = scenario.smc.target_acceptance if kernel == "rmh" else max(
             scenario.smc.target_acceptance, 0.65)  # HMC's usual optimum is higher than RWM's
-        self._update_jit = jax.jit(self._update)
+        self._update = jax.jit(self._update)
 
-    def update(self, rng_key, state, obs: Observations):
-        """Assimilate the new attempt(s) of ``obs`` (jitted; a concrete buffer is validated)."""
-        validate_buffer(obs)
-        return self._update_jit(rng_key, state, obs)
+    def __repr__(self):
+        return f"SMCEngine({self.model.name!r}, kernel={self.kernel!r}, n={self.n_particles})"
 
     # -- parameterisation ------------------------------------------------------------
     def constrain(self, z):
@@ -141,43 +134,31 @@ class SMCEngine:
             ll = ll + jnp.sum(lp.reshape(cap, -1), -1)
         return prior, ll
 
-    # -- Engine protocol ---------------------------------------------------------------
-    def init(self, rng_key) -> SMCState:
-        """``N`` exact prior draws, equal weights."""
-        from numpyro.infer import Predictive
+    # -- skeleton hooks --------------------------------------------------------------
+    def init(self, rng_key) -> ParticleState:
+        """``N`` exact prior draws, equal weights (float32, as the moves run in float32)."""
+        st = super().init(rng_key)
+        return st._replace(particles={s: v.astype(jnp.float32) for s, v in st.particles.items()})
 
-        draws = Predictive(self.model.object_prior, num_samples=self.n_particles)(
-            rng_key, self.scenario)
-        z = self.unconstrain({s: draws[s] for s in self.sites}).astype(jnp.float32)
-        n = self.n_particles
+    def init_carry(self):
         d = len(self.sites)
-        scale = 2.38 / math.sqrt(d) if self.kernel == "rmh" else 0.5
-        return SMCState(z, jnp.full((n,), -math.log(n), jnp.float32), jnp.zeros(()),
-                        jnp.asarray(scale, jnp.float32), jnp.zeros((), jnp.int32),
-                        jnp.asarray(False))
+        return jnp.asarray(2.38 / math.sqrt(d) if self.kernel == "rmh" else 0.5, jnp.float32)
 
-    def _update(self, rng_key, state: SMCState, obs: Observations):
-        """Assimilate attempts ``state.seen .. obs.count - 1`` one at a time (usually one)."""
-        count = obs.count.astype(jnp.int32)
-
-        def cond(carry):
-            return carry[0].seen < count
-
-        def body(carry):
-            st, _ = carry
-            return self._assimilate(jax.random.fold_in(rng_key, st.seen), st, obs)
-
-        info0 = self._empty_info(state)
-        return jax.lax.while_loop(cond, body, (state, info0))
-
-    def _empty_info(self, state):
+    def blank_info(self, state):
         k = MAX_TEMPERING_STEPS
-        return SMCInfo(jnp.ones(k), jnp.zeros(k), jnp.zeros(k), jnp.zeros((), jnp.int32),
-                       jnp.zeros(()), ess_from_log_weights(state.log_weights), jnp.asarray(False),
-                       jnp.asarray(False))
+        zeros = jnp.zeros((k,), jnp.float32)
+        ess = ess_from_log_weights(state.log_weights)
+        return blank_info(
+            ess_before_resampling=ess, distinct_ancestors=jnp.asarray(float(self.n_particles)),
+            distinct_particles=jnp.asarray(float(self.n_particles)),
+            max_weight=max_weight(state.log_weights), acceptance=jnp.zeros((), jnp.float32),
+            # step buffers: only the first ``steps`` entries are meaningful (the contract trims)
+            extra=dict(tempering=jnp.ones((k,), jnp.float32), acceptance_step=zeros, ess_step=zeros,
+                       ess_final=ess),
+        )
 
-    def _assimilate(self, rng_key, state: SMCState, obs: Observations):
-        t = state.seen
+    def attempt(self, rng_key, state: ParticleState, obs: Observations, t):
+        """Temper attempt ``t``'s likelihood into the population (``0 = l_0 < ... < l_K = 1``)."""
         if self.kernel == "rmh":
             # gradient-free moves: the earlier attempts one slot at a time in a loop of t trips,
             # so the density costs t + 1 contact evaluations instead of a trace of the whole
@@ -241,39 +222,42 @@ class SMCEngine:
             return (tstate.tempering_param < 1.0) & (k < k_max)
 
         def body(c):
-            tstate, scale, logz, info, k, collapsed = c
+            tstate, scale, logz, extra, k, collapsed, ess_min, anc = c
             key = jax.random.fold_in(rng_key, k)
+            # the resampling inside this step sees the current weights: their ESS is the one
+            # "before resampling" of this step
+            ess_min = jnp.minimum(ess_min, 1.0 / jnp.sum(jnp.square(tstate.weights)))
             new, sinfo = kernel(key, tstate, self.mcmc_steps, mcmc_params(tstate, scale))
             acc = jnp.mean(sinfo.update_info.acceptance_rate)
             acc = jnp.where(jnp.isfinite(acc), acc, 0.0)
             ess = 1.0 / jnp.sum(jnp.square(new.weights)) / n
             scale = jnp.clip(scale * jnp.exp(acc - target), 1e-4, 10.0)
-            info = info._replace(
-                schedule=info.schedule.at[k].set(new.tempering_param),
-                acceptance=info.acceptance.at[k].set(acc),
-                ess=info.ess.at[k].set(ess),
-            )
+            extra = dict(extra, tempering=extra["tempering"].at[k].set(new.tempering_param),
+                         acceptance_step=extra["acceptance_step"].at[k].set(acc),
+                         ess_step=extra["ess_step"].at[k].set(ess))
             collapsed = collapsed | (ess < 0.1 * self.scenario.smc.target_ess)
             inc = jnp.where(jnp.isfinite(sinfo.log_likelihood_increment),
                             sinfo.log_likelihood_increment, -jnp.inf)
-            return new, scale, logz + inc, info, k + 1, collapsed
+            return new, scale, logz + inc, extra, k + 1, collapsed, ess_min, anc[sinfo.ancestors]
 
         # Collapse check, with the particle filter's rule: the new reading is unexplained when
         # its best log-likelihood over the starting population is below LOG_LIK_FLOOR (it is
         # still tempered in, and reported); with no finite log-likelihood at all (a NaN reading)
         # the attempt is skipped and reported, so NaN never reaches the weights.
-        ll0 = jax.vmap(loglik_fn)(state.position)
+        position = self.unconstrain(state.particles)
+        ll0 = jax.vmap(loglik_fn)(position)
         best = jnp.max(jnp.where(jnp.isfinite(ll0), ll0, -jnp.inf))
-        unexplained = ~(best > LOG_LIK_FLOOR)
+        no_explanation = unexplained(ll0)
+        info0 = self.blank_info(state)
 
         def run():
             weights = jnp.exp(normalise_log_weights(state.log_weights))
-            t0 = adaptive_tempered.init(state.position)._replace(weights=weights)
+            t0 = adaptive_tempered.init(position)._replace(weights=weights)
             # the carried population may be weighted; the first kernel step resamples it
-            info0 = self._empty_info(state)
-            tstate, scale, logz, info, k, collapsed = jax.lax.while_loop(
-                cond, body, (t0, state.scale, jnp.zeros(()), info0, jnp.zeros((), jnp.int32),
-                             jnp.asarray(False)))
+            tstate, scale, logz, extra, k, collapsed, ess_min, anc = jax.lax.while_loop(
+                cond, body, (t0, state.carry, jnp.zeros(()), info0.extra, jnp.zeros((), jnp.int32),
+                             jnp.asarray(False), jnp.asarray(float(n), jnp.float32),
+                             jnp.arange(n, dtype=jnp.int32)))
             # The buffer ran out before l = 1: finish with one importance step to l = 1 (reported).
             not_conv = tstate.tempering_param < 1.0
             rest = (1.0 - tstate.tempering_param) * jax.vmap(loglik_fn)(tstate.particles)
@@ -283,35 +267,27 @@ class SMCEngine:
             lw = normalise_log_weights(lw)
             logz = logz + jnp.where(not_conv, inc_rest, 0.0)
             logz = jnp.where(jnp.isfinite(logz), logz, -1e30)
-            info = info._replace(
-                n_steps=k, log_evidence_increment=logz, ess_final=ess_from_log_weights(lw),
-                not_converged=not_conv, collapsed=collapsed,
+            ess_final = ess_from_log_weights(lw)
+            ess_min = jnp.where(not_conv, jnp.minimum(ess_min, ess_final), ess_min)
+            collapsed = (collapsed | no_explanation | not_conv
+                         | degenerate(ess_min, distinct_count(anc, n), n))
+            params, _ = self.constrain(tstate.particles)
+            info = blank_info(
+                log_evidence_increment=logz, ess_before_resampling=ess_min,
+                distinct_ancestors=distinct_count(anc, n),
+                distinct_particles=distinct_values(tstate.particles[:, 0]), max_weight=max_weight(lw),
+                acceptance=jnp.sum(jnp.where(jnp.arange(k_max) < k, extra["acceptance_step"], 0.0))
+                / jnp.maximum(k, 1),
+                steps=k, unexplained=no_explanation, collapsed=collapsed, converged=~not_conv,
+                extra=dict(extra, ess_final=ess_final),
             )
-            collapsed = collapsed | unexplained
-            info = info._replace(collapsed=collapsed)
-            new_state = SMCState(tstate.particles, lw, state.log_evidence + logz, scale, t + 1,
-                                 collapsed | not_conv)
+            new_state = state._replace(particles=params, log_weights=lw,
+                                       log_evidence=state.log_evidence + logz, collapsed=collapsed,
+                                       carry=scale)
             return new_state, info
 
         def skip():
-            info = self._empty_info(state)._replace(collapsed=jnp.asarray(True))
-            return state._replace(seen=t + 1, collapsed=jnp.asarray(True)), info
+            info = info0._replace(collapsed=jnp.asarray(True), unexplained=jnp.asarray(True))
+            return state._replace(collapsed=jnp.asarray(True)), info
 
         return jax.lax.cond(jnp.isfinite(best), run, skip)
-
-    def belief(self, state: SMCState) -> Belief:
-        params, _ = self.constrain(state.position)
-        return Belief.from_weighted(params, state.log_weights, state.log_evidence,
-                                    collapsed=state.collapsed)
-
-    def sample_stats(self, state: SMCState, info: SMCInfo) -> dict:
-        k = int(info.n_steps)
-        return {
-            "tempering": (("chain", "step"), np.asarray(info.schedule)[None, :k]),
-            "acceptance_rate": (("chain", "step"), np.asarray(info.acceptance)[None, :k]),
-            "ess_step": (("chain", "step"), np.asarray(info.ess)[None, :k]),
-            "n_steps": (("chain",), np.asarray([k])),
-            "ess": (("chain",), np.asarray([float(info.ess_final)])),
-            "log_evidence": (("chain",), np.asarray([float(state.log_evidence)])),
-            "not_converged": (("chain",), np.asarray([bool(info.not_converged)])),
-        }

@@ -41,19 +41,48 @@ def _prepare(out: Path, scenario: Scenario, *, force: bool, resume: bool) -> Non
 
 
 def _save_beliefs(out, name, scenario, model, beliefs, seed):
+    from probgrasp.inference.engines import make_engine
     from probgrasp.reports.datatree import belief_to_datatree
     from probgrasp.reports.io import save_datatree
+
+    engine = make_engine(name, model, scenario)
 
     bdir = out / "beliefs" / name
     bdir.mkdir(parents=True, exist_ok=True)
     for t, (belief, obs, stats) in beliefs.items():
-        dt = belief_to_datatree(belief, engine=name, scenario=scenario, obs=obs, attempt=t,
+        dt = belief_to_datatree(belief, engine=name, kind=engine.kind, has_evidence=engine.has_evidence,
+                                scenario=scenario, obs=obs, attempt=t,
                                 seed=seed, model=model, sample_stats=stats,
                                 rng_key=jax.random.fold_in(jax.random.key(seed), t))
         save_datatree(dt, bdir / f"attempt-{t}.nc")
 
 
-def _offline_unit(out, scenario, model, name, replicates, progress):
+class _References:
+    """The grid reference of the offline sequence, computed at most once per process and shared
+    by every engine's unit (it used to be recomputed once per engine)."""
+
+    def __init__(self, scenario, model):
+        self.scenario, self.model, self.records, self._value = scenario, model, [], None
+
+    def get(self):
+        if self._value is None:
+            from probgrasp.inference.comparison import offline_sequence, reference_posteriors, versions
+
+            key = jax.random.key(self.scenario.seed)
+            obs = offline_sequence(self.scenario, jax.random.fold_in(key, 0))
+            tag = {"scenario": self.scenario.name, "mode": "offline", "versions": versions()}
+
+            def rec(engine, attempt, metric, value, site=None):
+                r = dict(tag, engine=engine, attempt=attempt, metric=metric, value=float(value))
+                if site is not None:
+                    r["site"] = site
+                self.records.append(r)
+
+            self._value = reference_posteriors(self.model, self.scenario, obs, key, rec=rec)
+        return self._value
+
+
+def _offline_unit(out, scenario, model, name, replicates, progress, references):
     from probgrasp.inference.comparison import compare_offline
 
     beliefs = {}
@@ -63,7 +92,7 @@ def _offline_unit(out, scenario, model, name, replicates, progress):
             beliefs[attempt] = (belief, obs.upto(attempt), sample_stats)
 
     records = compare_offline(scenario, [name], replicates=replicates, seed=scenario.seed,
-                              progress=progress, on_belief=on_belief)
+                              progress=progress, on_belief=on_belief, references=references.get())
     _save_beliefs(out, name, scenario, model, beliefs, scenario.seed)
     return records
 
@@ -85,7 +114,7 @@ def _summary(scenario, model, records, versions) -> dict:
 
     def grid_value(t, metric, site=None):
         for r in records:
-            if (r["engine"] == "grid" and r["attempt"] == t and r["metric"] == metric
+            if (r["engine"] == "reference" and r["attempt"] == t and r["metric"] == metric
                     and r.get("site") == site and r.get("mode") == "offline"):
                 return r["value"]
         return None
@@ -140,7 +169,7 @@ def comparison_table(records, title=""):
     for col in ("engine", "attempt", *COLUMNS):
         t.add_column(col)
     for (mode, engine, attempt), v in rows.items():
-        if mode != "offline" or engine == "grid":
+        if mode != "offline" or engine == "reference":
             continue
         rhat = v.get("rhat") or {}
         t.add_row(
@@ -171,7 +200,7 @@ def comparison_markdown(records) -> str:
     head = ["engine", "attempt", *COLUMNS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for (mode, engine, attempt), v in rows.items():
-        if mode != "offline" or engine == "grid":
+        if mode != "offline" or engine == "reference":
             continue
         rhat = v.get("rhat") or {}
         cells = [engine, str(attempt), _vec(v.get("mean_error")), _vec(v.get("sd_error")),
@@ -216,17 +245,25 @@ def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicate
     out = Path(out)
     model = get_model(scenario.model)
     _prepare(out, scenario, force=force, resume=resume)
-    units = [("offline", n) for n in engines]
+    from probgrasp.inference.engines import make_engine
+
+    units = [("offline", "reference")] + [("offline", n) for n in engines]
     if seeds > 0:
-        units += [("closed", n) for n in engines if n != "grid"]
+        # the exact (reference) engine is the yardstick of the offline comparison; its closed
+        # loop is slow (eager) and is run by the closed-loop study, not here
+        units += [("closed", n) for n in engines if make_engine(n, model, scenario).kind != "exact"]
+    references = _References(scenario, model)
     records: list = []
     for mode, name in units:
         path = out / "partial" / f"{mode}-{name}.json"
         if resume and path.exists():
             records += read_json(path)
             continue
-        if mode == "offline":
-            recs = _offline_unit(out, scenario, model, name, replicates, progress)
+        if name == "reference":
+            references.get()
+            recs = references.records
+        elif mode == "offline":
+            recs = _offline_unit(out, scenario, model, name, replicates, progress, references)
         else:
             recs = _closed_unit(scenario, name, seeds, progress)
         write_json(path, recs)

@@ -16,6 +16,18 @@ from probgrasp.rundir import write_json
 __all__ = ["run_demo", "episode_summary"]
 
 
+def _diagnostics(info, t) -> dict:
+    """The engine contract's diagnostics of attempt ``t`` (JSON: not recorded -> None)."""
+    from probgrasp.inference.contract import INFO_FIELDS
+
+    out = {}
+    for f in INFO_FIELDS:
+        v = float(np.asarray(getattr(info, f))[t])
+        out[f] = None if np.isnan(v) else (bool(v) if f in ("collapsed", "converged", "unexplained")
+                                            else v)
+    return out
+
+
 def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> dict:
     """The machine-readable ``summary.json`` of one episode (plain Python types only)."""
     ep = jax.tree_util.tree_map(np.asarray, episode._replace(beliefs=None, plans=None))
@@ -35,6 +47,7 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> di
                 "p_stable": float(ep.p_stable[t]),
                 "true_outcome": bool(ep.true_outcome[t]),
                 "ess": float(ep.ess[t]),
+                **_diagnostics(ep.info, t),
                 "collapsed": bool(ep.collapsed[t]),
             }
         )
@@ -83,15 +96,13 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     wall = time.perf_counter() - t0
     atomic_write_text(stage / "scenario.toml", scenario.to_toml())
     summary = episode_summary(episode, scenario, engine_name, seed, sites, versions)
-    n = summary["n_attempts"]
     bdir = stage / "beliefs" / engine_name
     bdir.mkdir(parents=True, exist_ok=True)
     if progress:
         progress("saving beliefs")
-    # belief t >= 1 carries the ESS of the update that produced it (Kish ESS of the weights)
-    stats = [None] + [{"ess": (("chain",), np.asarray(episode.ess[t - 1])[None])} for t in range(1, n + 1)]
-    for t, dt in enumerate(episode_to_datatrees(episode, engine=engine_name, scenario=scenario,
-                                                seed=seed, model=model, sample_stats=stats)):
+    # belief t >= 1 carries the engine's diagnostics of the update that produced it
+    for t, dt in enumerate(episode_to_datatrees(episode, engine=engine, scenario=scenario,
+                                                seed=seed, model=model)):
         save_datatree(dt, bdir / f"attempt-{t}.nc")
     write_json(stage / "summary.json", summary)
     return {"summary": summary, "episode": episode, "model": model, "episode_s": wall}

@@ -150,6 +150,8 @@ def belief_to_datatree(
     *,
     engine: str,
     scenario: Scenario,
+    kind: str = "weighted",
+    has_evidence: bool = False,
     obs: Observations,
     attempt: int,
     seed: int,
@@ -168,7 +170,12 @@ def belief_to_datatree(
     belief : Belief
         The engine's belief, leading shape ``(C, D)``; chains are independent replicates.
     engine : str
-        Engine name (``pf-paper``, ``nuts`` ...), stored as an attribute.
+        Engine name (``pf-paper``, ``nuts`` ...), stored as an attribute (never interpreted).
+    kind : {"weighted", "mcmc", "exact"}
+        The engine's ``kind`` (engine contract): MCMC draws keep their chain order in
+        ``posterior``; weighted and exact particle sets are resampled i.i.d. or shuffled.
+    has_evidence : bool
+        The engine's ``has_evidence``: whether ``belief.log_evidence`` is an estimate.
     scenario : Scenario
         Stored as TOML text (``scenario.to_toml()``) in the attributes.
     obs : Observations
@@ -178,7 +185,7 @@ def belief_to_datatree(
     seed : int
         The run's seed (attribute; also seeds resampling and predictive draws by default).
     sample_stats : dict, optional
-        ``engine.sample_stats(state, info)``: ``name -> (dims, array)``.
+        :func:`probgrasp.inference.contract.sample_stats` of the update: ``name -> (dims, array)``.
     model : GraspModel, optional
         Defaults to ``get_model(scenario.model)``.
     rng_key : jax.Array, optional
@@ -219,7 +226,7 @@ def belief_to_datatree(
         flat_post = {s: post[s].values.reshape(pc * pd_) for s in sites}
     else:
         uniform = _is_uniform(lw)
-        if uniform and (engine.startswith("nuts") or not belief.has_evidence):
+        if uniform and kind == "mcmc":
             # MCMC draws: their order is the chain's, and ArviZ's ESS must see it
             draws = {s: np.asarray(belief.particles[s]) for s in sites}
         else:
@@ -251,10 +258,10 @@ def belief_to_datatree(
     # sample_stats: engine's own + Kish ESS of the stored weights
     for name, (dims, value) in (sample_stats or {}).items():
         sstats.setdefault(name, (tuple(dims), np.asarray(value)))
-    if not _is_uniform(lw):  # Kish ESS means something only for weighted sets
+    if not _is_uniform(lw):  # Kish ESS of the stored weights (after the update's resampling)
         sstats.setdefault("ess", (("chain",), np.asarray(ess_from_log_weights(jnp.asarray(lw)))))
     sstats.setdefault("collapsed", (("chain",), np.asarray(belief.collapsed, bool).reshape(c)))
-    if belief.has_evidence:
+    if has_evidence:
         sstats.setdefault("log_evidence", (("chain",), np.asarray(belief.log_evidence).reshape(c)))
     stat_coords = {"chain": np.arange(pc), "draw": np.arange(pd_)}
     for dims, value in sstats.values():
@@ -324,7 +331,8 @@ def belief_to_datatree(
         "seed": int(seed),
         "attempt": int(attempt),
         "sites": list(sites),
-        "has_evidence": int(bool(belief.has_evidence)),
+        "has_evidence": int(bool(has_evidence)),
+        "kind": str(kind),
         "log_evidence": float(np.mean(np.asarray(belief.log_evidence))),
         "weighted": int(not _is_uniform(lw)),
         **{f"version_{k}": v for k, v in package_versions().items()},
@@ -335,14 +343,19 @@ def belief_to_datatree(
     return dt
 
 
-def episode_to_datatrees(episode, *, engine: str, scenario: Scenario, seed: int, model=None,
+def episode_to_datatrees(episode, *, engine, scenario: Scenario, seed: int, model=None,
                          sample_stats=None) -> list[xr.DataTree]:
     """DataTrees of an ``inference.loop.Episode``'s beliefs, attempt 0 (prior) to ``n_attempts``.
 
     ``episode.beliefs`` (leading axis ``A + 1``) must be present. Belief ``t`` carries the plan
     made from it (``episode.plans`` index ``t``, the grasp of attempt ``t + 1``) when that
-    attempt was made. ``sample_stats``: optional list, one engine dict per belief.
+    attempt was made.  ``engine`` is the engine object (its ``name``, ``kind`` and
+    ``has_evidence`` are read); belief ``t >= 1`` carries the ``sample_stats`` of the update that
+    produced it (``episode.info``, through the engine contract) unless ``sample_stats`` (a list,
+    one dict per belief) is given.
     """
+    from probgrasp.inference.contract import sample_stats as info_stats
+
     if episode.beliefs is None:
         raise ValueError("episode.beliefs: the episode was run without keeping its beliefs")
     n = int(episode.n_attempts)
@@ -351,11 +364,19 @@ def episode_to_datatrees(episode, *, engine: str, scenario: Scenario, seed: int,
     for t in range(n + 1):
         eb = episode.beliefs
         b = Belief({k: v[t] for k, v in eb.particles.items()}, eb.log_weights[t], eb.log_evidence[t],
-                   bool(np.asarray(eb.has_evidence).reshape(-1)[0]), eb.collapsed[t])
+                   eb.collapsed[t])
         plan = None
         if t < made.shape[0] and made[t] and episode.plans is not None:
             plan = jax.tree_util.tree_map(lambda x, t=t: np.asarray(x[t]), episode.plans)
+        if sample_stats is not None:
+            stats = sample_stats[t]
+        elif t >= 1 and episode.info is not None:
+            stats = info_stats(engine, jax.tree_util.tree_map(lambda x, t=t: np.asarray(x[t - 1]),
+                                                               episode.info))
+        else:
+            stats = None
         out.append(belief_to_datatree(
-            b, engine=engine, scenario=scenario, obs=episode.obs, attempt=t, seed=seed, model=model,
-            plan=plan, sample_stats=None if sample_stats is None else sample_stats[t]))
+            b, engine=engine.name, kind=engine.kind, has_evidence=engine.has_evidence,
+            scenario=scenario, obs=episode.obs, attempt=t, seed=seed, model=model,
+            plan=plan, sample_stats=stats))
     return out

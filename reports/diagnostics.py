@@ -48,7 +48,7 @@ COLLAPSE_MIN = 5
 SMC_ACCEPT_MIN = 0.05
 CI_PROB = 0.94
 CI_KIND = "eti"  # equal-tailed: well defined for the two-mode theta0 posteriors of the paper
-_ACCEPT_NAMES = ("acceptance_rate", "acceptance", "accept_prob", "acceptance_rates")
+_ACCEPT_NAMES = ("acceptance_step",)  # per tempering step (engine contract extra, dims ("step",))
 
 
 class Flag(NamedTuple):
@@ -110,8 +110,9 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
     parts = dt["particles"].to_dataset() if "particles" in dt.children else None
     n_particles = int(parts.sizes["particle"]) if parts is not None else stats["n_draws"]
     kish = []
-    if ss is not None and "ess" in ss:
-        kish.append(float(np.nanmin(ss["ess"].values)))
+    for key in ("ess_before_resampling", "ess"):  # before resampling: the informative one
+        if ss is not None and key in ss:
+            kish.append(float(np.nanmin(ss[key].values)))
     if parts is not None and "log_weight" in parts and int(dt.attrs.get("weighted", 1)):
         lw = parts["log_weight"].values
         kish.append(float(np.min(1.0 / np.sum(np.exp(2 * lw), axis=-1))))
@@ -139,11 +140,9 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
     engine = str(dt.attrs.get("engine", ""))
     if ss is not None:
         for name in _ACCEPT_NAMES:
-            if name not in ss:
+            if name not in ss or "step" not in ss[name].dims:
                 continue
             da = ss[name]
-            if not (engine.startswith("smc") or "step" in da.dims):
-                continue
             per_step = da.mean([d for d in da.dims if d != "step"]) if "step" in da.dims else da.mean()
             low = float(np.nanmin(np.atleast_1d(per_step.values)))
             stats["min_smc_acceptance"] = low

@@ -169,10 +169,13 @@ def stability_profiles(scenario: Scenario, model=None, n: int = 301):
     model = get_model(scenario.model) if model is None else model
     p_fn = jax.jit(jax.vmap(stability_prob_fn(model, scenario), (None, 0)))
     params = dict(zip(POSE_SITES, jnp.zeros(3), strict=True))
-    sites = model.latent_sites(scenario)
-    for s in sites:
-        if s not in params:  # unknown-size model: size at the nominal values
-            params[s] = jnp.asarray(getattr(scenario.object, s))
+    others = [s for s in model.latent_sites(scenario) if s not in params]
+    if others:  # extra latent sites (size, sensor biases ...): at their prior medians
+        from numpyro.infer import Predictive
+
+        draws = Predictive(model.object_prior, num_samples=512)(jax.random.key(0), scenario)
+        for s in others:
+            params[s] = jnp.median(jnp.asarray(draws[s]))
     widths = np.asarray(scenario.stability.widths, float)
     # x and y share one length axis (so their widths compare); theta gets a wider degree range
     # so its curve does not land exactly on top of x's
@@ -385,8 +388,8 @@ def marginals_overlay(dts: dict, grid=None, sites=POSE_SITES, bins: int = 60) ->
     """Each engine's marginal of each site (weighted particle histogram) over the grid reference.
 
     ``dts``: engine name -> belief DataTree (same attempt). ``grid``: an optional
-    ``inference.grid.GridPosterior`` (``axes``, ``marginals``); otherwise a ``"grid"`` entry of
-    ``dts`` (its weighted lattice points) is the reference.
+    ``inference.grid.GridPosterior`` (``axes``, ``marginals``); otherwise an entry of ``dts`` from
+    an exact engine (``kind = "exact"`` in its attributes, the dense grid) is the reference.
     """
     fig, axes = plt.subplots(1, len(sites), figsize=(4 * len(sites), 3.4), squeeze=False)
     for ax, site in zip(axes[0], sites, strict=True):
@@ -400,9 +403,10 @@ def marginals_overlay(dts: dict, grid=None, sites=POSE_SITES, bins: int = 60) ->
                     label="grid reference")
         for name, dt in dts.items():
             dens = _weighted_hist(dt, site, edges)
-            if name == "grid" and grid is None:
-                ax.plot(mids, dens, color="black", lw=2.5, label="grid reference")
-            elif name != "grid":
+            exact = _is_exact(dt)
+            if exact and grid is None:
+                ax.plot(mids, dens, color="black", lw=2.5, label=f"{name} (reference)")
+            elif not exact:
                 ax.step(mids, dens, where="mid", color=ENGINE_COLORS.get(name), lw=1.2, label=name)
         ax.set_xlabel(site)
         ax.set_xlim(edges[0], edges[-1])
@@ -416,9 +420,14 @@ _TEMPER_NAMES = ("tempering", "tempering_param", "lmbda", "lambda", "beta", "tem
                  "tempering_schedule")
 
 
+def _is_exact(dt) -> bool:
+    """Whether a belief DataTree comes from an exact reference engine (engine contract ``kind``)."""
+    return str(dt.attrs.get("kind", "")) == "exact"
+
+
 def _kish(dt) -> float:
-    # the particle filter reports the ESS before and after resampling: before is the informative one
-    for key in ("ess_before", "ess"):
+    # weighted engines record the ESS before resampling: it is the informative one
+    for key in ("ess_before_resampling", "ess"):
         if "sample_stats" in dt.children and key in dt["sample_stats"]:
             return float(np.nanmin(dt["sample_stats"][key].values))
     if "particles" in dt.children:
@@ -589,13 +598,18 @@ def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = Fa
         make("stability_landscape", lambda: stability_landscape(last(), scenario))
     if files:
         make("marginals_overlay", lambda: marginals_overlay({n: beliefs(n)[-1] for n in files}))
-        make("ess_tempering", lambda: ess_tempering({n: beliefs(n) for n in files if n != "grid"}))
+        make("ess_tempering", lambda: ess_tempering(
+            {n: beliefs(n) for n in files if not _is_exact(beliefs(n)[-1])}))
     for name in files:
-        if name == "grid":
-            continue
         last = beliefs(name)[-1]
-        make(f"{name}-trace", functools.partial(arviz_trace, last), "trace")
-        if last["posterior"].sizes.get("chain", 1) > 1:  # rank plots compare chains
+        if _is_exact(last):
+            continue
+        chains = last["posterior"].sizes.get("chain", 1) > 1
+        # trace and rank plots read chains: MCMC chains or independent replicates, never the
+        # storage order of one weighted particle set
+        if chains or str(last.attrs.get("kind", "")) == "mcmc":
+            make(f"{name}-trace", functools.partial(arviz_trace, last), "trace")
+        if chains:  # rank plots compare chains
             make(f"{name}-rank", functools.partial(arviz_rank, last), "rank")
         make(f"{name}-pair", functools.partial(arviz_pair, last), "pair")
         if "sample_stats" in last.children and "energy" in last["sample_stats"]:

@@ -46,7 +46,7 @@ def importance_belief(rng_key, model, scenario, obs, n_chains=2, n_particles=400
     lj = jax.vmap(jax.vmap(log_joint_fn(model, scenario), (0, None)), (0, None))
     loglik = lj(parts, obs) - lj(parts, obs.upto(0))
     log_ev = jax.scipy.special.logsumexp(loglik, -1) - jnp.log(n_particles)
-    return Belief(parts, normalise_log_weights(loglik), log_ev, True, jnp.zeros(n_chains, bool))
+    return Belief(parts, normalise_log_weights(loglik), log_ev, jnp.zeros(n_chains, bool))
 
 
 def nuts_belief(rng_key, model, scenario, obs, *, chains=2, warmup=150, samples=150, mcmc=None):
@@ -70,9 +70,12 @@ def _nuts_stats(mcmc):
 
 def make_synthetic_run(run_dir, scenario: Scenario | None = None, *, engines=("pf-bayes", "nuts"),
                        n_attempts: int = 2, n_particles: int = 400, seed: int = 0,
-                       comparison: bool = True) -> Path:
+                       comparison: bool = True, mcmc_engines=("nuts",)) -> Path:
     """Write ``scenario.toml``, ``summary.json``, ``beliefs/<engine>/attempt-<t>.nc`` and,
-    if ``comparison``, ``comparison.json`` under ``run_dir``; returns the path."""
+    if ``comparison``, ``comparison.json`` under ``run_dir``; returns the path.
+
+    ``engines`` are labels: those in ``mcmc_engines`` get a short NUTS run (``kind = "mcmc"``),
+    the others an exact importance-weighted sample (``kind = "weighted"``)."""
     run_dir = Path(run_dir)
     scenario = Scenario() if scenario is None else scenario
     model = get_model(scenario.model)
@@ -90,7 +93,7 @@ def make_synthetic_run(run_dir, scenario: Scenario | None = None, *, engines=("p
         beliefs = {}
         for i, name in enumerate(engines):
             k_b = jax.random.fold_in(k_b, i)  # independent replicates per engine
-            if name == "nuts":
+            if name in mcmc_engines:
                 if t == 0:
                     beliefs[name] = (importance_belief(k_b, model, scenario, obs, 2, n_particles), None)
                     beliefs[name] = (Belief.from_draws(beliefs[name][0].particles), None)
@@ -113,7 +116,9 @@ def make_synthetic_run(run_dir, scenario: Scenario | None = None, *, engines=("p
                         np.asarray(cand_p))
         for name, (b, mc) in beliefs.items():
             stats = _nuts_stats(mc) if mc is not None else None
-            dt = belief_to_datatree(b, engine=name, scenario=scenario, obs=obs, attempt=t, seed=seed,
+            dt = belief_to_datatree(b, engine=name, kind="mcmc" if name in mcmc_engines else "weighted",
+                                    has_evidence=name not in mcmc_engines, scenario=scenario, obs=obs,
+                                    attempt=t, seed=seed,
                                     sample_stats=stats, model=model, mcmc=mc,
                                     plan=plan if name == engine0 else None)
             save_datatree(dt, run_dir / "beliefs" / name / f"attempt-{t}.nc")

@@ -25,6 +25,7 @@ from probgrasp.inference.calibration import (
     sbc_records,
     simulate_dataset,
 )
+from probgrasp.inference.contract import blank_info
 from probgrasp.models import Scenario, get_model
 
 MODEL = get_model("paper")
@@ -138,6 +139,10 @@ class PriorDrawsEngine:
 
     name = "prior-draws"
     jittable = True
+    has_evidence = False
+    kind = "weighted"
+    records = frozenset()
+    extra_dims = {}
 
     def init(self, rng_key):
         keys = jax.random.split(rng_key, 3)
@@ -145,10 +150,10 @@ class PriorDrawsEngine:
         return {s: sd[i] * jax.random.normal(keys[i], (500,)) for i, s in enumerate(("x0", "y0", "theta0"))}
 
     def update(self, rng_key, state, obs):
-        return state, {}
+        return state, blank_info()
 
     def belief(self, state):
-        return Belief.from_weighted(state, jnp.zeros(500), 0.0, False, has_evidence=False)
+        return Belief.from_weighted(state, jnp.zeros(500), 0.0, False)
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,7 @@ from hypothesis import strategies as st
 from jax.scipy.special import logsumexp
 
 from probgrasp.inference.belief import ess_from_log_weights, flat_particles
+from probgrasp.inference.contract import INFO_FIELDS, collapse_threshold
 from probgrasp.models import Observations, Scenario, get_model, log_joint_fn
 from probgrasp.sim import contact
 
@@ -113,7 +114,9 @@ def _check_invariants(engine, state, info):
     assert 1.0 - 1e-3 <= ess <= n * (1 + 1e-4), ess  # float32 rounding of 1/sum(w^2)
     assert np.all(np.isfinite(np.asarray(b.log_evidence)))
     assert np.asarray(b.collapsed).dtype == bool
-    for leaf in jax.tree.leaves(info):
+    # NaN only marks a field the engine does not record (engine.records), never a failure
+    recorded = info._replace(**{f: None for f in INFO_FIELDS if f not in engine.records})
+    for leaf in jax.tree.leaves(recorded):
         arr = np.asarray(leaf)
         if np.issubdtype(arr.dtype, np.floating):
             assert not np.any(np.isnan(arr)), "NaN in info"
@@ -131,10 +134,17 @@ def _run_sequence(name, engine, update, seq, key, check_flags, scenario=SCENARIO
         state, info = update(jax.random.fold_in(key, t + 1), state, obs)
         b = _check_invariants(engine, state, info)
         collapsed = bool(np.any(np.asarray(b.collapsed)))
+        # the reading-level half of the collapse rule (the other half is degeneracy: ESS or
+        # distinct ancestors below the contract's threshold)
+        unexplained = bool(np.any(np.asarray(info.unexplained)))
         if check_flags and max_ll < FLOOR - MARGIN:
             assert collapsed, f"{name}: attempt {t} unexplainable (max log-lik {max_ll:.3g}) not flagged"
         if check_flags and name.startswith("pf-") and max_ll > FLOOR + MARGIN:
-            assert not collapsed, f"{name}: attempt {t} explainable (max log-lik {max_ll:.3g}) but flagged"
+            assert not unexplained, f"{name}: attempt {t} explainable (max log-lik {max_ll:.3g}) but flagged"
+        if check_flags and collapsed and not unexplained:
+            thr = collapse_threshold(engine.n_particles)
+            assert (float(info.ess_before_resampling) < thr or float(info.distinct_ancestors) < thr), \
+                f"{name}: attempt {t} collapsed with neither an unexplained reading nor degeneracy"
 
 
 def test_floor_matches_the_particle_filter():

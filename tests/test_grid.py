@@ -7,6 +7,7 @@ import pytest
 
 from probgrasp.inference import grid as grid_module
 from probgrasp.inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
+from probgrasp.inference.contract import sample_stats
 from probgrasp.inference.grid import GridEngine, grid_posterior
 from probgrasp.models import Observations, Scenario, get_model, load_scenario
 from probgrasp.sim import sense
@@ -97,13 +98,13 @@ def test_grid_engine_protocol(linear_case):
     eng = GridEngine(LINEAR_GAUSSIAN_MODEL, sc, n_samples=4000)
     st = eng.init(jax.random.key(0))
     b0 = eng.belief(st)
-    assert b0.shape == (1, 4000) and b0.has_evidence
+    assert b0.shape == (1, 4000) and eng.has_evidence and eng.kind == "exact"
     st, info = eng.update(jax.random.key(1), st, obs)
     b = eng.belief(st)
     assert abs(float(b.log_evidence[0]) - gp.log_evidence) < 1e-6
     m = float(jnp.mean(b.particles["y0"]))
     assert abs(m - gp.mean["y0"]) < 5 * gp.sd["y0"] / np.sqrt(4000)  # 5 MC se
-    assert set(eng.sample_stats(st, info)) >= {"n_points", "log_evidence"}
+    assert set(sample_stats(eng, info)) >= {"n_points", "steps", "log_evidence_increment"}
 
 
 @pytest.mark.slow

@@ -55,7 +55,7 @@ def test_paper_narrative_over_seeds(batch):
     assert mirror["share_2_or_3"] > 0.6 and mirror["share_truly_stable"] > 0.7
 
 
-def test_episode_bookkeeping(batch):
+def test_episode_bookkeeping(batch, engine):
     ep, poses, _ = batch
     ep = ep._replace(beliefs=None)
     ep = jax.tree.map(np.asarray, ep)
@@ -72,12 +72,18 @@ def test_episode_bookkeeping(batch):
     for i in range(n.size):
         assert np.all(ep.p_stable[i, : n[i] - 1] <= thr)
         assert ep.stable[i] or n[i] == A
-    for leaf in jax.tree.leaves(ep):
+    # NaN only where the contract says "not recorded" (engine.records), never a numerical failure
+    recorded = ep.info._replace(**{f: None for f in ep.info._fields
+                                   if f != "extra" and f not in engine.records})
+    for leaf in jax.tree.leaves(ep._replace(info=recorded)):
         assert not np.any(np.isnan(np.asarray(leaf, np.float64)[made] if np.shape(leaf)[:2] == made.shape
                                    else np.asarray(leaf, np.float64)))
     # paper mode can lose the true theta0 mode to repeated weighing; the next reading then
     # collapses the weights (reported, recovered by tempering).  Measured: ~2 % of attempts.
-    assert np.mean(ep.collapsed[made]) < 0.1
+    assert np.mean(ep.info.unexplained[made]) < 0.1
+    # degeneracy (ESS before resampling or distinct ancestors below the threshold) is part of
+    # the reported flag: collapsed is at least the unexplained readings
+    assert np.all(ep.collapsed[made] >= ep.info.unexplained[made])
 
 
 def test_recorded_truth_and_readings_match_the_simulator(batch):
@@ -105,7 +111,7 @@ def test_episode_records_beliefs(batch):
     bb = ep_all.beliefs
     b = bb._replace(particles={k: v[0] for k, v in bb.particles.items()}, log_weights=bb.log_weights[0],
                     log_evidence=bb.log_evidence[0], collapsed=bb.collapsed[0])
-    assert b.log_weights.shape == (A + 1, 1, SC.filter.n_particles) and not b.has_evidence
+    assert b.log_weights.shape == (A + 1, 1, SC.filter.n_particles)
     n = int(ep.n_attempts)
     for t in range(n):
         # p_stable of attempt t is eq. 4 at its grasp under the belief after its update

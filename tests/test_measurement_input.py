@@ -159,8 +159,8 @@ def test_impossible_measurement_is_reported_and_recovered(engines, name):
         # documented recovery: the likelihood was tempered (0 < beta < 1) so that the ESS kept at
         # least COLLAPSE_ESS_FRACTION of its value N before the update (bisection on beta: the
         # ESS is continuous in beta, so the kept ESS is that fraction up to float32 rounding)
-        assert 0.0 < float(info.temper) < 1.0
-        assert float(info.ess_before) >= COLLAPSE_ESS_FRACTION * N * (1 - 1e-3)
+        assert 0.0 < float(info.extra["temper"]) < 1.0
+        assert float(info.ess_before_resampling) >= COLLAPSE_ESS_FRACTION * N * (1 - 1e-3)
     # a following ordinary measurement is assimilated into a finite, normalised belief
     obs2 = obs.append(jnp.asarray(G0, jnp.float32), jnp.asarray(OK_D, jnp.float32),
                       jnp.asarray(OK_T), check=False)
@@ -187,5 +187,5 @@ def test_pf_ignores_a_measurement_no_particle_can_score():
     engine = ParticleFilterEngine(MODEL, SCENARIO, mode="bayes")
     s0 = engine.init(jax.random.PRNGKey(0))
     s1, info = jax.jit(engine.update)(jax.random.PRNGKey(1), s0, _raw_obs([np.nan, np.nan]))
-    assert bool(info.collapsed) and float(info.temper) == 0.0
+    assert bool(info.unexplained) and float(info.extra["temper"]) == 0.0
     np.testing.assert_allclose(np.asarray(s1.log_weights), -math.log(N), atol=1e-5)

@@ -9,6 +9,7 @@ from test_grid import linear_obs, paper_first_grasp
 
 from probgrasp.inference.belief import belief_summary
 from probgrasp.inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
+from probgrasp.inference.contract import sample_stats
 from probgrasp.inference.grid import grid_posterior
 from probgrasp.inference.nuts import NUTSEngine
 from probgrasp.models import Scenario, get_model, load_scenario
@@ -42,10 +43,10 @@ def test_nuts_linear_gaussian_and_no_recompilation(linear_engine):
         # ESS >= ~100 per site (checked below): MC se <= 0.1 sd; tolerance 0.35 sd ~ 3.5 se
         assert abs(float(summ["mean"][s]) - mean[i]) < 0.35 * sd[i], s
         assert abs(float(summ["sd"][s]) / sd[i] - 1) < 0.2, s  # se of an sd ~ 1/sqrt(2 ESS)
-    assert min(info["ess_bulk"].values()) > 100
-    assert info["converged"] and int(np.sum(info["divergences"])) == 0
-    ss = eng.sample_stats(st, info)
-    assert ss["diverging"][1].shape == (2, 300) and ss["step_size"][1].shape == (2, 300)
+    assert float(info.extra["ess_bulk_min"]) > 100
+    assert bool(info.converged) and int(np.sum(info.extra["divergences"])) == 0
+    ss = sample_stats(eng, info)
+    assert ss["diverging"][1].shape == (2, 300) and ss["step_size_draw"][1].shape == (2, 300)
 
 
 def test_nuts_engine_arguments():
@@ -80,10 +81,10 @@ def test_nuts_on_the_paper_first_grasp_locks_into_modes(name):
     gp = grid_posterior(model, sc, obs)
     eng = NUTSEngine(model, sc, chains=4, warmup=500, samples=500)
     st, info = eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs)
-    mass = info["chain_mass_theta0_positive"]
+    mass = info.extra["chain_mass_theta0_positive"]
     assert np.all((mass < 0.02) | (mass > 0.98)), mass  # locked: no chain visits both modes
     if 0 < np.mean(mass > 0.5) < 1:  # chains found both modes -> R-hat must say "not mixed"
-        assert info["r_hat"]["theta0"] > 1.5 and not info["converged"]
+        assert float(info.extra["r_hat_max"]) > 1.5 and not bool(info.converged)
     w = np.exp(gp.log_weights)
     th = gp.axes["theta0"]
     for c in range(4):

@@ -7,6 +7,7 @@ import pytest
 
 from probgrasp import sim
 from probgrasp.inference.belief import belief_summary
+from probgrasp.inference.contract import INFO_FIELDS, sample_stats
 from probgrasp.inference.particle_filter import (
     COLLAPSE_ESS_FRACTION,
     ParticleFilterEngine,
@@ -90,7 +91,7 @@ def test_bayes_matches_grid_posterior_first_grasp(bayes, bayes_first_grasp):
     # log-evidence increment: one replicate scatters by ~0.15 nats
     le = np.asarray(info.log_evidence_increment)
     assert abs(le.mean() - float(grid.log_evidence)) < 0.15
-    assert not np.any(np.asarray(info.collapsed))
+    assert not np.any(np.asarray(info.unexplained))
 
 
 def test_bayes_matches_prior_importance_sample(bayes, bayes_first_grasp):
@@ -128,7 +129,7 @@ def test_paper_mode_two_modes_near_15(paper):
     near = (np.abs(th) > 8) & (np.abs(th) < 22)
     assert near.mean() > 0.9
     assert 0.05 < (th > 0).mean() < 0.95
-    assert bool(info.converged) and 1 <= int(info.iterations) <= SC.filter.max_iterations
+    assert bool(info.converged) and 1 <= int(info.steps) <= SC.filter.max_iterations
     assert np.all(np.isfinite(np.asarray(st.log_weights)))
     assert abs(np.mean(np.asarray(st.particles["y0"])) + 0.3) < 0.1
 
@@ -152,7 +153,7 @@ def test_attempt_likelihood_is_the_model_increment():
     # the engine's fast path (likelihood model alone, prior once) gives the same numbers
     eng = ParticleFilterEngine(MODEL, SC, mode="bayes")
     for t in range(2):
-        fast = jax.jit(lambda p, t=t: eng._loglik(p, obs, t))(params)
+        fast = jax.jit(lambda p, t=t: eng.attempt_log_likelihood(p, obs, t))(params)
         np.testing.assert_allclose(fast, both(params, t)[1], rtol=1e-4, atol=1e-3)
     ll_fn, lp_fn = log_likelihood_fn(MODEL, SC), prior_log_density_fn(MODEL, SC)
     ones = jnp.ones(SC.loop.max_attempts)
@@ -166,23 +167,25 @@ def test_impossible_measurement_collapses_and_recovers(mode, bayes, paper):
     eng, init, update = bayes if mode == "bayes" else paper
     obs = _first_grasp_obs()
     st, info = update(jax.random.key(4), init(jax.random.key(3)), obs)
-    assert not bool(info.collapsed) and float(info.temper) == 1.0
+    assert not bool(info.unexplained) and float(info.extra["temper"]) == 1.0
     ess_prev = float(jnp.exp(-jax.scipy.special.logsumexp(2 * st.log_weights)))
     # both fingers at 3.9 (the rectangle's half-width is 1): ~55 noise sd from every particle
     bad = _append(obs, (0.0, 0.0, 0.0), (3.9, 3.9))
     st2, info2 = update(jax.random.key(5), st, bad)
-    assert bool(info2.collapsed) and bool(st2.collapsed)
-    assert float(info2.max_log_lik) < -100
-    assert 0.0 < float(info2.temper) < 1.0
+    assert bool(info2.unexplained) and bool(info2.collapsed) and bool(st2.collapsed)
+    assert float(info2.extra["max_log_lik"]) < -100
+    assert 0.0 < float(info2.extra["temper"]) < 1.0
     if mode == "bayes":
         # tempering keeps at least COLLAPSE_ESS_FRACTION of the ESS (bisection tolerance 1 %)
-        assert float(info2.ess_before) >= 0.99 * COLLAPSE_ESS_FRACTION * ess_prev
-    for leaf in jax.tree.leaves((st2, info2)):
+        assert float(info2.ess_before_resampling) >= 0.99 * COLLAPSE_ESS_FRACTION * ess_prev
+    # every recorded field is finite (NaN marks only the fields the engine does not record)
+    recorded = info2._replace(**{f: None for f in INFO_FIELDS if f not in eng.records})
+    for leaf in jax.tree.leaves((st2, recorded)):
         assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
     # a later, ordinary measurement is assimilated normally again
     good = _append(bad, (0.0, -0.3, -15.0), (1.0, 1.0))
     st3, info3 = update(jax.random.key(6), st2, good)
-    assert not bool(info3.collapsed) and float(info3.temper) == 1.0
+    assert not bool(info3.unexplained) and float(info3.extra["temper"]) == 1.0
     assert np.all(np.isfinite(np.asarray(st3.log_weights)))
 
 
@@ -191,8 +194,9 @@ def test_nan_measurement_is_ignored_not_propagated(bayes):
     st = init(jax.random.key(7))
     obs = _append(Observations.empty(SC.loop.max_attempts), (0.0, 0.0, 0.0), (np.nan, 1.0))
     st2, info = update(jax.random.key(8), st, obs)
-    assert bool(info.collapsed) and float(info.temper) == 0.0
-    for leaf in jax.tree.leaves((st2, info)):
+    assert bool(info.unexplained) and bool(info.collapsed) and float(info.extra["temper"]) == 0.0
+    recorded = info._replace(**{f: None for f in INFO_FIELDS if f not in eng.records})
+    for leaf in jax.tree.leaves((st2, recorded)):
         assert not np.any(np.isnan(np.asarray(leaf, np.float64)))
     # nothing to learn from: weights and particles unchanged, all finite
     np.testing.assert_allclose(st2.log_weights, st.log_weights)
@@ -212,13 +216,14 @@ def test_sample_stats_and_belief_shapes(bayes):
     eng, init, update = bayes
     st, info = update(jax.random.key(12), init(jax.random.key(11)), _first_grasp_obs())
     b = eng.belief(st)
-    assert b.shape == (1, eng.n_particles) and b.has_evidence
+    assert b.shape == (1, eng.n_particles) and eng.has_evidence
     assert set(b.particles) == {"x0", "y0", "theta0"}
-    stats = eng.sample_stats(st, info)
+    stats = sample_stats(eng, info)
     for name, (dims, arr) in stats.items():
-        assert dims in (("chain", "draw"), ("chain",)), name
-        assert arr.shape == (1, eng.n_particles)[: len(dims)], name
-    assert 0.0 < float(stats["acceptance_rate"][1][0]) < 1.0
+        assert dims in ((), ("particle",)), name
+        assert arr.shape == (eng.n_particles,)[: len(dims)], name
+    assert set(stats) >= set(eng.records)
+    assert 0.0 < float(stats["acceptance"][1]) < 1.0
 
 
 def test_constructor_validates():
@@ -238,7 +243,7 @@ def test_resamplers_interchangeable(resampler):
     eng = ParticleFilterEngine(MODEL, SC, mode="bayes", n_particles=1000, resampler=resampler)
     st, info = jax.jit(eng.update)(jax.random.key(1), eng.init(jax.random.key(0)), _first_grasp_obs())
     s = belief_summary(eng.belief(st))
-    assert bool(info.resampled)
+    assert bool(info.extra["resampled"])
     assert abs(float(s["mean"]["y0"]) + 0.29) < 0.05  # grid posterior mean -0.29, sd 0.07
     assert abs(float(s["sd"]["theta0"]) - 12.3) < 2.5  # grid sd 12.3; N = 1000, ESS ~ 15
 

@@ -19,6 +19,7 @@ import pytest
 import scipy.stats
 
 from probgrasp.inference.belief import Belief, normalise_log_weights
+from probgrasp.inference.contract import sample_stats
 from probgrasp.models import Observations, Scenario, get_model, log_joint_fn
 from probgrasp.reports import diagnostics as diag
 from probgrasp.reports.datatree import belief_to_datatree
@@ -53,6 +54,7 @@ def _draws_belief(x0, y0, theta0):
 
 def _dt0(belief, **kw):
     kw.setdefault("engine", "nuts")
+    kw.setdefault("kind", "mcmc" if kw["engine"] == "nuts" else "weighted")
     return belief_to_datatree(belief, scenario=SC, obs=Observations.empty(SC.loop.max_attempts),
                               attempt=0, seed=0, **kw)
 
@@ -118,7 +120,7 @@ def test_particle_sets_in_resampling_order_are_shuffled():
     rng = np.random.default_rng(6)
     x = np.sort(rng.normal(size=(C, D)), axis=1)
     b = Belief({"x0": jnp.asarray(x), "y0": jnp.asarray(x), "theta0": jnp.asarray(x)},
-               jnp.full((C, D), -np.log(D)), jnp.zeros(C), True, jnp.zeros(C, bool))
+               jnp.full((C, D), -np.log(D)), jnp.zeros(C), jnp.zeros(C, bool))
     dt = _dt0(b, engine="pf-paper")
     np.testing.assert_array_equal(np.sort(dt["posterior"]["x0"].values, 1), x.astype(np.float32))
     # shuffled i.i.d.-like draws: bulk ESS ~ C * D = 2000; sorted order gives < 10
@@ -211,16 +213,16 @@ def test_weight_collapse_and_smc_acceptance_flags(obs):
     rng = np.random.default_rng(5)
     parts = {s: jnp.asarray(rng.normal(size=(C, D))) for s in SITES}
     lw = jnp.full((C, D), -1e4).at[:, 0].set(0.0)  # all the mass on one particle per chain
-    collapsed = Belief(parts, lw, jnp.zeros(C), True, jnp.zeros(C, bool))
+    collapsed = Belief(parts, lw, jnp.zeros(C), jnp.zeros(C, bool))
     res = diag.diagnose(_dt0(collapsed, engine="pf-bayes"))
     assert "weight_collapse" in res.codes() and res.stats["min_kish_ess"] == pytest.approx(1.0, abs=1e-3)
 
-    good = Belief(parts, jnp.zeros((C, D)) - 0.1 * jnp.asarray(rng.random((C, D))), jnp.zeros(C), True,
+    good = Belief(parts, jnp.zeros((C, D)) - 0.1 * jnp.asarray(rng.random((C, D))), jnp.zeros(C),
                   jnp.zeros(C, bool))
     for acc, fires in ((0.01, True), (0.3, False)):
-        stats = {"acceptance_rate": (("chain", "step"), np.full((C, 5), 0.4)),
+        stats = {"acceptance_step": (("chain", "step"), np.full((C, 5), 0.4)),
                  "tempering": (("chain", "step"), np.tile(np.linspace(0.2, 1, 5), (C, 1)))}
-        stats["acceptance_rate"][1][:, 3] = acc
+        stats["acceptance_step"][1][:, 3] = acc
         res = diag.diagnose(_dt0(good, engine="smc", sample_stats=stats))
         assert ("smc_acceptance" in res.codes()) is fires
         assert "weight_collapse" not in res.codes()
@@ -377,8 +379,9 @@ def test_real_engine_datatree_round_trip(tmp_path, obs, name):
     state = engine.init(key)
     state, info = engine.update(jax.random.fold_in(key, 1), state, obs)
     belief = engine.belief(state)
-    dt = belief_to_datatree(belief, engine=engine.name, scenario=SC, obs=obs, attempt=1, seed=7,
-                            sample_stats=engine.sample_stats(state, info),
+    dt = belief_to_datatree(belief, engine=engine.name, kind=engine.kind,
+                            has_evidence=engine.has_evidence, scenario=SC, obs=obs, attempt=1, seed=7,
+                            sample_stats=sample_stats(engine, info),
                             mcmc=getattr(engine, "mcmc", None))
     back = load_datatree(save_datatree(dt, tmp_path / f"{name}.nc"))
     assert back.identical(dt)
@@ -387,7 +390,8 @@ def test_real_engine_datatree_round_trip(tmp_path, obs, name):
     if name == "nuts":
         assert {"diverging", "energy", "step_size"} <= set(back["sample_stats"].data_vars)
     if name == "smc":
-        assert {"tempering", "acceptance_rate"} <= set(back["sample_stats"].data_vars)
+        assert {"tempering", "acceptance_step"} <= set(back["sample_stats"].data_vars)
+    assert set(engine.records) <= set(back["sample_stats"].data_vars)
 
 
 @pytest.mark.slow
@@ -399,7 +403,7 @@ def test_report_from_a_real_particle_filter_episode(tmp_path):
 
     engine = make_engine("pf-paper", MODEL, SC, n_particles=500)
     ep = find_stable_grasp(jax.random.PRNGKey(0), engine, MODEL, SC)
-    dts = episode_to_datatrees(ep, engine=engine.name, scenario=SC, seed=0)
+    dts = episode_to_datatrees(ep, engine=engine, scenario=SC, seed=0)
     n = int(ep.n_attempts)
     assert len(dts) == n + 1 and "planner" in dts[0].children
     for t, dt in enumerate(dts):

@@ -34,7 +34,7 @@ def run_replicates(engine, obs_list, n_rep, seed=0):
 
 def replicate_moments(engine, st):
     """Per-replicate weighted means/sds ``(R, 3)`` and theta0 > 0 masses ``(R,)``."""
-    params, _ = engine.constrain(st.position)
+    params = st.particles  # the model's (constrained) space
     w = np.exp(np.asarray(st.log_weights, np.float64))
     x = np.stack([np.asarray(params[s], np.float64) for s in SITES], -1)
     m = np.einsum("rn,rnd->rd", w, x)
@@ -63,7 +63,7 @@ def test_smc_linear_gaussian_closed_form(linear_runs, t):
     # log-evidence: per-replicate sd ~0.09 at N = 1000 (measured), mean of 8 -> se 0.03
     le = np.asarray(st.log_evidence)
     assert abs(le.mean() - log_ev) < 0.1
-    assert np.all(np.asarray(info.n_steps) >= 1) and not np.any(np.asarray(info.not_converged))
+    assert np.all(np.asarray(info.steps) >= 1) and np.all(np.asarray(info.converged))
     assert np.all(np.isfinite(np.asarray(st.log_weights)))
 
 
@@ -75,9 +75,9 @@ def test_smc_new_measurement_does_not_recompile(linear_runs):
         for t in (1, 2, 3):  # three new measurements, same compiled update
             st, _ = eng.update(jax.random.key(t), st, obs.upto(t))
         jax.block_until_ready(st)
-    assert eng._update_jit._cache_size() == 1
+    assert eng._update._cache_size() == 1
     assert not [c for c in compiles if "Compiling" in c and "_update" in c], compiles
-    assert int(st.seen) == 3
+    assert int(st.n_assimilated) == 3
 
 
 @pytest.mark.slow
