@@ -25,7 +25,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn  
 
 from benchmarks.timing import git_commit  # noqa: E402
 from probgrasp.inference.engines import available_engines  # noqa: E402
-from probgrasp.inference.scale_study import closed_loop_study, study_table  # noqa: E402
+from probgrasp.inference.studies.scale_study import closed_loop_study, study_table  # noqa: E402
 from probgrasp.models import load_scenario  # noqa: E402
 from probgrasp.reports.datatree import package_versions  # noqa: E402
 

@@ -60,10 +60,8 @@ What callers may rely on
 
 from __future__ import annotations
 
-import math
 from typing import Any, Literal, NamedTuple, Protocol, runtime_checkable
 
-import jax
 import jax.numpy as jnp
 
 __all__ = [
@@ -75,6 +73,7 @@ __all__ = [
     "collapse_threshold",
     "degenerate",
     "distinct_count",
+    "sample_stats",
     "COLLAPSE_FRACTION",
     "COLLAPSE_MIN_PARTICLES",
 ]
@@ -161,32 +160,6 @@ def distinct_count(index, n: int | None = None):
     """Number of distinct values in an integer array ``index`` with values in ``[0, n)`` (jittable)."""
     n = index.shape[0] if n is None else n
     return jnp.sum(jnp.zeros((n,), jnp.int32).at[index].max(1)).astype(jnp.float32)
-
-
-def distinct_rows(x):
-    """Number of distinct rows of ``x`` ``(N, D)`` (jittable: lexicographic sort, count changes)."""
-    x = jnp.asarray(x)
-    order = jnp.lexsort(tuple(x[:, i] for i in range(x.shape[1] - 1, -1, -1)))
-    xs = x[order]
-    changes = jnp.any(xs[1:] != xs[:-1], axis=1)
-    return (1 + jnp.sum(changes)).astype(jnp.float32)
-
-
-def as_float(x) -> float:
-    """A recorded info field as a Python float (NaN stays NaN)."""
-    v = jax.device_get(x)
-    try:
-        return float(v)
-    except TypeError:
-        return float(jnp.mean(jnp.asarray(v)))
-
-
-def is_recorded(value) -> bool:
-    """False for the "not recorded" marker (NaN)."""
-    try:
-        return not math.isnan(float(value))
-    except (TypeError, ValueError):
-        return True
 
 
 def sample_stats(engine, info: EngineInfo) -> dict:

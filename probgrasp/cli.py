@@ -97,6 +97,20 @@ def _engine_names(text: str) -> list[str]:
     return names
 
 
+def _check_engines_fit(names, sc) -> None:
+    """Build each engine once so that one that refuses the model (the grid and a model with
+    latent size sites) is a one-line error before any work starts."""
+    from probgrasp.inference.engines import make_engine
+    from probgrasp.models import get_model
+
+    model = get_model(sc.model)
+    for n in names:
+        try:
+            make_engine(n, model, sc)
+        except ValueError as e:
+            raise CLIError(f"--engines: {n}: {e}") from None
+
+
 def _progress():
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -171,11 +185,7 @@ def compare(
     plugins = _plugins(plugin)
     sc = _load(scenario, seed=seed, particles=particles)
     names = _engine_names(engines)
-    from probgrasp.models import get_model, latent_sites
-
-    if "grid" in names and len(latent_sites(get_model(sc.model), sc)) > 3:
-        raise CLIError(f"--engines: the grid engine supports pose-only models; model {sc.model!r} "
-                       "has latent size sites (drop grid)")
+    _check_engines_fit(names, sc)
     if seeds < 0:
         raise CLIError(f"--seeds: must be >= 0, got {seeds}")
     if replicates < 2:
@@ -229,8 +239,9 @@ def calibrate(
     check_destination(out, force=force)
     import jax
 
-    from probgrasp.inference.calibration import DEFAULT_GRASPS, plot_sbc, run_sbc
+    from probgrasp.inference.studies.calibration import DEFAULT_GRASPS, run_sbc
     from probgrasp.models import get_model
+    from probgrasp.reports.figures import plot_sbc
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"SBC {name} on {sc.name}", total=replications)

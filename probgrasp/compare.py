@@ -66,7 +66,11 @@ class _References:
 
     def get(self):
         if self._value is None:
-            from probgrasp.inference.comparison import offline_sequence, reference_posteriors, versions
+            from probgrasp.inference.studies.comparison import (
+                offline_sequence,
+                reference_posteriors,
+                versions,
+            )
 
             key = jax.random.key(self.scenario.seed)
             obs = offline_sequence(self.scenario, jax.random.fold_in(key, 0))
@@ -83,7 +87,7 @@ class _References:
 
 
 def _offline_unit(out, scenario, model, name, replicates, progress, references):
-    from probgrasp.inference.comparison import compare_offline
+    from probgrasp.inference.studies.comparison import compare_offline
 
     beliefs = {}
 
@@ -98,7 +102,7 @@ def _offline_unit(out, scenario, model, name, replicates, progress, references):
 
 
 def _closed_unit(scenario, name, seeds, progress):
-    from probgrasp.inference.comparison import compare_closed_loop
+    from probgrasp.inference.studies.comparison import compare_closed_loop
 
     return compare_closed_loop(scenario, [name], seeds=tuple(range(scenario.seed, scenario.seed + seeds)),
                                progress=progress)
@@ -106,7 +110,7 @@ def _closed_unit(scenario, name, seeds, progress):
 
 def _summary(scenario, model, records, versions) -> dict:
     """A ``summary.json`` for the report: the offline sequence with the grid's belief."""
-    from probgrasp.inference.comparison import offline_sequence
+    from probgrasp.inference.studies.comparison import offline_sequence
 
     sites = list(latent_sites(model, scenario))
     obs = offline_sequence(scenario, jax.random.fold_in(jax.random.key(scenario.seed), 0))

@@ -1,0 +1,44 @@
+"""Results as ArviZ DataTrees, their diagnostics, figures and the self-contained run report.
+
+=============  ======================================================================================
+module         what it holds
+=============  ======================================================================================
+``datatree``   ``belief_to_datatree`` / ``episode_to_datatrees``: a belief as an ArviZ 1.x ``DataTree``
+               (``posterior``, ``particles``, ``sample_stats`` from the engine contract,
+               ``observed_data``, ``log_likelihood``, ``prior``, predictive groups, ``planner``)
+``io``         ``save_datatree`` / ``load_datatree`` (netCDF, atomic), ``atomic_write_text``
+``diagnostics``  ``diagnose``: ``arviz_stats.summary`` plus flags (R-hat, ESS, collapse, acceptance)
+``figures``    the paper's Fig. 3/4 panels, engine overlays, ArviZ trace/rank/pair/energy plots, SBC
+``html``       ``build_report``: ``report.html`` and ``report.md`` from a run directory alone
+``synthetic``  a small synthetic run directory for tests of the report layer
+=============  ======================================================================================
+
+The names in ``__all__`` are imported lazily, so ``import probgrasp.reports`` stays cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = [
+    "belief_to_datatree", "episode_to_datatrees", "save_datatree", "load_datatree", "diagnose",
+    "diagnose_run", "generate_run_figures", "build_report", "build_sbc_report", "RunDirError",
+]
+
+_WHERE = {
+    "belief_to_datatree": "datatree", "episode_to_datatrees": "datatree",
+    "save_datatree": "io", "load_datatree": "io",
+    "diagnose": "diagnostics", "diagnose_run": "diagnostics",
+    "generate_run_figures": "figures",
+    "build_report": "html", "build_sbc_report": "html", "RunDirError": "html",
+}
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -148,10 +148,11 @@ def _as_attr(v):
 def belief_to_datatree(
     belief: Belief,
     *,
-    engine: str,
+    engine,
     scenario: Scenario,
-    kind: str = "weighted",
-    has_evidence: bool = False,
+    kind: str | None = None,
+    has_evidence: bool | None = None,
+    info=None,
     obs: Observations,
     attempt: int,
     seed: int,
@@ -169,13 +170,19 @@ def belief_to_datatree(
     ----------
     belief : Belief
         The engine's belief, leading shape ``(C, D)``; chains are independent replicates.
-    engine : str
-        Engine name (``pf-paper``, ``nuts`` ...), stored as an attribute (never interpreted).
-    kind : {"weighted", "mcmc", "exact"}
-        The engine's ``kind`` (engine contract): MCMC draws keep their chain order in
-        ``posterior``; weighted and exact particle sets are resampled i.i.d. or shuffled.
-    has_evidence : bool
-        The engine's ``has_evidence``: whether ``belief.log_evidence`` is an estimate.
+    engine : engine object or str
+        The engine (its ``name``, ``kind`` and ``has_evidence`` are read through the engine
+        contract), or just its name (then give ``kind`` and ``has_evidence``).  The name is
+        stored as an attribute, never interpreted.
+    kind : {"weighted", "mcmc", "exact"}, optional
+        The engine's ``kind`` (default: ``engine.kind``, else ``"weighted"``): MCMC draws keep
+        their chain order in ``posterior``; weighted and exact particle sets are resampled
+        i.i.d. or shuffled.
+    has_evidence : bool, optional
+        Whether ``belief.log_evidence`` is an estimate (default: ``engine.has_evidence``, else False).
+    info : EngineInfo, optional
+        The update's info; with an engine object its recorded fields become ``sample_stats``
+        (:func:`probgrasp.inference.contract.sample_stats`) unless ``sample_stats`` is given.
     scenario : Scenario
         Stored as TOML text (``scenario.to_toml()``) in the attributes.
     obs : Observations
@@ -200,6 +207,16 @@ def belief_to_datatree(
     extra_attrs : dict, optional
         More root attributes (numbers or strings).
     """
+    if not isinstance(engine, str):  # an engine object: read the contract
+        if info is not None and sample_stats is None:
+            from probgrasp.inference.contract import sample_stats as info_stats
+
+            sample_stats = info_stats(engine, info)
+        kind = engine.kind if kind is None else kind
+        has_evidence = engine.has_evidence if has_evidence is None else has_evidence
+        engine = engine.name
+    kind = "weighted" if kind is None else kind
+    has_evidence = bool(has_evidence)
     model = get_model(scenario.model) if model is None else model
     sites = latent_sites(model, scenario)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), attempt) if rng_key is None else rng_key

@@ -316,7 +316,7 @@ def build_sbc_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Pat
     set-up, and the rank figure ``figures/sbc.png`` (made from ``sbc.json`` when missing or
     when ``force_figures``) embedded as a data URI.
     """
-    from probgrasp.inference.calibration import plot_sbc
+    from probgrasp.reports.figures import plot_sbc
 
     run = load_sbc_run(run_dir)
     run_dir, r, sc = run["run_dir"], run["sbc"], run["scenario"]

@@ -13,20 +13,20 @@ import pytest
 from scipy import stats
 
 from probgrasp.inference.belief import Belief
-from probgrasp.inference.calibration import (
+from probgrasp.inference.contract import blank_info
+from probgrasp.inference.studies.calibration import (
     DEFAULT_GRASPS,
     MiscalibratedEngine,
     SBCResult,
     ecdf_uniformity_test,
-    plot_sbc,
     rank_histogram,
     ranks_of_truth,
     run_sbc,
     sbc_records,
     simulate_dataset,
 )
-from probgrasp.inference.contract import blank_info
 from probgrasp.models import Scenario, get_model
+from probgrasp.reports.figures import plot_sbc
 
 MODEL = get_model("paper")
 # SMC's SBC runs only in the slow tests, at the paper's N = 2000 and R = 500 (one and two
@@ -208,7 +208,7 @@ def test_bad_arguments_are_named():
 def test_closed_loop_summary_counts_hand_built_episodes():
     # closed-loop study summary (inference.scale_study) on four hand-built episodes, A = 6:
     # stable after 2 (truly), stable after 3 (falsely), never stable (cap), stable after 1 (truly)
-    from probgrasp.inference.scale_study import summarise_episodes
+    from probgrasp.inference.studies.scale_study import summarise_episodes
 
     a = SCENARIO.loop.max_attempts
     n = np.array([2, 3, a, 1])

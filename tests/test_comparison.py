@@ -4,14 +4,14 @@ import jax
 import numpy as np
 import pytest
 
-from probgrasp.inference.comparison import (
+from probgrasp.inference.engines import BUILTIN_ENGINES, make_engine
+from probgrasp.inference.studies.comparison import (
     DEFAULT_OFFLINE_GRASPS,
     compare_closed_loop,
     compare_offline,
     energy_distance,
     offline_sequence,
 )
-from probgrasp.inference.engines import BUILTIN_ENGINES, make_engine
 from probgrasp.models import Scenario, get_model, load_scenario
 
 SMALL = {"smc.n_particles": 300, "nuts.warmup": 150, "nuts.samples": 150, "nuts.chains": 2,

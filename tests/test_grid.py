@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from probgrasp.inference import grid as grid_module
-from probgrasp.inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
 from probgrasp.inference.contract import sample_stats
 from probgrasp.inference.grid import GridEngine, grid_posterior
 from probgrasp.models import Observations, Scenario, get_model, load_scenario
+from probgrasp.models.oracle import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
 from probgrasp.sim import sense
 
 

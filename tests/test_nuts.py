@@ -8,11 +8,11 @@ from jax_compiles import logged_compiles
 from test_grid import linear_obs, paper_first_grasp
 
 from probgrasp.inference.belief import belief_summary
-from probgrasp.inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
 from probgrasp.inference.contract import sample_stats
 from probgrasp.inference.grid import grid_posterior
 from probgrasp.inference.nuts import NUTSEngine
 from probgrasp.models import Scenario, get_model, load_scenario
+from probgrasp.models.oracle import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
 
 SITES = ("x0", "y0", "theta0")
 

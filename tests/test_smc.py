@@ -7,10 +7,10 @@ import pytest
 from jax_compiles import logged_compiles
 from test_grid import linear_obs, paper_first_grasp
 
-from probgrasp.inference.comparison import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
 from probgrasp.inference.grid import grid_posterior
 from probgrasp.inference.smc import SMCEngine
 from probgrasp.models import Scenario, get_model, load_scenario
+from probgrasp.models.oracle import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
 
 SITES = ("x0", "y0", "theta0")
 
@@ -125,7 +125,7 @@ def test_smc_agrees_with_grid_on_the_paper_first_grasp(name):
 def test_smc_sequential_second_attempt_matches_grid():
     sc = Scenario()
     model = get_model("paper")
-    from probgrasp.inference.comparison import offline_sequence
+    from probgrasp.inference.studies.comparison import offline_sequence
 
     obs = offline_sequence(sc, jax.random.key(3))
     eng = SMCEngine(model, sc)

@@ -15,9 +15,9 @@ import pytest
 from numpyro import handlers
 
 from probgrasp.inference.belief import belief_summary
-from probgrasp.inference.comparison import offline_sequence
 from probgrasp.inference.grid import grid_posterior
 from probgrasp.inference.smc import SMCEngine
+from probgrasp.inference.studies.comparison import offline_sequence
 from probgrasp.models import get_model, load_scenario
 from probgrasp.models.grasp_model import joint_model, log_joint_fn
 

@@ -72,8 +72,8 @@ def closed_loop_study(engine_name, scenario: Scenario, *, episodes: int = 1000, 
         ``episodes_run`` says how many were run.
     progress : callable ``(done, total)``, optional
     """
-    from probgrasp.inference.calibration import _resolve_engine
     from probgrasp.inference.loop import find_stable_grasp, run_episodes
+    from probgrasp.inference.studies.calibration import _resolve_engine
 
     model = get_model(model or scenario.model) if not hasattr(model, "object_prior") else model
     if not (isinstance(episodes, int) and episodes >= 1):
