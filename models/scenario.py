@@ -42,6 +42,13 @@ class ScenarioError(ValueError):
     """An invalid scenario value; the message starts with the dotted field name."""
 
 
+# Bound on every length and position (object sides, finger width and opening, polygon vertices,
+# pose coordinates), in the scenario's length unit (the paper's rectangle is 6 x 2).  Nothing
+# physical is this large, and float32 contact geometry (the engines' precision) loses the
+# paper's ~0.05 noise scale long before 1e30: a size beyond it is a typo, not an experiment.
+MAX_LENGTH = 1e3
+
+
 def _f(default, *, check=None, doc="", n=None):
     """A scenario field with a validity check (``pos``, ``nonneg``, ``prob``, ``int>=1`` ...)."""
     factory = (lambda: default) if isinstance(default, tuple) else None
@@ -52,30 +59,34 @@ def _f(default, *, check=None, doc="", n=None):
 @dataclass(frozen=True)
 class ObjectSpec:
     shape: str = _f("rectangle", check=("rectangle", "polygon"), doc="object shape kind")
-    length: float = _f(6.0, check="pos", doc="rectangle side along the object x axis (paper)")
-    width: float = _f(2.0, check="pos", doc="rectangle side along the object y axis (paper)")
-    vertices: tuple = _f((), doc="polygon vertices [[x, y], ...] (shape = 'polygon' only)")
+    length: float = _f(6.0, check="length", doc="rectangle side along the object x axis (paper)")
+    width: float = _f(2.0, check="length", doc="rectangle side along the object y axis (paper)")
+    vertices: tuple = _f((), check="coord", doc="polygon vertices [[x, y], ...] (shape = 'polygon' "
+                         "only)")
     true_pose: tuple = _f(
-        (0.0, -0.3, -15.0), n=3, doc="true (x0, y0, theta0_deg) of the object (paper Sec. IV-2)"
+        (0.0, -0.3, -15.0), check="pose", n=3,
+        doc="true (x0, y0, theta0_deg) of the object (paper Sec. IV-2)",
     )
 
 
 @dataclass(frozen=True)
 class GripperSpec:
     finger_width: float = _f(
-        2.0, check="pos", doc="finger width l_finger; not given by the paper. d1 + d2 reads |phi| "
+        2.0, check="length", doc="finger width l_finger; not given by the paper. d1 + d2 reads |phi| "
         "through w|tan phi|: 2.0 puts the two theta0 modes after the first grasp near +-15 (with "
         "1.0 the prior pulled them to ~+-10)"
     )
     max_opening: float = _f(
-        4.0, check="pos", doc="finger start distance from the centre; not given by the paper. "
-        "Above the rectangle's half-diagonal (3.16) so centred grasps are never invalid"
+        4.0, check="length", doc="finger start distance from the centre; not given by the paper. "
+        "Must exceed the object's circumradius (the rectangle's half-diagonal, 3.16) so that a "
+        "grasp centred on the object does not start with the fingers inside it"
     )
 
 
 @dataclass(frozen=True)
 class PriorSpec:
-    mean: tuple = _f((0.0, 0.0, 0.0), n=3, doc="prior mean of the object pose (nominal frame)")
+    mean: tuple = _f((0.0, 0.0, 0.0), check="pose", n=3,
+                     doc="prior mean of the object pose (nominal frame)")
     sigma_init: tuple = _f((0.3, 0.3, 6.0), check="pos", n=3, doc="prior sd per axis (paper)")
     size_sd: tuple = _f(
         (0.3, 0.2), check="pos", n=2, doc="prior sd of (length, width), unknown-size model only"
@@ -110,7 +121,8 @@ class StabilitySpec:
 
 @dataclass(frozen=True)
 class FilterSpec:
-    n_particles: int = _f(2000, check="int>=1", doc="particles of the object belief O1")
+    n_particles: int = _f(2000, check="int>=2", doc="particles of the object belief O1 (>= 2: "
+                          "one particle cannot be resampled)")
     sigma_1: tuple = _f((0.02, 0.02, 2.0), check="pos", n=3, doc="Alg. 1 jitter sd (paper)")
     resampler: str = _f(
         "systematic", check=("systematic", "stratified", "multinomial", "residual"),
@@ -140,7 +152,7 @@ class LoopSpec:
 
 @dataclass(frozen=True)
 class SMCSpec:
-    n_particles: int = _f(2000, check="int>=1", doc="tempered SMC population")
+    n_particles: int = _f(2000, check="int>=2", doc="tempered SMC population (>= 2)")
     mcmc_steps: int = _f(5, check="int>=1", doc="random-walk Metropolis moves per tempering step")
     target_ess: float = _f(0.5, check="prob_open", doc="adaptive tempering: ESS kept per step")
     target_acceptance: float = _f(0.3, check="prob_open", doc="proposal scale adaptation target")
@@ -203,8 +215,29 @@ class Scenario:
         for i, g in enumerate(self.offline_grasps):
             if not isinstance(g, tuple) or len(g) != 3:
                 raise ScenarioError(f"offline_grasps[{i}]: expected [x, y, theta], got {g!r}")
+        # Each finger starts max_opening from the gripper centre c along the closing axis u and
+        # the grasp is invalid when d = max (p - c).u over the object exceeds it (architecture.md,
+        # sim/contact.py).  For a grasp centred on the object (c at its origin, which the loop
+        # plans first) d <= |p| <= R, the circumradius, with equality when u points at the
+        # farthest point: max_opening > R is exactly "no centred grasp starts inside the object".
+        r = self.circumradius
+        if not self.gripper.max_opening > r:
+            how = ("0.5 * sqrt(length^2 + width^2)" if self.object.shape == "rectangle"
+                   else "the largest |vertex|")
+            raise ScenarioError(
+                f"gripper.max_opening: must exceed the object's circumradius {how} = {r:.4g}, "
+                f"else a grasp centred on the object starts with the fingers inside it; got "
+                f"{self.gripper.max_opening!r}"
+            )
 
     # -- derived objects -------------------------------------------------------------
+    @property
+    def circumradius(self) -> float:
+        """Distance from the object frame's origin to the object's farthest point."""
+        if self.object.shape == "polygon":
+            return max(math.hypot(x, y) for x, y in self.object.vertices)
+        return 0.5 * math.hypot(self.object.length, self.object.width)
+
     @property
     def shape(self):
         """The ``sim`` shape object of this scenario."""
@@ -343,6 +376,11 @@ def _validate(obj, prefix):
             raise ScenarioError(f"{name}: expected {n} values, got {len(value)}")
         if n is not None and any(isinstance(v, tuple) for v in value):
             raise ScenarioError(f"{name}: expected {n} numbers, got {list(value)!r}")
+        if check == "pose":  # (x, y, theta_deg): positions bounded like sizes, theta one turn
+            checks = ("coord", "coord", "angle")[: len(values)]
+            for v, c in zip(values, checks, strict=True):
+                _check_one(v, c, name)
+            continue
         for v in values:
             _check_one(v, check, name)
 
@@ -367,6 +405,14 @@ def _check_one(v, check, name):
         raise ScenarioError(f"{name}: must be in (0, 1), got {v!r}")
     elif check == "int>=1" and not (isinstance(v, int) and v >= 1):
         raise ScenarioError(f"{name}: must be an integer >= 1, got {v!r}")
+    elif check == "int>=2" and not (isinstance(v, int) and v >= 2):
+        raise ScenarioError(f"{name}: must be an integer >= 2, got {v!r}")
+    elif check == "length" and not 0 < v <= MAX_LENGTH:
+        raise ScenarioError(f"{name}: must be > 0 and <= {MAX_LENGTH:g} (a physical size), got {v!r}")
+    elif check == "angle" and not abs(v) <= 360:
+        raise ScenarioError(f"{name}: the angle (degrees) must be within +-360, got {v!r}")
+    elif check == "coord" and not abs(v) <= MAX_LENGTH:
+        raise ScenarioError(f"{name}: a coordinate must have |value| <= {MAX_LENGTH:g}, got {v!r}")
     elif check == "int>=0" and not (isinstance(v, int) and v >= 0):
         raise ScenarioError(f"{name}: must be an integer >= 0, got {v!r}")
 

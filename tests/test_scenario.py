@@ -195,3 +195,50 @@ def test_ragged_and_non_numeric_measurements_name_the_field():
         Observations.empty(3).append([0, 0, 0], [1, 1], ["yes", "no"])
     with pytest.raises(MeasurementError, match="one row per attempt"):
         Observations.from_arrays([[0, 0, 0]], [[1, 1], [1, 1]], [[1, 1]], capacity=3)
+
+
+# --- physically impossible scenarios ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("changes", "field", "why"),
+    [
+        ({"object.length": 1e30}, "object.length", "<= 1000"),
+        ({"object.width": 5e3}, "object.width", "<= 1000"),
+        ({"gripper.finger_width": 1e4}, "gripper.finger_width", "<= 1000"),
+        ({"gripper.max_opening": 1e6}, "gripper.max_opening", "<= 1000"),
+        ({"object.true_pose": [1e30, 0.0, 0.0]}, "object.true_pose", "<= 1000"),
+        ({"prior.mean": [0.0, -2e3, 0.0]}, "prior.mean", "<= 1000"),
+        # every finger starts inside (or on) the 6 x 2 rectangle: circumradius 3.162
+        ({"gripper.max_opening": 3.0}, "gripper.max_opening", "circumradius"),
+        ({"gripper.max_opening": 0.5 * math.hypot(6.0, 2.0)}, "gripper.max_opening", "circumradius"),
+        ({"object.length": 8.0}, "gripper.max_opening", "circumradius"),
+        ({"object.shape": "polygon", "object.vertices": [[5, 0], [0, 1], [-1, 0]]},
+         "gripper.max_opening", "circumradius"),
+        ({"object.shape": "polygon", "object.vertices": [[2e3, 0], [0, 1], [-1, 0]]},
+         "object.vertices", "<= 1000"),
+        ({"filter.n_particles": 1}, "filter.n_particles", ">= 2"),
+        ({"smc.n_particles": 1}, "smc.n_particles", ">= 2"),
+    ],
+)
+def test_physically_impossible_values_name_the_field(changes, field, why):
+    with pytest.raises(ScenarioError, match=rf"^{field.replace('.', r'\.')}:.*{why}"):
+        Scenario().replace(**changes)
+
+
+def test_max_opening_just_above_the_circumradius_is_valid():
+    r = 0.5 * math.hypot(6.0, 2.0)
+    assert Scenario().replace(**{"gripper.max_opening": r * 1.001}).gripper.max_opening > r
+    poly = Scenario().replace(**{"object.shape": "polygon", "object.vertices": [[3.9, 0], [0, 1], [-1, 0]]})
+    assert poly.gripper.max_opening == 4.0
+
+
+def test_shipped_scenarios_and_the_example_are_valid():
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "finger-bias.toml"
+    for path in [*builtin_scenarios().values(), example]:
+        text = path.read_text()
+        if "finger-bias" in path.name:  # its model comes from the plugin; the values are what matter
+            text = text.replace('model = "finger-bias"', 'model = "paper"')
+        Scenario.from_toml(text)
