@@ -3,9 +3,12 @@
 :func:`diagnose` returns the ``arviz_stats.summary`` table of the posterior draws (mean, sd,
 equal-tailed interval, R-hat, bulk / tail ESS, MCSE) and a list of :class:`Flag` s:
 
-``r_hat``            rank-normalised split R-hat > ``RHAT_MAX`` = 1.01 (Vehtari et al. 2021).
+``r_hat``            rank-normalised split R-hat > ``RHAT_MAX`` = 1.01 (Vehtari et al. 2021), only
+                     where chains exist (:func:`chain_structure`: MCMC chains or independent
+                     replicates; one weighted particle set has none).
 ``ess``              bulk or tail ESS < ``ESS_MIN`` = 400 (100 per chain for 4 chains, the same
-                     paper's advice), or the Kish ESS of the engine's weights below it.
+                     paper's advice) where chains exist; for weighted particles the ESS before
+                     resampling, or the number of distinct ancestors, below it.
 ``divergences``      any NUTS divergent transition (``sample_stats.diverging``).
 ``weight_collapse``  the engine reported a collapse (``collapsed``) or the Kish ESS of its
                      weights fell below ``COLLAPSE_FRACTION`` = 1 % of the particles (at least
@@ -31,6 +34,7 @@ __all__ = [
     "DiagnosticsResult",
     "diagnose",
     "diagnose_run",
+    "chain_structure",
     "summary_table",
     "RHAT_MAX",
     "ESS_MIN",
@@ -87,39 +91,92 @@ def _stats_ds(dt: xr.DataTree) -> xr.Dataset | None:
     return dt["sample_stats"].to_dataset() if "sample_stats" in dt.children else None
 
 
+def chain_structure(dt: xr.DataTree) -> tuple[bool, str | None]:
+    """Whether R-hat / bulk ESS / trace plots apply to this belief, and if not, why.
+
+    They need chains: MCMC chains (``kind = "mcmc"``) or independent replicates of a weighted
+    engine (``chain`` > 1).  One weighted particle set has no Markov chain (its storage order is
+    the resampling's, copies side by side), and exact draws need no chain diagnostic.
+    """
+    kind = str(dt.attrs.get("kind", "weighted"))
+    n_chains = int(dt["posterior"].sizes.get("chain", 1))
+    if kind == "exact":
+        return False, "exact reference draws (dense grid): independent by construction"
+    if kind == "mcmc":
+        return (n_chains > 1, None if n_chains > 1 else "one MCMC chain: R-hat needs two or more")
+    if n_chains > 1:
+        return True, None
+    return False, ("one weighted particle set: no chains (R-hat and bulk ESS would read the "
+                   "storage order of resampled particles); its health is the ESS before "
+                   "resampling and the number of distinct ancestors")
+
+
+def _recorded(ss, name):
+    if ss is None or name not in ss:
+        return None
+    v = np.asarray(ss[name].values, float)
+    v = v[np.isfinite(v)]
+    return float(np.min(v)) if v.size else None
+
+
 def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIND) -> DiagnosticsResult:
-    """Summary table and flags for one engine's belief DataTree (``reports.datatree`` layout)."""
+    """Summary table and flags for one engine's belief DataTree (``reports.datatree`` layout).
+
+    Chain diagnostics (R-hat, bulk/tail ESS, MCSE, from ``arviz_stats.summary``) only where
+    :func:`chain_structure` says chains exist; otherwise the table holds the statistics alone and
+    ``stats["no_chain_diagnostics"]`` says why.  The weighted-particle numbers come from the
+    engine contract's ``sample_stats`` (``ess_before_resampling``, ``distinct_ancestors``,
+    ``max_weight``, ``collapsed``); only the Kish ESS of the stored weights is computed here
+    (ArviZ has no function for weighted particle sets).
+    """
     if "posterior" not in dt.children:
         raise ValueError("datatree: no 'posterior' group")
     sites = _sites(dt)
-    table = azs.summary(dt, var_names=sites, ci_prob=ci_prob, ci_kind=ci_kind, round_to="none")
+    chains, why_not = chain_structure(dt)
+    table = azs.summary(dt, var_names=sites, ci_prob=ci_prob, ci_kind=ci_kind, round_to="none",
+                        kind="all" if chains else "stats")
     table = pd.DataFrame(table)
     flags: list[Flag] = []
     stats: dict = {"n_chains": int(dt["posterior"].sizes["chain"]),
-                   "n_draws": int(dt["posterior"].sizes["draw"])}
+                   "n_draws": int(dt["posterior"].sizes["draw"]),
+                   "kind": str(dt.attrs.get("kind", "weighted")),
+                   "chain_diagnostics": chains}
+    if why_not:
+        stats["no_chain_diagnostics"] = why_not
 
-    for site, row in table.iterrows():
-        if np.isfinite(row["r_hat"]) and row["r_hat"] > RHAT_MAX:
-            flags.append(Flag("r_hat", f"{site}: R-hat {row['r_hat']:.3f} > {RHAT_MAX}", site))
-        low = min(row["ess_bulk"], row["ess_tail"])
-        if not np.isfinite(low) or low < ESS_MIN:
-            flags.append(Flag("ess", f"{site}: ESS bulk {row['ess_bulk']:.0f} / tail "
-                              f"{row['ess_tail']:.0f} < {ESS_MIN}", site))
+    if chains:
+        for site, row in table.iterrows():
+            if np.isfinite(row["r_hat"]) and row["r_hat"] > RHAT_MAX:
+                flags.append(Flag("r_hat", f"{site}: R-hat {row['r_hat']:.3f} > {RHAT_MAX}", site))
+            low = min(row["ess_bulk"], row["ess_tail"])
+            if not np.isfinite(low) or low < ESS_MIN:
+                flags.append(Flag("ess", f"{site}: ESS bulk {row['ess_bulk']:.0f} / tail "
+                                  f"{row['ess_tail']:.0f} < {ESS_MIN}", site))
 
     ss = _stats_ds(dt)
     parts = dt["particles"].to_dataset() if "particles" in dt.children else None
     n_particles = int(parts.sizes["particle"]) if parts is not None else stats["n_draws"]
     kish = []
-    for key in ("ess_before_resampling", "ess"):  # before resampling: the informative one
-        if ss is not None and key in ss:
-            kish.append(float(np.nanmin(ss[key].values)))
+    ess_before = _recorded(ss, "ess_before_resampling")
+    if ess_before is not None:
+        kish.append(ess_before)
+        stats["ess_before_resampling"] = ess_before
+    elif ss is not None and "ess" in ss:
+        kish.append(float(np.nanmin(ss["ess"].values)))
     if parts is not None and "log_weight" in parts and int(dt.attrs.get("weighted", 1)):
         lw = parts["log_weight"].values
         kish.append(float(np.min(1.0 / np.sum(np.exp(2 * lw), axis=-1))))
+    for name in ("distinct_ancestors", "distinct_particles", "max_weight"):
+        v = _recorded(ss, name)
+        if v is not None:
+            stats[name] = v if name != "max_weight" else float(np.nanmax(ss[name].values))
     if kish:
         stats["min_kish_ess"] = min(kish)
         if min(kish) < ESS_MIN:
-            flags.append(Flag("ess", f"Kish ESS of the weights {min(kish):.0f} < {ESS_MIN}"))
+            flags.append(Flag("ess", f"ESS before resampling {min(kish):.0f} < {ESS_MIN}"))
+    anc = stats.get("distinct_ancestors")
+    if anc is not None and anc < ESS_MIN:
+        flags.append(Flag("ess", f"only {anc:.0f} distinct ancestors of {n_particles} particles"))
 
     collapsed = False
     for ds in (ss, parts):

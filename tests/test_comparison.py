@@ -1,6 +1,7 @@
 """Offline / closed-loop comparison: end to end on small settings, records well formed."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -54,7 +55,7 @@ def test_compare_offline_smc_end_to_end():
     for t in (1, 2):
         # 2 x 300 particles: the grid error of SMC means stays within ~0.3 grid sd (MC se ~0.06)
         for s in ("x0", "y0"):
-            assert abs(by[("smc", t, "mean_error", s)]) < 0.3 * by[("grid", t, "sd", s)]
+            assert abs(by[("smc", t, "mean_error", s)]) < 0.3 * by[("reference", t, "sd", s)]
         assert abs(by[("smc", t, "mass_error_theta0_positive", None)]) < 0.15
         assert abs(by[("smc", t, "log_evidence_error", None)]) < 0.5
         assert by[("smc", t, "energy_distance", None)] < 0.2
@@ -78,8 +79,29 @@ def test_compare_offline_nuts_and_closed_loop():
     progress = []
     recs = compare_offline(sc, ["nuts"], replicates=2, progress=lambda *a: progress.append(a))
     assert progress[-1][1] == progress[-1][2]
-    assert any(r["metric"] == "divergences" for r in recs)
-    loop = compare_closed_loop(sc, ["smc"], seeds=range(3))
-    by = {r["metric"]: r["value"] for r in loop if "site" not in r}
-    assert by["episodes"] == 3 and 1 <= by["mean_attempts"] <= sc.loop.max_attempts
-    assert 0 <= by["share_truly_stable"] <= 1
+    by = {(r["engine"], r["attempt"], r["metric"], r.get("site")): r["value"] for r in recs}
+    # NUTS against the grid reference on y0 (unimodal given theta0's sign; the chains may
+    # lock into one theta0 mode, so theta0 and the mode mass are not asserted): 2 chains x 150
+    # draws, bulk ESS >= ~50, so the MC se of the mean is <= 0.15 sd; 0.6 sd is 4 se
+    for t in (1, 2):
+        assert abs(by[("nuts", t, "mean_error", "y0")]) < 0.6 * by[("reference", t, "sd", "y0")]
+        assert by[("nuts", t, "info_converged", None)] in (0.0, 1.0)  # the contract's verdict
+    # the closed loop's records are what the loop did: recomputed here from the same seeds
+    from probgrasp import sim
+    from probgrasp.inference.loop import run_episodes
+
+    seeds = range(3)
+    loop = compare_closed_loop(sc, ["smc"], seeds=seeds)
+    got = {r["metric"]: r["value"] for r in loop if "site" not in r}
+    model = get_model(sc.model)
+    ep = run_episodes(jnp.stack([jax.random.key(s) for s in seeds]), make_engine("smc", model, sc),
+                      model, sc, batch_size=1)
+    n = np.asarray(ep.n_attempts)
+    last = np.asarray(ep.grasp)[np.arange(n.size), n - 1]
+    tol = sim.stability_tolerance(sc.stability.widths, sc.stability.threshold)
+    truth = np.asarray(jax.vmap(lambda g: sim.grasp_outcome(sc.shape, sc.gripper_model, g,
+                                                            jnp.asarray(sc.object.true_pose), tol))(last))
+    assert got["episodes"] == 3
+    assert got["mean_attempts"] == pytest.approx(n.mean())
+    assert got["share_truly_stable"] == pytest.approx(truth.mean())
+    assert got["share_stable"] == pytest.approx(np.mean(np.asarray(ep.stable)))

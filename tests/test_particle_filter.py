@@ -271,3 +271,36 @@ def test_eager_update_refuses_a_malformed_buffer():
     obs = _append(Observations.empty(SC.loop.max_attempts), (0.0, 0.0, 0.0), (np.nan, 1.0))
     with pytest.raises(MeasurementError, match="distance"):
         eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs)
+
+
+def test_bayes_second_attempt_matches_grid(bayes):
+    """The ESS-triggered second update (resample, then Metropolis moves on both attempts)
+    against the grid posterior after the paper's two offline grasps.
+
+    Tolerance: each statistic's Monte Carlo standard error is estimated from its spread over
+    the 8 independent replicates (se = sd / sqrt(8)); the assertion allows 4 se plus 2 % of
+    the reference sd for the grid's own quadrature and the filter's small resampling bias."""
+    from probgrasp.inference.grid import grid_posterior
+    from probgrasp.inference.studies.comparison import offline_sequence
+
+    eng, init, update = bayes
+    obs = offline_sequence(SC, jax.random.key(3))
+    assert int(obs.count) == 2
+    grid = grid_posterior(MODEL, SC, obs)
+    stats = []
+    for k in jax.random.split(jax.random.key(11), REPLICATES):
+        k0, k1, k2 = jax.random.split(k, 3)
+        st, _ = update(k1, init(k0), obs.upto(1))
+        st, info = update(k2, st, obs)
+        s = belief_summary(eng.belief(st))
+        stats.append([float(s["mean"][x]) for x in eng.sites] + [float(s["sd"][x]) for x in eng.sites]
+                     + [float(s["mass_theta0_positive"]), float(st.log_evidence)])
+    stats = np.asarray(stats)
+    ref = np.asarray([grid.mean[x] for x in eng.sites] + [grid.sd[x] for x in eng.sites]
+                     + [grid.mass_theta0_positive, grid.log_evidence])
+    scale = np.asarray([grid.sd[x] for x in eng.sites] * 2 + [0.05, 0.1])
+    se = stats.std(0, ddof=1) / np.sqrt(REPLICATES)
+    err = np.abs(stats.mean(0) - ref)
+    names = [f"mean {x}" for x in eng.sites] + [f"sd {x}" for x in eng.sites] + ["mass", "log Z"]
+    for name, e, s, sc in zip(names, err, se, scale, strict=True):
+        assert e < 4 * s + 0.02 * sc, (name, e, s)
