@@ -16,12 +16,17 @@ from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import blank_info
 from probgrasp.inference.studies.calibration import (
     DEFAULT_GRASPS,
+    MIN_REPLICATIONS,
     MiscalibratedEngine,
     SBCResult,
+    _search_min_replications,
     ecdf_uniformity_test,
+    holm_adjust,
+    min_replications,
     rank_histogram,
     ranks_of_truth,
     run_sbc,
+    sbc_power,
     sbc_records,
     simulate_dataset,
 )
@@ -34,7 +39,7 @@ MODEL = get_model("paper")
 # Bayes filter, and N = 2000 with R >= 200 costs minutes under vmap on 2 cores.
 SCENARIO = Scenario().replace(**{"filter.n_particles": 500, "smc.n_particles": 500})
 R, L = 200, 99
-ALPHA = 0.01  # per coordinate; 3 coordinates -> family-wise false alarm <= 3% (Bonferroni)
+ALPHA = 0.01  # family-wise over the sites (Holm), so <= 1% for the whole 3-site verdict
 
 
 # --- the uniformity test -------------------------------------------------------------------
@@ -123,6 +128,7 @@ def sbc_pf_bayes(pf_bayes):
                    rng_key=jax.random.PRNGKey(11), alpha=ALPHA)
 
 
+@pytest.mark.slow
 def test_bayes_filter_is_calibrated(sbc_pf_bayes):
     res = sbc_pf_bayes
     assert res.ranks.shape == (R, 3) and res.ranks.min() >= 0 and res.ranks.max() <= L
@@ -130,12 +136,13 @@ def test_bayes_filter_is_calibrated(sbc_pf_bayes):
 
 
 class PriorDrawsEngine:
-    """Ignores every measurement: its belief is N prior draws.
+    """Ignores every measurement: its belief is 2 x 250 prior draws (two independent replicates).
 
     Its marginal SBC ranks are uniform for *every* site (the data-averaged posterior is the
     prior): SBC cannot see a belief that ignores the data, which is why the engines are also
     checked against the grid posterior.  For x0 it is the exact posterior (x0 is unobservable
-    from grasps at x = 0), a cheap calibrated baseline to miscalibrate on purpose."""
+    from grasps at x = 0), a cheap calibrated baseline to miscalibrate on purpose.  Its two
+    replicates agree on the theta0 mode mass (each ~0.5, Monte Carlo sd 0.03)."""
 
     name = "prior-draws"
     jittable = True
@@ -144,16 +151,35 @@ class PriorDrawsEngine:
     records = frozenset()
     extra_dims = {}
 
+    def __init__(self, scenario=SCENARIO):
+        self.sd = tuple(float(v) for v in scenario.prior.sigma_init)
+
     def init(self, rng_key):
         keys = jax.random.split(rng_key, 3)
-        sd = SCENARIO.prior.sigma_init
-        return {s: sd[i] * jax.random.normal(keys[i], (500,)) for i, s in enumerate(("x0", "y0", "theta0"))}
+        return {s: self.sd[i] * jax.random.normal(keys[i], (2, 250))
+                for i, s in enumerate(("x0", "y0", "theta0"))}
 
     def update(self, rng_key, state, obs):
         return state, blank_info()
 
     def belief(self, state):
-        return Belief.from_weighted(state, jnp.zeros(500), 0.0, False)
+        return Belief(particles=dict(state), log_weights=jnp.full((2, 250), -jnp.log(250.0)),
+                      log_evidence=jnp.zeros(2), collapsed=jnp.zeros(2, bool))
+
+
+class ModeLockedEngine(PriorDrawsEngine):
+    """Two mode-locked chains: chain 0 holds only theta0 > 0, chain 1 only theta0 < 0 (the prior
+    draws reflected), as NUTS chains each stuck in one of the +-15 degree modes.  Pooled, the
+    draws are still the prior, so SBC's ranks stay uniform: only the per-chain masses (1 and 0)
+    show the failure."""
+
+    name = "mode-locked"
+    kind = "mcmc"
+
+    def belief(self, state):
+        b = super().belief(state)
+        theta = jnp.abs(b.particles["theta0"]) * jnp.array([1.0, -1.0])[:, None]
+        return b._replace(particles={**b.particles, "theta0": theta})
 
 
 @pytest.fixture(scope="module")
@@ -161,14 +187,71 @@ def prior_engine():
     return PriorDrawsEngine()
 
 
+@pytest.fixture(scope="module")
+def sbc_small(prior_engine):
+    """A calibrated engine at R = 10, far below the power minimum."""
+    return run_sbc(prior_engine, MODEL, SCENARIO, replications=10, num_draws=L,
+                   rng_key=jax.random.PRNGKey(31), alpha=ALPHA)
+
+
 def test_sbc_has_power_against_an_overconfident_belief(prior_engine):
-    # Halving the sd of the exact x0 belief must be caught: a truth ~ N(0, s^2) falls below the
-    # 1% quantile of draws ~ N(0, s^2/4) with probability Phi(-2.33 / 2) = 12%, so the ECDF at
-    # z = 0.01 is ~0.12 (and 0.88 at z = 0.99) against a band edge near 0.05 at R = 100.
+    # Halving every sd of the prior-draws belief must be caught on every site: a truth ~ N(0, s^2)
+    # falls below the 1% quantile of draws ~ N(0, s^2/4) with probability Phi(-2.33 / 2) = 12%, so
+    # the ECDF at z = 0.01 is ~0.12 (and 0.88 at z = 0.99).  At R = 200 the simulated power is
+    # 1.000 (sbc_power), so each site's rejection fails < 1 run in 1000.
     bad = MiscalibratedEngine(prior_engine, sd_factor=0.5)
-    res = run_sbc(bad, MODEL, SCENARIO, replications=100, num_draws=L, rng_key=jax.random.PRNGKey(21),
-                  alpha=ALPHA)
-    assert not res.passed["x0"], res.p_values
+    res = run_sbc(bad, MODEL, SCENARIO, replications=R, num_draws=L, rng_key=jax.random.PRNGKey(21),
+                  alpha=ALPHA, chunk_size=50)
+    assert res.verdicts == dict.fromkeys(res.sites, "MISCALIBRATED"), res.p_adjusted
+    assert res.verdict == "MISCALIBRATED" and not res.all_passed
+    assert all(res.p_adjusted[s] <= ALPHA for s in res.sites)
+
+
+def test_ten_replications_are_inconclusive_not_calibrated(sbc_small):
+    # uniform ranks, R = 10: nothing is rejected (Holm-adjusted p > alpha; a calibrated engine is
+    # rejected somewhere <= 1% of the time), but the power against a halved sd is only ~0.27,
+    # so no site may be called calibrated
+    res = sbc_small
+    assert all(p > ALPHA for p in res.p_adjusted.values()), res.p_adjusted
+    assert res.verdicts == dict.fromkeys(res.sites, "inconclusive")
+    assert res.verdict == "inconclusive" and not res.all_passed
+    assert res.min_replications == MIN_REPLICATIONS and 10 < MIN_REPLICATIONS
+    assert 0.2 < res.power < 0.35  # 0.265 by simulation (n = 4000, sd 0.007)
+    assert any("inconclusive" in n and str(MIN_REPLICATIONS) in n for n in res.notes)
+    # a multi-replicate belief records one theta0 > 0 mass per replicate; these agree (~0.5)
+    assert res.chain_mode_mass.shape == (10, 2)
+    np.testing.assert_allclose(res.chain_mode_mass, 0.5, atol=0.15)  # 4.7 sd of Binomial(250, .5)/250
+    assert res.mode_disagreement_share == 0.0 and not res.mode_disagreement
+
+
+def test_power_minimum_is_what_the_docstring_says():
+    # Deterministic (fixed seed) check of the documented derivation: power >= 0.8 first at 34.
+    assert sbc_power(MIN_REPLICATIONS) >= 0.8 > sbc_power(MIN_REPLICATIONS - 1)
+    # and an independent seed for the clear facts (n = 4000: Monte Carlo sd <= 0.008)
+    assert sbc_power(10, seed=1) < 0.35 and sbc_power(60, seed=1) > 0.95
+    assert min_replications(L, ALPHA, 3) == MIN_REPLICATIONS
+
+
+@pytest.mark.slow
+def test_power_minimum_search_reproduces_the_table():
+    # the documented MIN_REPLICATIONS is a cached result of the search (a few seconds)
+    assert _search_min_replications(L, ALPHA, 3, 0.5, 0.8, 5000) == MIN_REPLICATIONS
+    assert _search_min_replications(1, ALPHA, 3, 0.5, 0.8, 5000, max_replications=64) is None
+
+
+def test_holm_adjustment_matches_the_step_down_procedure():
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        m = int(rng.integers(1, 6))
+        p = rng.uniform(0, 0.03, m) ** rng.uniform(0.5, 2)
+        order = np.argsort(p)
+        rejected = np.zeros(m, bool)
+        for k, i in enumerate(order):  # Holm: reject while p_(k) <= alpha / (m - k)
+            if p[i] > ALPHA / (m - k):
+                break
+            rejected[i] = True
+        np.testing.assert_array_equal(holm_adjust(p) <= ALPHA, rejected)
+        assert np.all(holm_adjust(p) >= p)
 
 
 @pytest.mark.slow
@@ -187,15 +270,33 @@ def test_engines_are_calibrated_at_paper_size(engine, attempts):
     assert res.all_passed, res.p_values
 
 
-def test_result_round_trips_through_json_and_plots(sbc_pf_bayes, tmp_path):
-    d = json.loads(json.dumps(sbc_pf_bayes.to_dict()))
+def test_result_round_trips_through_json_and_plots(sbc_small, tmp_path):
+    d = json.loads(json.dumps(sbc_small.to_dict()))
     back = SBCResult.from_dict(d)
-    np.testing.assert_array_equal(back.ranks, sbc_pf_bayes.ranks)
-    assert back.passed == sbc_pf_bayes.passed and back.sites == ("x0", "y0", "theta0")
-    assert sum(d["histograms"]["y0"]["counts"]) == R
-    assert [r["site"] for r in sbc_records(back)] == ["x0", "y0", "theta0"]
+    np.testing.assert_array_equal(back.ranks, sbc_small.ranks)
+    assert back.passed == sbc_small.passed and back.sites == ("x0", "y0", "theta0")
+    assert back.verdicts == sbc_small.verdicts and back.p_adjusted == sbc_small.p_adjusted
+    np.testing.assert_array_equal(back.chain_mode_mass, sbc_small.chain_mode_mass)
+    assert back.power == sbc_small.power and back.mode_disagreement_share == 0.0
+    assert sum(d["histograms"]["y0"]["counts"]) == 10
+    recs = sbc_records(back)
+    assert [r["site"] for r in recs] == ["x0", "y0", "theta0"]
+    assert {r["verdict"] for r in recs} == {"inconclusive"} and recs[0]["multiple_testing"] == "holm"
     path = plot_sbc(d, tmp_path / "sbc.png")
     assert path.stat().st_size > 10_000
+
+
+def test_a_record_without_verdicts_gets_them_recomputed(sbc_small):
+    # sbc.json written before the verdicts were power-aware: the report must not call R = 10
+    # "calibrated" (the old rule: p > alpha)
+    d = sbc_small.to_dict()
+    for k in ("verdict", "verdicts", "p_adjusted", "chi2_p_adjusted", "multiple_testing", "power",
+              "chain_mode_mass", "mode_disagreement_share", "mode_disagreement", "mode_rule"):
+        del d[k]
+    back = SBCResult.from_dict(d)
+    assert back.verdicts == sbc_small.verdicts and back.min_replications == MIN_REPLICATIONS
+    np.testing.assert_allclose(list(back.p_adjusted.values()), list(sbc_small.p_adjusted.values()))
+    assert back.chain_mode_mass is None and not back.mode_disagreement
 
 
 def test_bad_arguments_are_named():
