@@ -312,14 +312,24 @@ def load_sbc_run(run_dir) -> dict:
 def build_sbc_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     """Write ``report.html`` and ``report.md`` of a calibration run (``probgrasp calibrate``).
 
-    The verdict table (simultaneous ECDF-band p-value and chi-square p-value per site), the
-    set-up, and the rank figure ``figures/sbc.png`` (made from ``sbc.json`` when missing or
-    when ``force_figures``) embedded as a data URI.
+    The verdict table (simultaneous ECDF-band p-value and chi-square p-value per site, each
+    raw and Holm-adjusted over the sites, the verdict calibrated / inconclusive /
+    MISCALIBRATED), the power statement (minimum replications), the per-chain mass of
+    ``theta0 > 0`` per replication with the chain-disagreement flag, the set-up, and the rank
+    figure ``figures/sbc.png`` (made from ``sbc.json`` when missing or when ``force_figures``)
+    embedded as a data URI.  A record written before the verdicts were power-aware gets them
+    recomputed from its p-values.
     """
+    from probgrasp.inference.studies.calibration import SBCResult
     from probgrasp.reports.figures import plot_sbc
 
     run = load_sbc_run(run_dir)
-    run_dir, r, sc = run["run_dir"], run["sbc"], run["scenario"]
+    run_dir, raw, sc = run["run_dir"], run["sbc"], run["scenario"]
+    try:
+        res = SBCResult.from_dict(raw)
+    except (TypeError, ValueError, KeyError) as e:
+        raise RunDirError(f"{run_dir / 'sbc.json'}: corrupt record ({e})") from None
+    r = {**raw, **res.to_dict(), "versions": raw.get("versions") or {}}
     fig_path = run_dir / "figures" / "sbc.png"
     figure, figure_error = None, ""
     try:
@@ -334,10 +344,24 @@ def build_sbc_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Pat
         if isinstance(e, RunDirError):
             raise
         figure_error = str(e)
-    failed = [x for x in r["sites"] if not r["passed"][x]]
-    rows = [{"site": x, "p": _num(r["p_values"][x]), "chi2": _num(r["chi2_p"][x]), "passed": r["passed"][x]}
-            for x in r["sites"]]
+    failed = [x for x in r["sites"] if r["verdicts"][x] == "MISCALIBRATED"]
+    rows = [{"site": x, "p": _num(r["p_values"][x]), "p_adj": _num(r["p_adjusted"][x]),
+             "chi2": _num(r["chi2_p"][x]), "chi2_adj": _num(r["chi2_p_adjusted"][x]),
+             "verdict": r["verdicts"][x]} for x in r["sites"]]
     band = f"{100 * (1 - float(r['alpha'])):g}%"
+    power, mt = r["power"], r["multiple_testing"]
+    min_r = power["min_replications"]
+    at_r = power["at_replications"]
+    power_txt = (f"Power: against a belief with every posterior sd times {power['sd_factor']:g} the test "
+                 f"rejects with probability {_num(at_r, 2)} at R = {r['replications']}; "
+                 + (f"'calibrated' needs R >= {min_r} (power >= {power['target']:g})"
+                    if min_r is not None else
+                    f"these settings never reach power {power['target']:g}, so no site can be "
+                    "called calibrated")
+                 + "; below that a site that is not rejected is inconclusive.")
+    mt_txt = (f"Multiple testing: {mt['rule']}. The chi² p-values are adjusted the same way and "
+              "reported only.")
+    mode = _sbc_mode_section(r)
     facts = [
         ("fixed grasps", "; ".join(_vec(g) for g in r["grasps"])),
         ("simulator", r.get("simulator", "")), ("posterior draws", r.get("draws", "")),
@@ -346,17 +370,57 @@ def build_sbc_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Pat
     ]
     ctx = {"r": r, "failed": failed, "rows": rows, "band": band, "gamma_txt": _num(r["gamma"]),
            "facts": facts, "figure": figure, "figure_error": figure_error,
-           "scenario_toml": sc.to_toml(), "versions": r.get("versions") or {}}
+           "scenario_toml": sc.to_toml(), "versions": r.get("versions") or {},
+           "verdict": r["verdict"], "power_txt": power_txt, "mt_txt": mt_txt, "mode": mode}
     html = _env().get_template("sbc_report.html.j2").render(**ctx)
     md = [f"# Simulation-based calibration: {r['engine']} on {r['scenario']}", "",
-          f"{r['replications']} replications, {r['num_draws']} posterior draws each; verdict by the "
-          f"simultaneous {band} ECDF band test.", "",
-          "| site | ECDF p-value | chi² p-value | verdict |", "|---|---|---|---|"]
-    md += [f"| {x['site']} | {x['p']} | {x['chi2']} | {'calibrated' if x['passed'] else 'MISCALIBRATED'} |"
+          f"{r['replications']} replications, {r['num_draws']} posterior draws each; verdict "
+          f"**{r['verdict']}**"
+          + (f" ({'; '.join(r['verdict_reasons'])})" if r["verdict_reasons"] else "")
+          + f", by the simultaneous {band} ECDF band test per site.", "", mt_txt, "", power_txt, "",
+          "| site | ECDF p-value | ECDF p (Holm) | chi² p-value | chi² p (Holm) | verdict |",
+          "|---|---|---|---|---|---|"]
+    md += [f"| {x['site']} | {x['p']} | {x['p_adj']} | {x['chi2']} | {x['chi2_adj']} | {x['verdict']} |"
            for x in rows]
+    md += ["", "## Per-chain mode mass", "", mode["summary"], ""]
+    if mode["columns"]:
+        md += ["| replication | " + " | ".join(mode["columns"]) + " | spread | chains |",
+               "|---" * (len(mode["columns"]) + 3) + "|"]
+        md += [f"| {m['rep']} | " + " | ".join(m["masses"]) + f" | {m['spread']} | "
+               f"{'DISAGREE' if m['disagree'] else ('agree' if mode['multi'] else '–')} |"
+               for m in mode["rows"]]
     md += [""] + [f"- **{k}**: {v}" for k, v in facts] + [""] + [f"- {n}" for n in r.get("notes") or []]
     if figure:
         md += ["", "![sbc](figures/sbc.png)"]
     html_path = atomic_write_text(run_dir / "report.html", html)
     md_path = atomic_write_text(run_dir / "report.md", "\n".join(md) + "\n")
     return html_path, md_path
+
+
+def _sbc_mode_section(r: dict) -> dict:
+    """Per-replication masses of ``theta0 > 0`` per chain, with the disagreement summary."""
+    rule = r["mode_rule"]
+    cmm = r.get("chain_mode_mass")
+    share = r.get("mode_disagreement_share")
+    out = {"flag": bool(r["mode_disagreement"]), "share": share, "columns": [], "rows": [],
+           "n_disagree": 0, "rule": rule["rule"], "multi": False}
+    if cmm is None:
+        out["summary"] = (f"The model has no {rule['site']}: per-chain mode masses are not recorded.")
+        return out
+    n_chains = len(cmm[0]) if cmm else 0
+    out["columns"] = [f"chain {c}" for c in range(n_chains)]
+    spreads = [max(m) - min(m) if m else float("nan") for m in cmm]
+    out["multi"] = n_chains >= 2
+    out["rows"] = [{"rep": i, "masses": [_num(x) for x in m], "spread": _num(s) if out["multi"] else "–",
+                    "disagree": bool(out["multi"] and s > rule["spread_max"])}
+                   for i, (m, s) in enumerate(zip(cmm, spreads, strict=True))]
+    out["n_disagree"] = sum(row["disagree"] for row in out["rows"])
+    if share is None:
+        out["summary"] = (f"One chain per belief: the mass of {rule['site']} > 0 is recorded per "
+                          "replication, but chain agreement cannot be checked.")
+    else:
+        verdict = ("CHAINS DISAGREE: the chains are mode-locked, which SBC's pooled ranks hardly see"
+                   if out["flag"] else "chains agree")
+        out["summary"] = (f"{n_chains} chains; chains disagree in {out['n_disagree']} of "
+                          f"{len(cmm)} replications ({share:.0%}): {verdict}. Rule: {rule['rule']}.")
+    return out

@@ -5,6 +5,7 @@ Statistical tolerances are stated where they are used.  The engine checks are de
 """
 
 import json
+from html import unescape
 
 import jax
 import jax.numpy as jnp
@@ -332,7 +333,7 @@ def test_closed_loop_summary_counts_hand_built_episodes():
     np.testing.assert_allclose(s["final_error_abs_mean"], [0.15, 0.0, 1.5])
 
 
-def test_calibration_run_directory_gets_its_own_report(sbc_pf_bayes, tmp_path):
+def test_calibration_run_directory_gets_its_own_report(sbc_small, tmp_path):
     """``probgrasp report`` on a calibrate run directory: verdicts, set-up, embedded figure."""
     from probgrasp.cli import main
     from probgrasp.reports.html import RunDirError, build_report
@@ -340,16 +341,17 @@ def test_calibration_run_directory_gets_its_own_report(sbc_pf_bayes, tmp_path):
     run = tmp_path / "calibrate"
     run.mkdir()
     (run / "scenario.toml").write_text(Scenario().to_toml())
-    d = sbc_pf_bayes.to_dict()
-    d["passed"] = {**d["passed"], "x0": False}  # a failing site must show as failing
+    d = sbc_small.to_dict()
+    d["verdicts"] = {**d["verdicts"], "x0": "MISCALIBRATED"}  # a failing site must show as failing
     (run / "sbc.json").write_text(json.dumps(d))
     html_path, md_path = build_report(run)
     html, md = html_path.read_text(), md_path.read_text()
-    assert "miscalibrated: x0" in html and html.count("MISCALIBRATED") == 1
+    assert "miscalibrated: x0" in html and html.count('badge bad">MISCALIBRATED') == 1
+    assert html.count('badge warn">inconclusive') == 2  # y0 and theta0 (the headline: x0 fails)
     assert "data:image/png;base64," in html and (run / "figures" / "sbc.png").is_file()
     rows = [line for line in md.splitlines() if line.startswith(("| x0 ", "| y0 ", "| theta0 "))]
     assert len(rows) == 3 and rows[0].endswith("MISCALIBRATED |")
-    assert all(r.endswith("| calibrated |") for r in rows[1:])
+    assert all(r.endswith("| inconclusive |") for r in rows[1:])
     # corrupt input: the report names the file and the CLI exits 2 with one line
     bad = dict(d)
     del bad["ranks"]
@@ -357,3 +359,33 @@ def test_calibration_run_directory_gets_its_own_report(sbc_pf_bayes, tmp_path):
     with pytest.raises(RunDirError, match="sbc.json: missing keys ranks"):
         build_report(run)
     assert main(["report", str(run)]) == 2
+
+
+def test_p_values_and_the_multiple_testing_rule_are_in_sbc_json_and_the_report(sbc_small, tmp_path):
+    from probgrasp.reports.html import _num, build_sbc_report
+
+    d = json.loads(json.dumps(sbc_small.to_dict()))
+    sites = d["sites"]
+    assert d["multiple_testing"]["method"] == "holm" and d["multiple_testing"]["over"] == "sites"
+    assert "Holm–Bonferroni" in d["multiple_testing"]["rule"] and d["multiple_testing"]["alpha"] == ALPHA
+    np.testing.assert_allclose([d["p_adjusted"][s] for s in sites],
+                               holm_adjust([d["p_values"][s] for s in sites]), rtol=1e-12)
+    np.testing.assert_allclose([d["chi2_p_adjusted"][s] for s in sites],
+                               holm_adjust([d["chi2_p"][s] for s in sites]), rtol=1e-12)
+    assert d["power"]["min_replications"] == MIN_REPLICATIONS and d["power"]["target"] == 0.8
+    assert d["verdict"] == "inconclusive"
+    run = tmp_path / "cal"
+    run.mkdir()
+    (run / "scenario.toml").write_text(SCENARIO.to_toml())
+    (run / "sbc.json").write_text(json.dumps(d))
+    html_path, md_path = build_sbc_report(run)
+    for text in (unescape(html_path.read_text()), md_path.read_text()):
+        assert "Holm–Bonferroni over the sites, family-wise at alpha = 0.01" in text
+        assert f"'calibrated' needs R >= {MIN_REPLICATIONS}" in text
+        for s in sites:
+            for key in ("p_values", "p_adjusted", "chi2_p", "chi2_p_adjusted"):
+                assert _num(d[key][s]) in text, (s, key)
+    md_row = next(line for line in md_path.read_text().splitlines() if line.startswith("| theta0 "))
+    assert md_row == (f"| theta0 | {_num(d['p_values']['theta0'])} | {_num(d['p_adjusted']['theta0'])} | "
+                      f"{_num(d['chi2_p']['theta0'])} | {_num(d['chi2_p_adjusted']['theta0'])} | "
+                      "inconclusive |")
