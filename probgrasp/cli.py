@@ -213,7 +213,9 @@ def calibrate(
     engine: str = typer.Option(..., help="engine to calibrate: pf-paper, pf-bayes, smc, nuts, grid, "
                                "or a plugin's"),
     scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
-    replications: int = typer.Option(200, help="SBC replications (prior draw, data, posterior)"),
+    replications: int = typer.Option(200, help="SBC replications (prior draw, data, posterior); "
+                                     ">= 2, but below the power minimum (34 at 99 draws and 3 "
+                                     "sites) a site that is not rejected is 'inconclusive'"),
     draws: int = typer.Option(99, help="posterior draws per replication (ranks in 0..draws)"),
     attempts: int = typer.Option(1, help="fixed grasps per replication: 1 (G=0) or 2"),
     seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
@@ -222,7 +224,9 @@ def calibrate(
     force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
     plugin: list[str] = _plugin_option(),  # noqa: B008
 ):
-    """Simulation-based calibration (Talts et al. 2018) of one engine: rank ECDF with a 99% band."""
+    """Simulation-based calibration (Talts et al. 2018) of one engine: rank ECDF band test per site,
+    Holm–Bonferroni over the sites at 1%; 'inconclusive' below the replications that give power
+    0.8 against a halved posterior sd; per-chain theta0 mode masses (mode-locking)."""
     _setup_jax()
     from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import check_destination, staged_run_dir, write_json
@@ -230,8 +234,8 @@ def calibrate(
     plugins = _plugins(plugin)
     sc = _load(scenario, seed=seed, particles=particles)
     (name,) = _engine_names(engine)
-    if replications < 10:
-        raise CLIError(f"--replications: must be >= 10, got {replications}")
+    if replications < 2:  # small R is allowed: its verdict is then inconclusive, not calibrated
+        raise CLIError(f"--replications: must be >= 2, got {replications}")
     if draws < 1:
         raise CLIError(f"--draws: must be >= 1, got {draws}")
     if attempts not in (1, 2):
@@ -265,13 +269,51 @@ def calibrate(
     from rich.table import Table
 
     t = Table(title=f"SBC: {name} on {sc.name}, {attempts} attempt(s), {replications} replications, "
-                    f"{draws} draws (simultaneous {100 * (1 - result.alpha):.0f}% ECDF band)")
-    for col in ("site", "ECDF p-value", "chi² p-value", "verdict"):
+                    f"{draws} draws (ECDF band test per site, Holm–Bonferroni over the sites at "
+                    f"family-wise alpha = {result.alpha:g})")
+    for col in ("site", "ECDF p-value", "ECDF p (Holm)", "chi² p-value", "chi² p (Holm)", "verdict"):
         t.add_column(col)
     for site in result.sites:
-        t.add_row(site, f"{result.p_values[site]:.3f}", f"{result.chi2_p[site]:.3f}",
-                  "calibrated" if result.passed[site] else "MISCALIBRATED")
-    Console().print(t)
+        t.add_row(site, f"{result.p_values[site]:.3g}", f"{result.p_adjusted[site]:.3g}",
+                  f"{result.chi2_p[site]:.3g}", f"{result.chi2_p_adjusted[site]:.3g}",
+                  result.verdicts[site])
+    Console(width=200).print(t)
+    import numpy as np
+
+    from probgrasp.inference.studies.calibration import (
+        MODE_DISAGREEMENT_SHARE_MAX,
+        MODE_SPREAD_MAX,
+        POWER_SD_FACTOR,
+        POWER_TARGET,
+    )
+
+    min_r = result.min_replications
+    reasons = "; ".join(result.verdict_reasons)
+    typer.echo(f"verdict: {result.verdict}" + (f" ({reasons})" if reasons else "")
+               + ".  Power against a belief with every sd times "
+               f"{POWER_SD_FACTOR:g} at R = {replications}: {result.power:.2f}; 'calibrated' needs "
+               + (f"R >= {min_r} (power >= {POWER_TARGET:g})" if min_r is not None else
+                  f"power >= {POWER_TARGET:g}, which these settings never reach")
+               + "; below it a site that is not rejected is inconclusive.  The chi² test is reported "
+               "only.")
+    cmm = result.chain_mode_mass
+    if cmm is None:
+        typer.echo("per-chain theta0 mode mass: the model has no theta0")
+    elif result.mode_disagreement_share is None:
+        typer.echo(f"per-chain theta0 mode mass: one chain per belief (mean mass of theta0 > 0 "
+                   f"{float(np.nanmean(cmm)):.3f}); chain agreement not checked")
+    else:
+        spread = np.nanmax(cmm, 1) - np.nanmin(cmm, 1)
+        bad = np.flatnonzero(spread > MODE_SPREAD_MAX)
+        flag = ("CHAINS DISAGREE (mode-locking: SBC's pooled ranks hardly see it)"
+                if result.mode_disagreement else "chains agree")
+        typer.echo(f"per-chain mass of theta0 > 0 ({cmm.shape[1]} chains): spread > {MODE_SPREAD_MAX:g} "
+                   f"in {len(bad)} of {replications} replications ({result.mode_disagreement_share:.0%}; "
+                   f"flagged above {MODE_DISAGREEMENT_SHARE_MAX:.0%}): {flag}")
+        for i in bad[:10]:
+            typer.echo(f"  replication {i}: " + ", ".join(f"{m:.2f}" for m in cmm[i]))
+        if len(bad) > 10:
+            typer.echo(f"  ... {len(bad) - 10} more in sbc.json (chain_mode_mass)")
     typer.echo(f"run directory: {out}  (sbc.json, figures/sbc.png, report: {out / 'report.html'})")
 
 

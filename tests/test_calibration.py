@@ -18,6 +18,7 @@ from probgrasp.inference.contract import blank_info
 from probgrasp.inference.studies.calibration import (
     DEFAULT_GRASPS,
     MIN_REPLICATIONS,
+    MODE_DISAGREEMENT_SHARE_MAX,
     MiscalibratedEngine,
     SBCResult,
     _search_min_replications,
@@ -389,3 +390,44 @@ def test_p_values_and_the_multiple_testing_rule_are_in_sbc_json_and_the_report(s
     assert md_row == (f"| theta0 | {_num(d['p_values']['theta0'])} | {_num(d['p_adjusted']['theta0'])} | "
                       f"{_num(d['chi2_p']['theta0'])} | {_num(d['chi2_p_adjusted']['theta0'])} | "
                       "inconclusive |")
+
+
+@pytest.fixture
+def mode_locked_registered():
+    from probgrasp.inference import engines
+
+    engines.register_engine("test-mode-locked", lambda model, scenario, **kw: ModeLockedEngine(scenario),
+                            replace=True)
+    yield "test-mode-locked"
+    engines._REGISTRY.pop("test-mode-locked", None)
+
+
+def test_calibrate_flags_mode_locked_chains_and_prints_the_p_values(mode_locked_registered, tmp_path,
+                                                                     capsys):
+    """``probgrasp calibrate`` at R = 5 (below the old minimum of 10, now allowed: inconclusive)
+    with two chains locked into opposite theta0 modes: masses 1 and 0 in every replication."""
+    from probgrasp.cli import main
+
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--engine", mode_locked_registered, "--replications", "1",
+                 "--out", str(out)]) == 2
+    assert "--replications: must be >= 2" in capsys.readouterr().err
+    assert main(["calibrate", "--engine", mode_locked_registered, "--replications", "5",
+                 "--out", str(out)]) == 0
+    term = capsys.readouterr().out
+    d = json.loads((out / "sbc.json").read_text())
+    cmm = np.asarray(d["chain_mode_mass"])
+    assert cmm.shape == (5, 2)
+    np.testing.assert_array_equal(cmm, [[1.0, 0.0]] * 5)  # exact: every draw has the chain's sign
+    assert d["mode_disagreement_share"] == 1.0 > MODE_DISAGREEMENT_SHARE_MAX and d["mode_disagreement"]
+    assert d["verdict"] == "inconclusive" and "MISCALIBRATED" not in d["verdicts"].values()
+    # terminal: the p-values with their Holm adjustment, the power statement, the chain flag
+    assert "ECDF p (Holm)" in term and "chi² p (Holm)" in term and "Holm–Bonferroni" in term
+    for s in d["sites"]:
+        assert f"{d['p_values'][s]:.3g}" in term and f"{d['p_adjusted'][s]:.3g}" in term
+    assert f"'calibrated' needs R >= {MIN_REPLICATIONS}" in term
+    assert "CHAINS DISAGREE" in term and "replication 0: 1.00, 0.00" in term
+    html = unescape((out / "report.html").read_text())
+    md = (out / "report.md").read_text()
+    assert "chains disagree on the theta0 mode in 100% of replications" in html
+    assert html.count('badge bad">disagree') == 5 and "| 0 | 1 | 0 | 1 | DISAGREE |" in md
