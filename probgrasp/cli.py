@@ -7,9 +7,10 @@ loads them again from there.
 
 Bad input never produces a traceback: every known error becomes one line on stderr
 (``error: <field>: <what is wrong>``) and exit status 2; an existing run directory is never
-replaced without ``--force``.  JAX is configured (host devices for parallel NUTS chains,
-persistent compilation cache) before it is first imported, so heavy imports stay inside the
-commands.
+replaced without ``--force``.  A run that could not be saved (``--out`` not writable) or
+would not fit in memory (:func:`estimate_memory_bytes`) is refused before any work.  JAX is
+configured (host devices for parallel NUTS chains, persistent compilation cache) before it is
+first imported, so heavy imports stay inside the commands.
 """
 
 from __future__ import annotations
@@ -85,30 +86,134 @@ def _load(scenario: str, *, seed=None, particles=None, model=None):
         raise CLIError(f"{opt.get(field, field)}: {str(e).split(':', 1)[1].strip()}") from None
 
 
-def _engine_names(text: str) -> list[str]:
+def _engine_names(text: str, option: str = "--engines", *, single: bool = False) -> list[str]:
     from probgrasp.inference.engines import available_engines
 
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
-        raise CLIError("--engines: give at least one engine")
+        raise CLIError(f"{option}: give {'an' if single else 'at least one'} engine")
+    if single and len(names) > 1:
+        raise CLIError(f"{option}: give one engine, got {', '.join(names)}")
     for n in names:
         if n not in available_engines():
-            raise CLIError(f"--engine(s): unknown engine {n!r}; choose from {', '.join(available_engines())}")
+            raise CLIError(f"{option}: unknown engine {n!r}; choose from {', '.join(available_engines())}")
+        if names.count(n) > 1:
+            raise CLIError(f"{option}: {n} given more than once")
     return names
 
 
-def _check_engines_fit(names, sc) -> None:
+def _check_engines_fit(names, sc, option: str = "--engines") -> dict:
     """Build each engine once so that one that refuses the model (the grid and a model with
-    latent size sites) is a one-line error before any work starts."""
+    latent size sites) is a one-line error before any work starts; the engines by name."""
     from probgrasp.inference.engines import make_engine
     from probgrasp.models import get_model
 
     model = get_model(sc.model)
+    engines = {}
     for n in names:
         try:
-            make_engine(n, model, sc)
+            engines[n] = make_engine(n, model, sc)
         except ValueError as e:
-            raise CLIError(f"--engines: {n}: {e}") from None
+            raise CLIError(f"{option}: {n}: {e}") from None
+    return engines
+
+
+def estimate_memory_bytes(scenario, engine_name: str, n_particles: int, *, populations: int = 1,
+                          planning: bool = True, draws: int = 0, beliefs: int | None = None) -> int:
+    """An upper bound on the memory a run holds at once beyond the process's own, in bytes.
+
+    ``N * P * (4 (M + 4 L + 2 A + 8 S + 8) + 56 B (S + 2))`` with
+
+    * ``N`` particles of one population (``n_particles``; NUTS keeps ``chains * samples`` draws
+      whatever the particle count), ``P`` populations held at once (``populations``: vmapped
+      replicates or episodes side by side);
+    * float32 device work arrays (4 bytes each): ``M = planner.n_particles`` when the run plans
+      grasps (``planning``; Alg. 2 evaluates ``P(S|G, O)`` for its ``M`` candidates against
+      every particle, an ``(M, N)`` array), ``4 L`` for ``L = draws`` posterior draws
+      (categorical sampling holds ``(L, N)`` Gumbel noise and its arg-max work), and
+      ``2 A + 8 S + 8`` for the engine itself (jitter, log-likelihoods, contact distances,
+      resampling indices, proposals), ``A = loop.max_attempts``, ``S`` latent sites;
+    * the ``B`` beliefs kept (``beliefs``, default ``A + 1``: the episode's), each ``S`` sites, a
+      log-weight and an ancestor index per particle: float32 on the device and on the host and
+      up to six float64 copies while they become DataTrees, files, figures and the report
+      (``2 x 4 + 6 x 8 = 56`` bytes a value).
+
+    Measured on the paper (``S = 3``, ``A = 6``, ``M = 500``): the compiled episodes of
+    ``pf-paper``, ``pf-bayes`` and ``smc`` (RMH and HMC kernels; also the unknown-size model)
+    hold 2.1-2.2 kB per particle (XLA's memory analysis: temporaries plus outputs), and
+    ``probgrasp demo --particles 200000`` peaked 3.6 kB per particle above the 2000-particle run;
+    the bound is 4.1 kB (``4 * 544 + 56 * 35 = 4136`` bytes).  The grid's lattice and NUTS's
+    per-chain state do not scale with ``N`` and are left out.
+    """
+    from probgrasp.models import get_model, latent_sites
+
+    if engine_name == "nuts":
+        n_particles = scenario.nuts.chains * scenario.nuts.samples
+    s = len(latent_sites(get_model(scenario.model), scenario))
+    a = scenario.loop.max_attempts
+    b = a + 1 if beliefs is None else beliefs
+    m = scenario.planner.n_particles if planning else 0
+    per_particle = 4 * (m + 4 * draws + 2 * a + 8 * s + 8) + 56 * b * (s + 2)
+    return int(n_particles) * int(populations) * per_particle
+
+
+def available_memory_bytes() -> int | None:
+    """Memory this process may still take: ``MemAvailable`` (``/proc/meminfo``, else free pages
+    from ``sysconf``), capped by a cgroup limit less its usage; ``None`` when unknown."""
+    found = []
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                found.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    if not found:
+        try:
+            found.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            pass
+    for limit, usage in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                         ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                          "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            cap = int(Path(limit).read_text().strip())  # "max" (no limit) fails here
+            if cap < 2**60:
+                found.append(max(cap - int(Path(usage).read_text().strip()), 0))
+        except (OSError, ValueError):
+            pass
+    return min(found) if found else None
+
+
+def _check_memory(sc, runs) -> None:
+    """Refuse before any work when a run would not fit: ``runs`` is ``[(engine name, engine,
+    estimate_memory_bytes keywords), ...]``, the largest estimate is compared with
+    :func:`available_memory_bytes`."""
+    avail = available_memory_bytes()
+    if avail is None:
+        return
+    worst = None
+    for name, engine, kw in runs:
+        n = getattr(engine, "n_particles", None) or max(sc.filter.n_particles, sc.smc.n_particles)
+        est = estimate_memory_bytes(sc, name, n, **kw)
+        if worst is None or est > worst[0]:
+            worst = (est, name, n)
+    if worst is not None and worst[0] > avail:
+        est, name, n = worst
+        raise CLIError(f"--particles: {n} particles ({name}) need an estimated {est / 2**30:.1f} GiB "
+                       f"of memory, but only {avail / 2**30:.1f} GiB available; use fewer particles")
+
+
+def _host_devices() -> int:
+    """Episodes a CPU closed loop runs side by side (the host device count in ``XLA_FLAGS``)."""
+    from probgrasp.jaxconfig import DEVICE_FLAG
+
+    for tok in os.environ.get("XLA_FLAGS", "").split():
+        if tok.startswith(DEVICE_FLAG + "="):
+            try:
+                return max(int(tok.split("=", 1)[1]), 1)
+            except ValueError:
+                break
+    return 1
 
 
 def _progress():
@@ -132,12 +237,15 @@ def demo(
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
     _setup_jax()
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination, staged_run_dir, write_json
+    from probgrasp.rundir import check_destination, check_writable, staged_run_dir, write_json
 
     plugins = _plugins(plugin)
     sc = _load(scenario, seed=seed, particles=particles)
     check_destination(out, force=force)
-    (name,) = _engine_names(engine)
+    (name,) = _engine_names(engine, "--engine", single=True)
+    fitted = _check_engines_fit([name], sc, "--engine")
+    check_writable(out)
+    _check_memory(sc, [(name, fitted[name], {})])
     from probgrasp.demo import run_demo
     from probgrasp.reports.figures import generate_run_figures
     from probgrasp.reports.html import build_report
@@ -180,20 +288,29 @@ def compare(
     _setup_jax()
     from probgrasp.compare import run_compare
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination
+    from probgrasp.rundir import check_destination, check_writable, output_errors
 
     plugins = _plugins(plugin)
     sc = _load(scenario, seed=seed, particles=particles)
     names = _engine_names(engines)
-    _check_engines_fit(names, sc)
+    fitted = _check_engines_fit(names, sc)
     if seeds < 0:
         raise CLIError(f"--seeds: must be >= 0, got {seeds}")
     if replicates < 2:
         raise CLIError(f"--replicates: must be >= 2 (R-hat needs chains), got {replicates}")
     if force and resume:
         raise CLIError("--force and --resume: choose one")
+    if resume and not (out / "partial").is_dir():  # compare writes OUT/partial/ first of all
+        raise CLIError(f"--resume: {out} has no interrupted run to resume")
     check_destination(out, force=force, resume=resume)
-    with _progress() as bar:
+    check_writable(out)
+    runs = []  # the offline sequence vmaps the replicates; the closed loop runs episodes side by side
+    for n, e in fitted.items():
+        runs.append((n, e, {"planning": False, "populations": replicates if e.jittable else 1}))
+        if seeds > 0:
+            runs.append((n, e, {"populations": _host_devices() if e.jittable else 1}))
+    _check_memory(sc, runs)
+    with _progress() as bar, output_errors(out):
         task = bar.add_task(f"{sc.name}: compare", total=None)
 
         def progress(what, done=None, total=None):
@@ -201,7 +318,7 @@ def compare(
 
         table = run_compare(sc, names, out, seeds=seeds, replicates=replicates, force=force,
                             resume=resume, progress=progress, versions=_versions())
-    write_plugins_json(out, plugins)  # after run_compare: --force empties out first
+        write_plugins_json(out, plugins)  # after run_compare: --force empties out first
     from rich.console import Console
 
     Console(width=200).print(table)
@@ -229,11 +346,11 @@ def calibrate(
     0.8 against a halved posterior sd; per-chain theta0 mode masses (mode-locking)."""
     _setup_jax()
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination, staged_run_dir, write_json
+    from probgrasp.rundir import check_destination, check_writable, staged_run_dir, write_json
 
     plugins = _plugins(plugin)
     sc = _load(scenario, seed=seed, particles=particles)
-    (name,) = _engine_names(engine)
+    (name,) = _engine_names(engine, "--engine", single=True)
     if replications < 2:  # small R is allowed: its verdict is then inconclusive, not calibrated
         raise CLIError(f"--replications: must be >= 2, got {replications}")
     if draws < 1:
@@ -241,6 +358,11 @@ def calibrate(
     if attempts not in (1, 2):
         raise CLIError(f"--attempts: must be 1 or 2, got {attempts}")
     check_destination(out, force=force)
+    fitted = _check_engines_fit([name], sc, "--engine")
+    check_writable(out)
+    chunk = min(replications, 250) if fitted[name].jittable else 1  # run_sbc's vmapped chunk
+    _check_memory(sc, [(name, fitted[name], {"planning": False, "draws": draws, "populations": chunk,
+                                             "beliefs": 1})])
     import jax
 
     from probgrasp.inference.studies.calibration import DEFAULT_GRASPS, run_sbc

@@ -6,6 +6,7 @@ importing JAX); one case runs the real console process to check that no tracebac
 
 import subprocess
 import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -137,3 +138,126 @@ def test_report_on_missing_or_corrupt_run_dir(tmp_path):
 def test_bad_compare_options_are_one_line_errors(tmp_path, args, needle):
     assert_one_line_error(run_cli("compare", *args, "--out", tmp_path / "r"), needle)
     assert not (tmp_path / "r").exists()
+
+
+# --- expected errors that used to surface as "internal error" -------------------------------
+
+
+def assert_clean_error(proc, *needles):
+    assert_one_line_error(proc, *needles)
+    assert "internal error" not in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("command", ["demo", "compare", "calibrate"])
+@pytest.mark.parametrize("n", ["1", "0", "-3"])
+def test_too_few_particles_name_the_option(tmp_path, command, n):
+    extra = ["--engine", "pf-paper"] if command == "calibrate" else []
+    assert_clean_error(run_cli(command, *extra, "--particles", n, "--out", tmp_path / "r"), "--particles")
+    assert not (tmp_path / "r").exists()
+
+
+def _no_work(monkeypatch):
+    """The refusals must come before any work: running a command's work is a test failure."""
+    import probgrasp.compare
+    import probgrasp.demo
+    from probgrasp.inference.studies import calibration
+
+    def never(*a, **k):
+        raise AssertionError("work started")
+
+    for mod, fn in ((probgrasp.demo, "run_demo"), (probgrasp.compare, "run_compare"),
+                    (calibration, "run_sbc")):
+        monkeypatch.setattr(mod, fn, never)
+
+
+@pytest.mark.parametrize("command", ["demo", "calibrate"])
+def test_engine_that_refuses_the_model_names_the_option(tmp_path, command, monkeypatch):
+    _no_work(monkeypatch)
+    proc = run_cli(command, "--engine", "grid", "--scenario", "unknown-size", "--out", tmp_path / "r")
+    assert_clean_error(proc, "--engine:", "grid", "pose-only")
+    assert not (tmp_path / "r").exists()
+
+
+def _unwritable_outs(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    outs = [(blocker / "run", "Not a directory")]
+    if sys.platform.startswith("linux"):
+        outs.append((Path("/proc/probgrasp-nope"), ""))
+    return outs
+
+
+@pytest.mark.parametrize("command", ["demo", "compare", "calibrate"])
+def test_unwritable_out_is_one_line_error(tmp_path, command, monkeypatch):
+    _no_work(monkeypatch)
+    extra = {"demo": [], "compare": ["--engines", "pf-paper", "--seeds", "0"],
+             "calibrate": ["--engine", "pf-paper"]}[command]
+    for out, reason in _unwritable_outs(tmp_path):
+        proc = run_cli(command, *extra, "--out", out)
+        assert_clean_error(proc, "--out", str(out), reason)
+        assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # nothing written beside it
+
+
+def test_os_error_while_writing_is_one_line_error(tmp_path, monkeypatch):
+    import errno
+
+    import probgrasp.demo
+
+    def full_disk(scenario, name, seed, stage, **kw):
+        (stage / "summary.json").write_text("{")
+        raise OSError(errno.ENOSPC, "No space left on device", str(stage / "beliefs"))
+
+    monkeypatch.setattr(probgrasp.demo, "run_demo", full_disk)
+    proc = run_cli("demo", "--out", tmp_path / "r")
+    assert_clean_error(proc, "--out", "No space left on device")
+    assert list(tmp_path.iterdir()) == []  # the staging directory is gone, no run directory
+
+
+@pytest.mark.parametrize("command", ["demo", "compare", "calibrate"])
+def test_particle_count_beyond_memory_is_refused_before_allocating(tmp_path, command, monkeypatch):
+    import time
+
+    import probgrasp.cli
+
+    _no_work(monkeypatch)
+    monkeypatch.setattr(probgrasp.cli, "available_memory_bytes", lambda: 16 * 2**30)
+    extra = {"demo": [], "compare": ["--engines", "pf-paper,smc", "--seeds", "0"],
+             "calibrate": ["--engine", "pf-paper"]}[command]
+    t0 = time.perf_counter()
+    proc = run_cli(command, *extra, "--particles", 100_000_000, "--out", tmp_path / "r")
+    assert time.perf_counter() - t0 < 20
+    assert_clean_error(proc, "--particles", "GiB", "16.0 GiB available")
+    assert not (tmp_path / "r").exists()
+
+
+def test_memory_estimate_formula():
+    from probgrasp.cli import estimate_memory_bytes
+
+    sc = Scenario()
+    # paper: S = 3 sites, A = 6 attempts (7 beliefs kept), M = 500 planner particles
+    per_particle = 4 * (500 + 2 * 6 + 8 * 3 + 8) + 56 * 7 * (3 + 2)
+    assert per_particle == 4136
+    assert estimate_memory_bytes(sc, "pf-paper", 10**8) == per_particle * 10**8
+    assert estimate_memory_bytes(sc, "smc", 1000, planning=False, draws=99, populations=200,
+                                 beliefs=1) == 1000 * 200 * (4 * (4 * 99 + 2 * 6 + 8 * 3 + 8) + 56 * 5)
+    # NUTS keeps chains x samples draws whatever the particle count
+    assert estimate_memory_bytes(sc, "nuts", 10**8) == estimate_memory_bytes(sc, "pf-paper", 4 * 500)
+
+
+def test_resume_without_an_interrupted_run(tmp_path):
+    for out in (tmp_path / "missing", tmp_path / "finished-elsewhere"):
+        if out.name != "missing":
+            out.mkdir()
+            (out / "notes.txt").write_text("not a compare run")
+        proc = run_cli("compare", "--engines", "pf-paper", "--resume", "--out", out)
+        assert_clean_error(proc, f"--resume: {out} has no interrupted run to resume")
+    assert not (tmp_path / "missing").exists()
+    assert sorted(p.name for p in (tmp_path / "finished-elsewhere").iterdir()) == ["notes.txt"]
+
+
+def test_duplicate_engines_are_refused(tmp_path):
+    proc = run_cli("compare", "--engines", "smc,pf-paper,smc", "--out", tmp_path / "r")
+    assert_clean_error(proc, "--engines", "smc", "more than once")
+    assert not (tmp_path / "r").exists()
+
