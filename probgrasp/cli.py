@@ -445,8 +445,10 @@ def _print_attempts(summary: dict) -> None:
 
     sites = summary["sites"]
     t = Table(title=f"{summary['scenario_name']} / {summary['engine']} / seed {summary['seed']}")
+    # p_stable is P(S|G_t) of the grasp just made under the belief after attempt t's update
+    # (the stop test); planned_p_stable is the planner's value for it, under the belief before
     for col in ("attempt", "grasp (x, y, θ)", "d1, d2", "belief mean", "belief sd", "P(θ0>0)",
-                "P(S)", "truly stable"):
+                "planned P(S)", "P(S) after update", "truly stable"):
         t.add_column(col)
     for a in summary["attempts"]:
         t.add_row(
@@ -456,6 +458,7 @@ def _print_attempts(summary: dict) -> None:
             ", ".join(f"{a['belief_mean'][s]:.2f}" for s in sites),
             ", ".join(f"{a['belief_sd'][s]:.2f}" for s in sites),
             f"{a['mass_theta0_positive']:.2f}",
+            f"{a['planned_p_stable']:.3f}" if a.get("planned_p_stable") is not None else "—",
             f"{a['p_stable']:.3f}",
             "yes" if a["true_outcome"] else "no",
         )
@@ -502,6 +505,20 @@ def scenarios(plugin: list[str] = _plugin_option()):  # noqa: B008
         typer.echo(f"{name:18s} {load_scenario(name).description}")
     typer.echo("models: " + ", ".join(available_models()))
     typer.echo("engines: " + ", ".join(available_engines()))
+
+
+def _full_short_help() -> None:
+    """``probgrasp --help`` shows each command's first docstring paragraph in full (Click cuts
+    it at the first full stop or 45 characters: "Run the paper's demonstration (Sec.")."""
+    import inspect
+
+    for info in app.registered_commands:
+        if info.short_help is None and info.callback is not None and info.callback.__doc__:
+            first = inspect.cleandoc(info.callback.__doc__).split("\n\n")[0]
+            info.short_help = " ".join(first.split())
+
+
+_full_short_help()
 
 
 def _known_errors():

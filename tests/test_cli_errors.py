@@ -4,6 +4,7 @@ Most cases call the CLI entry point in-process (a subprocess per case would spen
 importing JAX); one case runs the real console process to check that no traceback escapes.
 """
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -261,3 +262,57 @@ def test_duplicate_engines_are_refused(tmp_path):
     assert_clean_error(proc, "--engines", "smc", "more than once")
     assert not (tmp_path / "r").exists()
 
+
+# --- help and the README synopsis -------------------------------------------------------------
+
+
+def _commands():
+    import typer.main
+
+    from probgrasp.cli import app
+
+    return typer.main.get_command(app).commands
+
+
+def test_top_level_help_shows_each_command_description_in_full():
+    import inspect
+
+    proc = run_cli("--help")
+    assert proc.returncode == 0
+    flat = " ".join(proc.stdout.split())
+    for name, cmd in _commands().items():
+        first = inspect.cleandoc(cmd.callback.__doc__).split("\n\n")[0]
+        assert " ".join(first.split()) in flat, (name, proc.stdout)
+
+
+def test_readme_synopsis_lists_every_option():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## The command line", 1)[1].split("\n## ", 1)[0]
+    block = section.split("```sh", 1)[1].split("```", 1)[0]
+    lines = {ln.split()[1]: ln for ln in block.splitlines() if ln.startswith("probgrasp ")}
+    for name, cmd in _commands().items():
+        assert name in lines, name
+        for p in cmd.params:
+            for opt in p.opts:
+                if opt.startswith("--") and opt != "--help":
+                    assert re.search(rf"(?<![\w-]){re.escape(opt)}(?![\w-])", lines[name]), (name, opt)
+            if not p.opts[0].startswith("-"):
+                assert p.name.upper() in lines[name], (name, p.name)
+
+
+def test_demo_table_labels_p_stable_after_the_update(capsys):
+    from probgrasp.cli import _print_attempts
+
+    summary = {
+        "scenario_name": "paper", "engine": "pf-paper", "seed": 0, "sites": ["x0"], "stable": True,
+        "truly_stable": True, "n_attempts": 1,
+        "attempts": [{"attempt": 1, "grasp": [0.0, 0.0, 0.0], "distance": [1.0, 1.0],
+                      "touched": [True, True], "belief_mean": {"x0": 0.0}, "belief_sd": {"x0": 0.1},
+                      "mass_theta0_positive": 0.5, "p_stable": 0.875, "planned_p_stable": 0.125,
+                      "true_outcome": True}],
+    }
+    capsys.readouterr()
+    _print_attempts(summary)
+    out = " ".join(capsys.readouterr().out.split())
+    assert "P(S) after update" in out and "planned P(S)" in out
+    assert "0.875" in out and "0.125" in out
