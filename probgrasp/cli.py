@@ -193,7 +193,8 @@ def _check_memory(sc, runs) -> None:
         return
     worst = None
     for name, engine, kw in runs:
-        n = getattr(engine, "n_particles", None) or max(sc.filter.n_particles, sc.smc.n_particles)
+        n = (sc.nuts.chains * sc.nuts.samples if name == "nuts" else getattr(engine, "n_particles", None)
+             or getattr(engine, "n_samples", None) or max(sc.filter.n_particles, sc.smc.n_particles))
         est = estimate_memory_bytes(sc, name, n, **kw)
         if worst is None or est > worst[0]:
             worst = (est, name, n)

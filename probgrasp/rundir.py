@@ -43,8 +43,8 @@ def check_writable(out: Path) -> None:
     """Refuse an ``out`` that cannot be written, before any work and leaving no trace.
 
     Creates the missing parents of ``out`` and a probe directory where the staging directory
-    will go (``out`` itself when it already exists, as ``compare --resume`` writes into it),
-    then removes what it created.  Raises :class:`RunDirError` naming ``--out`` and the OS reason.
+    will go (and inside ``out`` when it already exists: ``compare`` writes into it), then
+    removes what it created.  Raises :class:`RunDirError` naming ``--out`` and the OS reason.
     """
     out = Path(out)
     created = []
@@ -53,10 +53,10 @@ def check_writable(out: Path) -> None:
         for p in reversed(missing):
             p.mkdir()
             created.append(p)
-        where = out if out.is_dir() else out.parent
-        probe = where / f".{out.name}.probe-{os.getpid()}"
-        probe.mkdir()
-        created.append(probe)
+        for where in (out.parent, out) if out.is_dir() else (out.parent,):
+            probe = where / f".{out.name}.probe-{os.getpid()}"
+            probe.mkdir()
+            created.append(probe)
     except OSError as e:
         raise RunDirError(f"--out: cannot write {out}: {_reason(e)}") from None
     finally:
