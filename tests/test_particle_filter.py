@@ -259,7 +259,8 @@ def test_unknown_size_model_has_size_particles():
         assert abs(eng.scales["length"] - 0.03) < 0.005 and abs(eng.scales["width"] - 0.02) < 0.004
         st, info = jax.jit(eng.update)(jax.random.key(1), eng.init(jax.random.key(0)),
                                        _first_grasp_obs(sc))
-        for leaf in jax.tree.leaves((st, info)):
+        recorded = info._replace(**{f: None for f in INFO_FIELDS if f not in eng.records})
+        for leaf in jax.tree.leaves((st, recorded)):
             assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
         assert np.all(np.asarray(st.particles["width"]) > 0)
 
