@@ -139,7 +139,8 @@ class FilterSpec:
 @dataclass(frozen=True)
 class PlannerSpec:
     n_particles: int = _f(500, check="int>=1", doc="particles of the motion set G1 (Alg. 2)")
-    spread: float = _f(5.0, check="pos", doc="G1 ~ N(0, spread * sigma_O^2) (paper: 5)")
+    spread: float = _f(5.0, check="pos",
+                       doc="G1 ~ N(belief mean, spread * max(sigma_O, sigma_2)^2) (paper: 5)")
     sigma_2_factor: float = _f(0.2, check="pos", doc="sigma_2 = factor * sigma_init (paper)")
     max_iterations: int = _f(20, check="int>=1", doc="Alg. 2 loop cap")
     convergence_tol: float = _f(1e-3, check="pos", doc="Alg. 2 stops when best P(S) gains < tol")
