@@ -22,6 +22,7 @@ matplotlib.use("Agg")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import matplotlib.lines  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
@@ -55,7 +56,9 @@ __all__ = [
 POSE_SITES = ("x0", "y0", "theta0")
 AXIS_STYLE = {"x": dict(color="red", ls="-"), "y": dict(color="green", ls="--"),
               "theta": dict(color="blue", ls="-")}
-ENGINE_COLORS = {"pf-paper": "C0", "pf-bayes": "C1", "smc": "C2", "nuts": "C3", "grid": "black"}
+ENGINE_COLORS = {"pf-paper": "C0", "pf-bayes": "C1", "smc": "C2", "nuts": "C3", "grid": "0.45"}
+LENGTH_UNIT = "units"  # scenarios give lengths in one unnamed unit (the paper's rectangle is 6 x 2)
+ANGLE_UNIT = "deg"
 
 CAPTIONS = {
     "fig3_likelihoods": (
@@ -66,36 +69,63 @@ CAPTIONS = {
         "(a grasp must be centred and aligned), a wide x bump (x0 is hardly observable)."
     ),
     "fig4_particle_clouds": (
-        "Paper Fig. 4 (a)-(c). Belief over the object pose after each attempt: posterior draws "
-        "(green points, x0 vs y0), the orientation theta0 of 14 of them (blue ticks along the "
-        "object's long axis), the true rectangle (black outline) and the grasp just made "
-        "(red: closing axis through the gripper centre). Look for: the cloud shrinking onto the "
-        "true pose; after the first grasp, two orientation clusters near +-15 degrees."
+        "Paper Fig. 4 (a)-(c). Belief over the object pose before the first and after every "
+        "attempt: posterior draws (green points, x0 vs y0), the orientation theta0 of 14 of "
+        "them (blue ticks along the object's long axis), the true pose (black star) with the "
+        "true rectangle (black outline) where the run knows it, and the grasp just made (red: "
+        "closing axis through the gripper centre). Look for: the cloud shrinking onto the true "
+        "pose; after the first grasp, two orientation clusters near +-15 degrees."
     ),
     "fig4d_planner": (
         "Paper Fig. 4 (d). Distribution of the expected stability P(S | G, O) over the "
-        "planner's grasp particles (Alg. 2) for the final planned grasp; the dashed line is the "
-        "chosen grasp's P(S), the dotted line the stopping threshold. Look for: a clear best "
+        "planner's grasp particles (Alg. 2), one panel per planned attempt; the dashed line is "
+        "the chosen grasp's P(S), the dotted line the stopping threshold. Look for: a clear best "
         "grasp above the threshold when the loop stopped."
     ),
     "stability_landscape": (
-        "Expected stability P(S | G) = sum_i w_i P(S | G, O_i) over the planner's search space "
-        "for the final belief: left the (x, y) slice at the planned theta, right the (y, theta) "
-        "slice at the planned x; the white cross is the planned grasp. Look for: a single "
-        "clear peak (a confident belief) or several ridges (ambiguous orientation)."
+        "Expected stability P(S | G) = sum_i w_i P(S | G, O_i) over the planner's search space, "
+        "one row per belief (after each attempt): left the (x, y) slice at the grasp's theta, "
+        "right the (y, theta) slice at its x; the white cross is the next planned grasp (or, "
+        "where the loop stopped, the grasp just made). Look for: a single clear peak (a "
+        "confident belief) or several ridges (ambiguous orientation, after the first grasp)."
     ),
     "marginals_overlay": (
-        "Marginal posterior of each pose coordinate after the last attempt, every engine "
-        "overlaid (weighted particle histograms) on the dense-grid reference (thick black). "
+        "Marginal posterior of each pose coordinate after every attempt (one row per attempt), "
+        "each engine's weighted particle histogram overlaid on the dense-grid reference "
+        "posterior (thick black; probgrasp.inference.grid.grid_posterior of the saved "
+        "observations) and the true pose (dashed vertical line) where the run knows it. "
         "Look for: engines that miss a theta0 mode or are much wider or narrower than the grid."
     ),
+    "marginals_overlay_exact": (
+        "Marginal posterior of each pose coordinate after every attempt (one row per attempt), "
+        "each engine's weighted particle histogram overlaid on the draws of the exact engine "
+        "(thick black) and the true pose (dashed vertical line) where the run knows it. "
+        "Look for: engines that miss a mode or are much wider or narrower than the reference."
+    ),
+    "marginals_overlay_noref": (
+        "Marginal posterior of each latent coordinate after every attempt (one row per attempt), "
+        "each engine's weighted particle histogram and the true pose (dashed vertical line) "
+        "where the run knows it. No dense-grid reference: the grid covers pose-only models "
+        "(x0, y0, theta0) and this model has more latent sites. Look for: engines that "
+        "disagree, or miss a mode."
+    ),
     "ess_tempering": (
-        "Left: Kish effective sample size of each engine's weights after each attempt (minimum "
-        "over chains; particle filter: before resampling; MCMC engines: arviz bulk ESS, dashed; "
-        "dotted line: the ESS < 400 flag). "
-        "Right: SMC tempering schedule (inverse temperature per step) at each attempt. "
-        "Look for: ESS collapsing to a few particles; tempering needing many small steps "
-        "(a sharply informative measurement)."
+        "Left: health of each engine's belief after each attempt (minimum over replicates): "
+        "for weighted particle sets the Kish ESS 1/sum(w^2) of the weights before resampling "
+        "(solid) and the number of distinct ancestors that survive resampling (dotted); for "
+        "MCMC engines the arviz-stats bulk ESS (dashed); exact engines need none. Grey dotted "
+        "line: the ESS < 400 flag. Right: tempering schedule (inverse temperature per step) "
+        "of every engine that records one, per attempt. Look for: ESS or ancestors collapsing "
+        "to a few particles; tempering needing many small steps (a sharply informative "
+        "measurement)."
+    ),
+    "ess": (
+        "Health of each engine's belief after each attempt (minimum over replicates): for "
+        "weighted particle sets the Kish ESS 1/sum(w^2) of the weights before resampling "
+        "(solid) and the number of distinct ancestors that survive resampling (dotted); for "
+        "MCMC engines the arviz-stats bulk ESS (dashed); exact engines need none. Grey dotted "
+        "line: the ESS < 400 flag. No engine of this run records a tempering schedule. Look "
+        "for: ESS or ancestors collapsing to a few particles."
     ),
     "trace": (
         "ArviZ trace plot of the posterior draws (one line per chain / replicate). Look for: "
@@ -135,6 +165,32 @@ def save_figure(fig, path, dpi: int = 100) -> Path:
 
 def _scenario_of(dt: xr.DataTree) -> Scenario:
     return Scenario.from_toml(str(dt.attrs["scenario"]))
+
+
+def _unit(site: str) -> str:
+    return ANGLE_UNIT if "theta" in site else LENGTH_UNIT
+
+
+def _label(site: str) -> str:
+    """Axis label of a latent site with its unit: ``x0 (units)``, ``theta0 (deg)``."""
+    return f"{site} ({_unit(site)})"
+
+
+def true_pose_of(dt: xr.DataTree, scenario: Scenario | None = None):
+    """The true object pose ``(x, y, theta)`` a belief DataTree records, or None.
+
+    Read from ``constant_data.true_pose`` (simulated runs store the scenario's true pose there);
+    a tree without that variable falls back to ``scenario.object.true_pose`` when a scenario is
+    given.  A run from recorded measurements may know no true pose (absent, or not finite):
+    then None, and figures draw no true pose.
+    """
+    if "constant_data" in dt.children and "true_pose" in dt["constant_data"]:
+        v = np.asarray(dt["constant_data"]["true_pose"].values, float).reshape(-1)
+    elif scenario is not None and scenario.object.true_pose is not None:
+        v = np.asarray(scenario.object.true_pose, float).reshape(-1)
+    else:
+        return None
+    return v if v.shape == (3,) and np.all(np.isfinite(v)) else None
 
 
 # --- Fig. 3 -------------------------------------------------------------------------------
@@ -194,16 +250,16 @@ def fig3_likelihoods(scenario: Scenario, model=None) -> Figure:
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
     off, dens = tactile_density(scenario, model)
     a.plot(off, dens, color="black")
-    a.set_xlabel("d - d*  (length units)")
-    a.set_ylabel("p(d | d*)")
+    a.set_xlabel(f"d - d*  ({LENGTH_UNIT})")
+    a.set_ylabel(f"p(d | d*)  (1/{LENGTH_UNIT})")
     a.set_title("(a) tactile model P(T | G, O)")
     prof = stability_profiles(scenario, model)
     top = b.twiny()
     for axis, (o, p) in prof.items():
         target = top if axis == "theta" else b
         target.plot(o, p, label=f"{axis}", lw=2 if axis == "x" else 1.5, **AXIS_STYLE[axis])
-    b.set_xlabel("x, y offset of the grasp in the object frame (length units)")
-    top.set_xlabel("theta offset (degrees)", color="blue")
+    b.set_xlabel(f"x, y offset of the grasp in the object frame ({LENGTH_UNIT})")
+    top.set_xlabel(f"theta offset ({ANGLE_UNIT})", color="blue")
     b.set_ylabel("P(S = 1 | G, O)")
     b.set_ylim(0, 1.05)
     handles = b.get_lines() + top.get_lines()
@@ -232,50 +288,67 @@ def fig4_particle_clouds(dts, scenario: Scenario | None = None, *, n_ticks: int 
                          max_points: int = 1500, seed: int = 0) -> Figure:
     """Paper Fig. 4 (a)-(c): particle clouds after each attempt (one panel per DataTree).
 
-    ``dts`` is the sequence of belief DataTrees of one engine, attempt 0 (prior) first.
+    ``dts`` is the sequence of belief DataTrees of one engine, attempt 0 (prior) first. Every
+    panel has the same limits and its own tick labels; the true pose (:func:`true_pose_of`) is
+    marked where the run knows it.
     """
     dts = list(dts)
     scenario = _scenario_of(dts[0]) if scenario is None else scenario
-    true_pose = np.asarray(scenario.object.true_pose, float)
+    true_pose = true_pose_of(dts[-1], scenario)
+    centre = np.asarray(scenario.prior.mean, float) if true_pose is None else true_pose
     rng = np.random.default_rng(seed)
     n = len(dts)
     ncol = min(n, 3)
     nrow = -(-n // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol, 2.9 * nrow), squeeze=False, sharex=True,
-                             sharey=True)
+    # no shared axes: with a partly empty last row, sharex would leave the upper panels
+    # without x tick labels; the limits are set equal below instead
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.8 * ncol, 3.1 * nrow), squeeze=False)
     for ax in axes.flat[n:]:
         ax.set_axis_off()
-    axes = axes.reshape(1, -1)
     letters = "abcdefghijklmnop"
     tick = 0.025 * scenario.object.length
-    for k, (ax, dt) in enumerate(zip(axes[0], dts, strict=False)):
+    # zoom on the belief (about 5 prior sd around the true pose); the rectangle shows in part
+    hx = max(5 * scenario.prior.sigma_init[0], 0.25 * scenario.object.length)
+    hy = max(3.5 * scenario.prior.sigma_init[1], 0.5 * scenario.object.width)
+    for k, (ax, dt) in enumerate(zip(axes.flat, dts, strict=False)):
         x, y, th = (_draws(dt, s) for s in POSE_SITES)
         pick = rng.permutation(x.size)[:max_points]
-        ax.plot(x[pick], y[pick], ".", color="green", ms=2.5, alpha=0.6, zorder=2)
+        ax.plot(x[pick], y[pick], ".", color="green", ms=2.5, alpha=0.6, zorder=2,
+                label="posterior draws")
         ticks = rng.permutation(x.size)[:n_ticks]
-        for i in ticks:
+        for j, i in enumerate(ticks):
             dx, dy = tick * np.cos(np.radians(th[i])), tick * np.sin(np.radians(th[i]))
-            ax.plot([x[i] - dx, x[i] + dx], [y[i] - dy, y[i] + dy], color="blue", lw=1, zorder=3)
-        r = _rectangle(scenario, true_pose)
-        ax.plot(r[:, 0], r[:, 1], color="black", lw=1)
+            ax.plot([x[i] - dx, x[i] + dx], [y[i] - dy, y[i] + dy], color="blue", lw=1, zorder=3,
+                    label="theta0 of a draw" if j == 0 else None)
+        if true_pose is not None:
+            r = _rectangle(scenario, true_pose)
+            ax.plot(r[:, 0], r[:, 1], color="black", lw=1, label="true object")
+            ax.plot(true_pose[0], true_pose[1], "*", color="black", ms=11, mfc="white", mew=1.3,
+                    zorder=5, label="true pose")
         t = int(dt.attrs.get("attempt", k))
         if t > 0 and "constant_data" in dt.children and dt["constant_data"].sizes.get("attempt", 0) >= t:
             g = np.asarray(dt["constant_data"]["grasp"].values)[t - 1]
             u = np.array([-np.sin(np.radians(g[2])), np.cos(np.radians(g[2]))])
             reach = scenario.gripper.max_opening / 2
             ax.plot([g[0] - reach * u[0], g[0] + reach * u[0]], [g[1] - reach * u[1], g[1] + reach * u[1]],
-                    color="red", lw=1)
+                    color="red", lw=1, label="grasp just made")
             ax.plot(g[0], g[1], "+", color="red", ms=8)
         ax.set_title(f"({letters[k % 16]}) after attempt {t}" if t else f"({letters[k % 16]}) prior")
-        ax.set_xlabel("x0")
-        ax.set_ylabel("y0")
+        ax.set_xlabel(_label("x0"))
+        ax.set_ylabel(_label("y0"))
+        ax.set_xlim(centre[0] - hx, centre[0] + hx)
+        ax.set_ylim(centre[1] - hy, centre[1] + hy)
         ax.set_aspect("equal")
-    # zoom on the belief (about 5 prior sd around the true pose); the rectangle shows in part
-    hx = max(5 * scenario.prior.sigma_init[0], 0.25 * scenario.object.length)
-    hy = max(3.5 * scenario.prior.sigma_init[1], 0.5 * scenario.object.width)
-    axes[0, 0].set_xlim(true_pose[0] - hx, true_pose[0] + hx)
-    axes[0, 0].set_ylim(true_pose[1] - hy, true_pose[1] + hy)
+    handles: dict = {}
+    for ax in axes.flat[:n]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
     fig.tight_layout()
+    leg = fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), fontsize=8,
+                     bbox_to_anchor=(0.5, 1.0), frameon=False)
+    for h in leg.legend_handles:  # the draws' dots are tiny: show them legibly in the legend
+        if isinstance(h, matplotlib.lines.Line2D) and h.get_marker() == ".":
+            h.set_markersize(8)
     return fig
 
 
@@ -288,21 +361,30 @@ def _plan_arrays(plan):
             float(plan.p_stable))
 
 
-def fig4d_planner(plan, threshold: float = 0.5) -> Figure:
+def fig4d_planner(plans, threshold: float = 0.5) -> Figure:
     """Paper Fig. 4 (d): histogram of expected ``P(S|G,O)`` over the planner's particles.
 
-    ``plan`` is a ``PlanResult`` (``candidates``, ``candidate_p``, ``grasp``, ``p_stable``) or a
-    DataTree with a ``planner`` group.
+    ``plans``: one plan or a list of them (one panel each, in attempt order); a plan is a
+    ``PlanResult`` (``candidates``, ``candidate_p``, ``grasp``, ``p_stable``) or a belief
+    DataTree with a ``planner`` group (the plan made from belief ``t`` is attempt ``t + 1``'s).
     """
-    _, cand_p, _, p_best = _plan_arrays(plan)
-    fig, ax = plt.subplots(figsize=(5, 3.4))
-    ax.hist(cand_p, bins=np.linspace(0, 1, 41), color="tab:purple", alpha=0.8)
-    ax.axvline(p_best, color="black", ls="--", label=f"chosen grasp P(S) = {p_best:.2f}")
-    ax.axvline(threshold, color="grey", ls=":", label=f"threshold {threshold:g}")
-    ax.set_xlabel("expected P(S | G, O) of a planner particle")
-    ax.set_ylabel("planner particles")
-    ax.set_title("(d) planner's grasp particles")
-    ax.legend(fontsize=8)
+    plans = list(plans) if isinstance(plans, list | tuple) else [plans]
+    n = len(plans)
+    ncol = min(n, 3)
+    nrow = -(-n // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.3 * nrow), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.set_axis_off()
+    for k, (ax, plan) in enumerate(zip(axes.flat, plans, strict=False)):
+        _, cand_p, _, p_best = _plan_arrays(plan)
+        ax.hist(cand_p, bins=np.linspace(0, 1, 41), color="tab:purple", alpha=0.8)
+        ax.axvline(p_best, color="black", ls="--", label=f"chosen grasp P(S) = {p_best:.2f}")
+        ax.axvline(threshold, color="grey", ls=":", label=f"threshold {threshold:g}")
+        ax.set_xlabel("expected P(S | G, O) of a planner particle")
+        ax.set_ylabel("planner particles")
+        t = int(plan.attrs.get("attempt", k)) + 1 if isinstance(plan, xr.DataTree) else None
+        ax.set_title(f"(d) planning attempt {t}" if t is not None else "(d) planner's grasp particles")
+        ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     return fig
 
@@ -334,43 +416,57 @@ def _weighted_particles(dt: xr.DataTree, sites, max_particles: int, seed: int = 
     return parts, w / w.sum()
 
 
-def stability_landscape(dt: xr.DataTree, scenario: Scenario | None = None, model=None, *,
+def _landscape_centre(dt: xr.DataTree, parts, w):
+    """The grasp a landscape row is centred on, and what it is."""
+    if "planner" in dt.children:
+        return np.asarray(dt["planner"]["grasp"].values, float), "next planned grasp"
+    t = int(dt.attrs.get("attempt", 0))
+    if t > 0 and "constant_data" in dt.children and dt["constant_data"].sizes.get("attempt", 0) >= t:
+        return np.asarray(dt["constant_data"]["grasp"].values, float)[t - 1], f"grasp {t}"
+    return np.array([np.sum(w * parts[s]) for s in POSE_SITES]), "belief mean"
+
+
+def stability_landscape(dts, scenario: Scenario | None = None, model=None, *,
                         grasp=None, n: int = 41, max_particles: int = 400) -> Figure:
     """Expected stability ``sum_i w_i P(S|G,O_i)`` (eq. 4) on 2-D slices of the grasp space.
 
-    Centred on ``grasp`` (default: the DataTree's planned grasp, else the weighted mean pose);
-    extents are the planner's search spread (``planner.spread`` prior sds).
+    ``dts``: one belief DataTree or a list of them (one row each). A row is centred on
+    ``grasp`` (one DataTree only), else the DataTree's planned grasp, else the grasp just made,
+    else the weighted mean pose; extents are the planner's search spread (``planner.spread``
+    prior sds).
     """
-    scenario = _scenario_of(dt) if scenario is None else scenario
+    dts = [dts] if isinstance(dts, xr.DataTree) else list(dts)
+    scenario = _scenario_of(dts[0]) if scenario is None else scenario
     model = get_model(scenario.model) if model is None else model
     sites = model.latent_sites(scenario)
-    parts, w = _weighted_particles(dt, sites, max_particles)
-    if grasp is None:
-        if "planner" in dt.children:
-            grasp = dt["planner"]["grasp"].values
-        else:
-            grasp = np.array([np.sum(w * parts[s]) for s in POSE_SITES])
-    grasp = np.asarray(grasp, float)
     half = 3 * np.sqrt(scenario.planner.spread) * np.asarray(scenario.prior.sigma_init) / 2
     fn = _expected_stability_fn(model, scenario)
-    pj = {s: jnp.asarray(v) for s, v in parts.items()}
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, (i, j) in zip(axes, ((0, 1), (1, 2)), strict=True):
-        a = np.linspace(grasp[i] - half[i], grasp[i] + half[i], n)
-        b = np.linspace(grasp[j] - half[j], grasp[j] + half[j], n)
-        A, B = np.meshgrid(a, b)
-        g = np.tile(grasp, (n * n, 1))
-        g[:, i], g[:, j] = A.ravel(), B.ravel()
-        z = np.asarray(fn(pj, jnp.asarray(w), jnp.asarray(g))).reshape(n, n)
-        im = ax.pcolormesh(A, B, z, shading="auto", vmin=0, vmax=max(1e-3, float(z.max())),
-                           cmap="viridis")
-        ax.plot(grasp[i], grasp[j], "wx", ms=9, mew=2)
-        names = ("x", "y", "theta (deg)")
-        ax.set_xlabel(f"grasp {names[i]}")
-        ax.set_ylabel(f"grasp {names[j]}")
-        fig.colorbar(im, ax=ax, label="P(S | G)")
-    axes[0].set_title(f"(x, y) at theta = {grasp[2]:.1f}")
-    axes[1].set_title(f"(y, theta) at x = {grasp[0]:.2f}")
+    fig, axes = plt.subplots(len(dts), 2, figsize=(10, 3.8 * len(dts)), squeeze=False)
+    names = (f"x ({LENGTH_UNIT})", f"y ({LENGTH_UNIT})", f"theta ({ANGLE_UNIT})")
+    for row, dt in zip(axes, dts, strict=True):
+        parts, w = _weighted_particles(dt, sites, max_particles)
+        if grasp is not None and len(dts) == 1:
+            centre, what = np.asarray(grasp, float), "grasp"
+        else:
+            centre, what = _landscape_centre(dt, parts, w)
+        pj = {s: jnp.asarray(v) for s, v in parts.items()}
+        for ax, (i, j) in zip(row, ((0, 1), (1, 2)), strict=True):
+            a = np.linspace(centre[i] - half[i], centre[i] + half[i], n)
+            b = np.linspace(centre[j] - half[j], centre[j] + half[j], n)
+            A, B = np.meshgrid(a, b)
+            g = np.tile(centre, (n * n, 1))
+            g[:, i], g[:, j] = A.ravel(), B.ravel()
+            z = np.asarray(fn(pj, jnp.asarray(w), jnp.asarray(g))).reshape(n, n)
+            im = ax.pcolormesh(A, B, z, shading="auto", vmin=0, vmax=max(1e-3, float(z.max())),
+                               cmap="viridis")
+            ax.plot(centre[i], centre[j], "wx", ms=9, mew=2)
+            ax.set_xlabel(f"grasp {names[i]}")
+            ax.set_ylabel(f"grasp {names[j]}")
+            fig.colorbar(im, ax=ax, label="P(S | G)")
+        t = int(dt.attrs.get("attempt", 0))
+        when = f"after attempt {t}" if t else "prior"
+        row[0].set_title(f"{when}: (x, y) at theta = {centre[2]:.1f} {ANGLE_UNIT} ({what})", fontsize=10)
+        row[1].set_title(f"{when}: (y, theta) at x = {centre[0]:.2f} {LENGTH_UNIT}", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -384,35 +480,122 @@ def _weighted_hist(dt, site, bins):
     return dens
 
 
-def marginals_overlay(dts: dict, grid=None, sites=POSE_SITES, bins: int = 60) -> Figure:
-    """Each engine's marginal of each site (weighted particle histogram) over the grid reference.
+def observations_of(dt: xr.DataTree, scenario: Scenario | None = None) -> Observations:
+    """The measurement history a belief DataTree was conditioned on (``constant_data.grasp``,
+    ``observed_data``), in a buffer of the scenario's capacity (``loop.max_attempts``)."""
+    scenario = _scenario_of(dt) if scenario is None else scenario
+    n = int(dt["constant_data"].sizes.get("attempt", 0)) if "constant_data" in dt.children else 0
+    obs = Observations.empty(max(scenario.loop.max_attempts, n))
+    if n == 0:
+        return obs
+    od = dt["observed_data"]
+    grasp = np.asarray(dt["constant_data"]["grasp"].values, float)
+    dist, touched = np.asarray(od["distance"].values, float), np.asarray(od["touched"].values, bool)
+    for i in range(n):
+        obs = obs.append(grasp[i], dist[i], touched[i])
+    if "stable" in od:
+        for i, v in enumerate(np.asarray(od["stable"].values, float)):
+            if np.isfinite(v):
+                obs = obs.with_outcome(i, v)
+    return obs
 
-    ``dts``: engine name -> belief DataTree (same attempt). ``grid``: an optional
-    ``inference.grid.GridPosterior`` (``axes``, ``marginals``); otherwise an entry of ``dts`` from
-    an exact engine (``kind = "exact"`` in its attributes, the dense grid) is the reference.
+
+def reference_available(scenario: Scenario, model=None) -> bool:
+    """Whether :func:`grid_references` can compute a dense-grid reference for this model
+    (``inference.grid`` covers pose-only models: latent sites exactly ``(x0, y0, theta0)``)."""
+    from probgrasp.inference.grid import GRID_SITES
+
+    model = get_model(scenario.model) if model is None else model
+    return tuple(model.latent_sites(scenario)) == tuple(GRID_SITES)
+
+
+def grid_references(dts, scenario: Scenario | None = None, model=None, *,
+                    max_points: int = 2**20) -> dict:
+    """``attempt -> GridPosterior``: the dense-grid reference posterior
+    (``probgrasp.inference.grid.grid_posterior``) of each belief's saved observations, for
+    attempts >= 1; empty where the model is not pose-only.  ``max_points`` (1M cells) keeps
+    it to about a second per attempt; the moments agree with the 4M-cell default to ~1e-6."""
+    from probgrasp.inference.grid import grid_posterior
+
+    dts = list(dts)
+    if not dts:
+        return {}
+    scenario = _scenario_of(dts[0]) if scenario is None else scenario
+    model = get_model(scenario.model) if model is None else model
+    if not reference_available(scenario, model):
+        return {}
+    out = {}
+    for dt in dts:
+        t = int(dt.attrs.get("attempt", 0))
+        if t >= 1 and t not in out:
+            out[t] = grid_posterior(model, scenario, observations_of(dt, scenario), max_points=max_points)
+    return out
+
+
+def _color(name, i):
+    return ENGINE_COLORS.get(name, f"C{(4 + i) % 10}")
+
+
+def marginals_overlay(dts: dict, grid=None, sites=POSE_SITES, bins: int = 60, *,
+                      true_pose=None) -> Figure:
+    """Each engine's marginal of each site (weighted particle histogram) over a reference.
+
+    ``dts``: engine name -> belief DataTree, or -> list of belief DataTrees (one row per
+    attempt >= 1; the prior is left out when later attempts exist). ``grid``: the reference,
+    an ``inference.grid.GridPosterior`` (``axes``, ``marginals``) or ``attempt -> GridPosterior``
+    (:func:`grid_references`); without one, an entry of ``dts`` from an exact engine
+    (``kind = "exact"``) is drawn as the reference. ``true_pose``: ``(x, y, theta)`` drawn as a
+    dashed vertical line (default :func:`true_pose_of` the first tree; None draws none).
     """
-    fig, axes = plt.subplots(1, len(sites), figsize=(4 * len(sites), 3.4), squeeze=False)
-    for ax, site in zip(axes[0], sites, strict=True):
-        allv = np.concatenate([_draws(dt, site) for dt in dts.values()])
-        lo, hi = np.quantile(allv, [0.001, 0.999])
-        pad = 0.1 * (hi - lo + 1e-9)
-        edges = np.linspace(lo - pad, hi + pad, bins + 1)
-        mids = 0.5 * (edges[1:] + edges[:-1])
-        if grid is not None:
-            ax.plot(np.asarray(grid.axes[site]), np.asarray(grid.marginals[site]), color="black", lw=2.5,
-                    label="grid reference")
-        for name, dt in dts.items():
-            dens = _weighted_hist(dt, site, edges)
-            exact = _is_exact(dt)
-            if exact and grid is None:
-                ax.plot(mids, dens, color="black", lw=2.5, label=f"{name} (reference)")
-            elif not exact:
-                ax.step(mids, dens, where="mid", color=ENGINE_COLORS.get(name), lw=1.2, label=name)
-        ax.set_xlabel(site)
-        ax.set_xlim(edges[0], edges[-1])
-    axes[0, 0].set_ylabel("density")
-    axes[0, -1].legend(fontsize=8)
+    runs = {name: ([v] if isinstance(v, xr.DataTree) else list(v)) for name, v in dts.items()}
+    by_attempt: dict[int, dict] = {}
+    for name, seq in runs.items():
+        for i, dt in enumerate(seq):
+            by_attempt.setdefault(int(dt.attrs.get("attempt", i)), {})[name] = dt
+    attempts = sorted(by_attempt)
+    if len(attempts) > 1 and attempts[0] == 0:
+        attempts = attempts[1:]
+    if true_pose is None:
+        first = next(iter(by_attempt[attempts[0]].values()))
+        true_pose = true_pose_of(first)
+    sites = [s for s in sites if all(s in dt["posterior"] for d in by_attempt.values() for dt in d.values())]
+    fig, axes = plt.subplots(len(attempts), len(sites), figsize=(4 * len(sites), 2.9 * len(attempts)),
+                             squeeze=False)
+    for row, t in zip(axes, attempts, strict=True):
+        here = by_attempt[t]
+        ref = grid.get(t) if isinstance(grid, dict) else (grid if len(attempts) == 1 else None)
+        for ax, site in zip(row, sites, strict=True):
+            allv = np.concatenate([_draws(dt, site) for dt in here.values()])
+            lo, hi = np.quantile(allv, [0.001, 0.999])
+            k = POSE_SITES.index(site) if site in POSE_SITES else None
+            truth = None if true_pose is None or k is None else float(true_pose[k])
+            if truth is not None:
+                lo, hi = min(lo, truth), max(hi, truth)
+            pad = 0.1 * (hi - lo + 1e-9)
+            edges = np.linspace(lo - pad, hi + pad, bins + 1)
+            mids = 0.5 * (edges[1:] + edges[:-1])
+            if ref is not None and site in ref.axes:
+                ax.plot(np.asarray(ref.axes[site]), np.asarray(ref.marginals[site]), color="black",
+                        lw=2.5, label="dense-grid reference")
+            for i, (name, dt) in enumerate(here.items()):
+                dens = _weighted_hist(dt, site, edges)
+                if _is_exact(dt) and ref is None:
+                    ax.plot(mids, dens, color="black", lw=2.5, label=f"{name} (exact reference)")
+                else:
+                    ax.step(mids, dens, where="mid", color=_color(name, i), lw=1.2, label=name)
+            if truth is not None:
+                ax.axvline(truth, color="crimson", ls="--", lw=1.2, label="true pose")
+            ax.set_xlabel(_label(site))
+            ax.set_ylabel(f"density (1/{_unit(site)})")
+            ax.set_xlim(edges[0], edges[-1])
+            ax.set_title(f"after attempt {t}: {site}" if t else f"prior: {site}", fontsize=10)
+    handles: dict = {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
     fig.tight_layout()
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), fontsize=8,
+               bbox_to_anchor=(0.5, 1.0), frameon=False)
     return fig
 
 
@@ -425,15 +608,12 @@ def _is_exact(dt) -> bool:
     return str(dt.attrs.get("kind", "")) == "exact"
 
 
-def _kish(dt) -> float:
-    # weighted engines record the ESS before resampling: it is the informative one
-    for key in ("ess_before_resampling", "ess"):
-        if "sample_stats" in dt.children and key in dt["sample_stats"]:
-            return float(np.nanmin(dt["sample_stats"][key].values))
-    if "particles" in dt.children:
-        lw = dt["particles"]["log_weight"].values
-        return float(np.min(1 / np.sum(np.exp(2 * lw), -1)))
-    return float("nan")
+def _stat_min(dt, key):
+    if "sample_stats" not in dt.children or key not in dt["sample_stats"]:
+        return None
+    v = np.asarray(dt["sample_stats"][key].values, float)
+    v = v[np.isfinite(v)]
+    return float(v.min()) if v.size else None
 
 
 def _ess_bulk(dt) -> float:
@@ -443,48 +623,103 @@ def _ess_bulk(dt) -> float:
     return float(min(ess[v].values.min() for v in ess.data_vars))
 
 
-def ess_tempering(runs: dict) -> Figure:
-    """Kish ESS per attempt for every engine and the SMC tempering schedule per attempt.
+def _ess_series(dt) -> dict:
+    """``label -> value`` of what tells one belief's health (empty for exact engines and for
+    the prior, which no update produced): the engine contract's ESS before resampling and
+    distinct ancestors where recorded, else (MCMC) the arviz-stats bulk ESS, else the Kish ESS
+    of the stored weights."""
+    if _is_exact(dt) or int(dt.attrs.get("attempt", 1)) == 0:
+        return {}
+    out = {}
+    for key, label in (("ess_before_resampling", "ESS before resampling"),
+                       ("distinct_ancestors", "distinct ancestors")):
+        v = _stat_min(dt, key)
+        if v is not None:
+            out[label] = v
+    if not out:
+        if str(dt.attrs.get("kind", "")) == "mcmc":
+            out["bulk ESS"] = _ess_bulk(dt)
+        elif int(dt.attrs.get("weighted", 0)) and "particles" in dt.children:
+            lw = dt["particles"]["log_weight"].values
+            out["Kish ESS of the weights"] = float(np.min(1 / np.sum(np.exp(2 * lw), -1)))
+    return out
 
-    ``runs``: engine name -> list of belief DataTrees ordered by attempt. Engines whose draws
-    are unweighted (MCMC) show the arviz-stats bulk ESS (min over sites) instead, dashed.
+
+def _tempering(dt):
+    if "sample_stats" not in dt.children:
+        return None
+    ss = dt["sample_stats"]
+    for key in _TEMPER_NAMES:
+        if key in ss:
+            v = np.asarray(ss[key].values, float)
+            return v.reshape(-1, v.shape[-1])[0] if v.ndim > 1 else v.reshape(-1)
+    return None
+
+
+def ess_panels(runs: dict) -> tuple[bool, bool]:
+    """``(has_ess, has_tempering)``: whether :func:`ess_tempering` has anything to draw in each
+    panel (an ESS needs a non-exact engine with an attempt; a schedule a ``tempering``
+    sample stat). Reads the trees' kinds and sample stats, never engine names."""
+    has_ess = any(_ess_series(dt) for dts in runs.values() for dt in dts)
+    has_temper = any(_tempering(dt) is not None for dts in runs.values() for dt in dts)
+    return has_ess, has_temper
+
+
+_ESS_STYLE = {"ESS before resampling": "o-", "distinct ancestors": "^:", "bulk ESS": "s--",
+              "Kish ESS of the weights": "d-"}
+
+
+def ess_tempering(runs: dict) -> Figure:
+    """ESS per attempt for every engine and the tempering schedule per attempt.
+
+    ``runs``: engine name -> list of belief DataTrees ordered by attempt. Weighted engines
+    show the ESS before resampling and the distinct ancestors they record (the Kish ESS of
+    the stored, resampled weights is always N and says nothing); MCMC engines the arviz-stats
+    bulk ESS (dashed); exact engines and the prior are left out. The schedule panel is drawn
+    for every tree with a ``tempering`` sample stat (any engine); a panel with nothing to draw
+    is left out (``ValueError`` when both are empty).
     """
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.4))
-    any_temper = False
-    for name, dts in runs.items():
-        t = [int(dt.attrs.get("attempt", i)) for i, dt in enumerate(dts)]
-        if any(int(dt.attrs.get("weighted", 1)) or "ess" in dt["sample_stats"] for dt in dts[1:]):
-            a.plot(t, [_kish(dt) for dt in dts], "o-", color=ENGINE_COLORS.get(name), label=name)
-        else:
-            a.plot(t, [_ess_bulk(dt) for dt in dts], "s--", color=ENGINE_COLORS.get(name),
-                   label=f"{name} (bulk ESS)")
-        for dt, tt in zip(dts, t, strict=True):
-            if "sample_stats" not in dt.children:
-                continue
-            ss = dt["sample_stats"]
-            for key in _TEMPER_NAMES:
-                if key in ss:
-                    v = np.asarray(ss[key].values)
-                    v = v.reshape(-1, v.shape[-1])[0] if v.ndim > 1 else v
-                    b.plot(np.arange(v.size), v, ".-", label=f"{name} attempt {tt}")
-                    any_temper = True
-                    break
-    a.axhline(400, color="grey", ls=":")
-    a.set_xlabel("attempt")
-    a.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
-    a.set_ylabel("ESS (min over chains)")
-    a.set_yscale("log")
-    a.legend(fontsize=8)
-    a.set_title("effective sample size")
-    if any_temper:
+    has_ess, has_temper = ess_panels(runs)
+    if not (has_ess or has_temper):
+        raise ValueError("ess_tempering: no engine recorded an ESS or a tempering schedule")
+    n_panels = int(has_ess) + int(has_temper)
+    fig, axes = plt.subplots(1, n_panels, figsize=(5 * n_panels, 3.4), squeeze=False)
+    panels = list(axes[0])
+    a = panels.pop(0) if has_ess else None
+    b = panels.pop(0) if has_temper else None
+    from probgrasp.reports.diagnostics import ESS_MIN
+
+    for i, (name, dts) in enumerate(runs.items()):
+        if a is not None:
+            series: dict[str, tuple[list, list]] = {}
+            for dt in dts:
+                for label, v in _ess_series(dt).items():
+                    ts, vs = series.setdefault(label, ([], []))
+                    ts.append(int(dt.attrs.get("attempt", 0)))
+                    vs.append(max(v, 0.5))  # log axis
+            for label, (ts, vs) in series.items():
+                a.plot(ts, vs, _ESS_STYLE.get(label, "o-"), color=_color(name, i), label=f"{name}: {label}")
+        if b is not None:
+            for dt in dts:
+                v = _tempering(dt)
+                if v is not None and v.size:
+                    tt = int(dt.attrs.get("attempt", 0))
+                    b.plot(np.arange(1, v.size + 1), v, ".-", label=f"{name} attempt {tt}")
+    if a is not None:
+        a.axhline(ESS_MIN, color="grey", ls=":", label=f"ESS < {ESS_MIN} flag")
+        a.set_xlabel("attempt")
+        a.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+        a.set_ylabel("particles (min over replicates)")
+        a.set_yscale("log")
+        a.legend(fontsize=7)
+        a.set_title("effective sample size")
+    if b is not None:
         b.set_xlabel("tempering step")
         b.set_ylabel("inverse temperature")
+        b.set_ylim(-0.02, 1.05)
+        b.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
         b.legend(fontsize=7)
-    else:
-        b.text(0.5, 0.5, "no tempering schedule recorded\n(no SMC engine in this run)",
-               ha="center", va="center", transform=b.transAxes)
-        b.set_axis_off()
-    b.set_title("SMC tempering schedule")
+        b.set_title("tempering schedule")
     fig.tight_layout()
     return fig
 
@@ -492,41 +727,48 @@ def ess_tempering(runs: dict) -> Figure:
 # --- ArviZ plots -----------------------------------------------------------------------------
 
 
-def _posterior_only(dt: xr.DataTree, stats=("diverging",)) -> xr.DataTree:
-    """Posterior (+ the draw-level sample stats arviz-plots understands)."""
-    groups = {"posterior": dt["posterior"].to_dataset()}
+def _posterior_only(dt: xr.DataTree, stats=("diverging",), var_names=POSE_SITES):
+    """Posterior (+ the draw-level sample stats arviz-plots understands), its sites renamed
+    with their units (``x0 (units)``, ``theta0 (deg)``) so that ArviZ's axis labels carry
+    them; returns the tree and the renamed ``var_names``."""
+    post = dt["posterior"].to_dataset()
+    names = {v: _label(v) for v in var_names if v in post}
+    groups = {"posterior": post[list(names)].rename(names)}
     if "sample_stats" in dt.children:
         ss = dt["sample_stats"].to_dataset()
         keep = [k for k in stats if k in ss and set(ss[k].dims) == {"chain", "draw"}]
         if keep:
             groups["sample_stats"] = ss[keep]
-    return xr.DataTree.from_dict(groups)
+    return xr.DataTree.from_dict(groups), list(names.values())
 
 
 def arviz_trace(dt: xr.DataTree, var_names=POSE_SITES):
     """arviz-plots ``plot_trace_dist`` (trace + marginal per chain)."""
     import arviz_plots as azp
 
-    return azp.plot_trace_dist(_posterior_only(dt), var_names=list(var_names), backend="matplotlib")
+    tree, names = _posterior_only(dt, var_names=var_names)
+    return azp.plot_trace_dist(tree, var_names=names, backend="matplotlib")
 
 
 def arviz_rank(dt: xr.DataTree, var_names=POSE_SITES):
     import arviz_plots as azp
 
-    return azp.plot_rank(_posterior_only(dt), var_names=list(var_names), backend="matplotlib")
+    tree, names = _posterior_only(dt, var_names=var_names)
+    return azp.plot_rank(tree, var_names=names, backend="matplotlib")
 
 
 def arviz_pair(dt: xr.DataTree, var_names=POSE_SITES):
     import arviz_plots as azp
 
-    return azp.plot_pair(_posterior_only(dt), var_names=list(var_names), backend="matplotlib",
-                         marginal=True)
+    tree, names = _posterior_only(dt, var_names=var_names)
+    return azp.plot_pair(tree, var_names=names, backend="matplotlib", marginal=True)
 
 
 def arviz_energy(dt: xr.DataTree):
     import arviz_plots as azp
 
-    return azp.plot_energy(_posterior_only(dt, stats=("energy",)), backend="matplotlib")
+    tree, _ = _posterior_only(dt, stats=("energy",))
+    return azp.plot_energy(tree, backend="matplotlib")
 
 
 # --- run directory -----------------------------------------------------------------------------
@@ -574,7 +816,7 @@ def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = Fa
 
     out: list[FigureInfo] = []
 
-    def make(name, builder, caption_key=None):
+    def make(name, builder, caption_key=None, prefix=""):
         path = fig_dir / f"{name}.png"
         if force or not path.exists():
             try:
@@ -586,34 +828,54 @@ def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = Fa
                 plt.close("all")
                 return
             save_figure(result, path)
-        out.append(FigureInfo(name, path, CAPTIONS[caption_key or name]))
+        out.append(FigureInfo(name, path, prefix + CAPTIONS[caption_key or name]))
+
+    def updated(name):  # the beliefs after each attempt (the prior alone if none was made)
+        dts = beliefs(name)
+        later = [dt for dt in dts if int(dt.attrs.get("attempt", 0)) > 0]
+        return later or dts[:1]
 
     make("fig3_likelihoods", lambda: fig3_likelihoods(scenario))
     if engine is not None:
         make("fig4_particle_clouds", lambda: fig4_particle_clouds(beliefs(engine), scenario))
-        last = lambda: beliefs(engine)[-1]  # noqa: E731
         planned = [dt for dt in beliefs(engine) if "planner" in dt.children]
         if planned:
-            make("fig4d_planner", lambda: fig4d_planner(planned[-1], scenario.stability.threshold))
-        make("stability_landscape", lambda: stability_landscape(last(), scenario))
+            make("fig4d_planner", lambda: fig4d_planner(planned, scenario.stability.threshold))
+        make("stability_landscape", lambda: stability_landscape(updated(engine), scenario))
     if files:
-        make("marginals_overlay", lambda: marginals_overlay({n: beliefs(n)[-1] for n in files}))
-        make("ess_tempering", lambda: ess_tempering(
-            {n: beliefs(n) for n in files if not _is_exact(beliefs(n)[-1])}))
+        # the dense grid is the reference wherever it applies (pose-only models), computed from
+        # the saved observations; otherwise an exact engine's draws, if the run has one
+        model = get_model(scenario.model)
+        if reference_available(scenario, model):
+            first = next(iter(files))
+            key, refs = "marginals_overlay", lambda: grid_references(updated(first), scenario, model)
+        else:
+            exact = any(_is_exact(beliefs(n)[-1]) for n in files)
+            key, refs = ("marginals_overlay_exact" if exact else "marginals_overlay_noref"), dict
+        make("marginals_overlay", lambda: marginals_overlay(
+            {n: updated(n) for n in files}, grid=refs(), sites=model.latent_sites(scenario),
+            true_pose=true_pose_of(beliefs(next(iter(files)))[-1], scenario)), key)
+        runs = {n: beliefs(n) for n in files if not _is_exact(beliefs(n)[-1])}
+        has_ess, has_temper = ess_panels(runs)
+        if has_ess or has_temper:  # nothing to draw for exact engines: no empty figure
+            make("ess_tempering", lambda: ess_tempering(runs), "ess_tempering" if has_temper else "ess")
     for name in files:
-        last = beliefs(name)[-1]
-        if _is_exact(last):
-            continue
-        chains = last["posterior"].sizes.get("chain", 1) > 1
-        # trace and rank plots read chains: MCMC chains or independent replicates, never the
-        # storage order of one weighted particle set
-        if chains or str(last.attrs.get("kind", "")) == "mcmc":
-            make(f"{name}-trace", functools.partial(arviz_trace, last), "trace")
-        if chains:  # rank plots compare chains
-            make(f"{name}-rank", functools.partial(arviz_rank, last), "rank")
-        make(f"{name}-pair", functools.partial(arviz_pair, last), "pair")
-        if "sample_stats" in last.children and "energy" in last["sample_stats"]:
-            make(f"{name}-energy", functools.partial(arviz_energy, last), "energy")
+        for dt in updated(name):
+            if _is_exact(dt):
+                continue
+            t = int(dt.attrs.get("attempt", 0))
+            tag = f"{name}-attempt{t}"
+            prefix = f"{name}, after attempt {t}. " if t else f"{name}, prior. "
+            chains = dt["posterior"].sizes.get("chain", 1) > 1
+            # trace and rank plots read chains: MCMC chains or independent replicates, never the
+            # storage order of one weighted particle set
+            if chains or str(dt.attrs.get("kind", "")) == "mcmc":
+                make(f"{tag}-trace", functools.partial(arviz_trace, dt), "trace", prefix)
+            if chains:  # rank plots compare chains
+                make(f"{tag}-rank", functools.partial(arviz_rank, dt), "rank", prefix)
+            make(f"{tag}-pair", functools.partial(arviz_pair, dt), "pair", prefix)
+            if "sample_stats" in dt.children and "energy" in dt["sample_stats"]:
+                make(f"{tag}-energy", functools.partial(arviz_energy, dt), "energy", prefix)
     plt.close("all")
     return out
 

@@ -244,6 +244,165 @@ def test_fig3_densities_come_from_the_model():
                                    atol=1e-6, err_msg=axis)
 
 
+def _belief_trees(run_dir, engine):
+    files = sorted((run_dir / "beliefs" / engine).glob("attempt-*.nc"), key=lambda p: int(p.stem[8:]))
+    return [load_datatree(p) for p in files]
+
+
+def _with_attrs(dt, **attrs):
+    out = dt.copy()
+    out.attrs.update(attrs)
+    return out
+
+
+def _axis_labels(fig):
+    return [lab for ax in fig.axes if ax.axison for lab in (ax.get_xlabel(), ax.get_ylabel()) if lab]
+
+
+def _true_pose_marks(ax):
+    return [ln for ln in ax.get_lines() if ln.get_label() == "true pose"]
+
+
+def test_particle_clouds_mark_the_true_pose_have_tick_labels_and_units(run_dir):
+    import matplotlib.pyplot as plt
+
+    from probgrasp.reports.figures import fig4_particle_clouds
+
+    dts = _belief_trees(run_dir, "pf-bayes")
+    # five panels: two rows, the second partly empty -- the layout whose upper panels lost
+    # their x tick labels to sharex
+    five = [_with_attrs(dt, attempt=t) for t, dt in enumerate((dts * 3)[:5])]
+    fig = fig4_particle_clouds(five, SC)
+    fig.canvas.draw()
+    shown = [ax for ax in fig.axes if ax.axison]
+    assert len(shown) == 5
+    for ax in shown:
+        labels = [t.get_text() for t in ax.get_xticklabels() if t.get_visible() and t.get_text()]
+        assert labels, ax.get_title()
+        (mark,) = _true_pose_marks(ax)
+        np.testing.assert_allclose(np.ravel(mark.get_data()), SC.object.true_pose[:2])
+        assert "(units)" in ax.get_xlabel() and "(units)" in ax.get_ylabel()
+    plt.close(fig)
+    # a run from recorded measurements may know no true pose: nothing drawn for it
+    unknown = [dt.copy(deep=True) for dt in dts]
+    for dt in unknown:
+        dt["constant_data"]["true_pose"].values[...] = np.nan
+    fig = fig4_particle_clouds(unknown, SC)
+    assert not any(_true_pose_marks(ax) for ax in fig.axes)
+    assert not any(ln.get_label() == "true object" for ax in fig.axes for ln in ax.get_lines())
+    plt.close(fig)
+
+
+def test_marginals_draw_the_grid_reference_and_true_pose_for_every_attempt(run_dir):
+    import matplotlib.pyplot as plt
+
+    from probgrasp.inference.grid import grid_posterior
+    from probgrasp.reports.figures import grid_references, marginals_overlay, observations_of
+
+    runs = {e: _belief_trees(run_dir, e) for e in ("pf-bayes", "smc-like")}
+    refs = grid_references(runs["pf-bayes"], SC, MODEL)
+    assert sorted(refs) == [1, 2]  # every attempt, the prior left out
+    # the reference is grid_posterior of the observations saved in the tree
+    obs2 = observations_of(runs["pf-bayes"][2], SC)
+    assert int(obs2.count) == 2
+    direct = grid_posterior(MODEL, SC, obs2, max_points=2**20)
+    assert refs[2].mean["theta0"] == pytest.approx(direct.mean["theta0"], abs=1e-9)
+    fig = marginals_overlay(runs, grid=refs)
+    assert len(fig.axes) == 2 * 3  # one row per attempt, one column per site
+    for ax, (t, site) in zip(fig.axes, [(t, s) for t in (1, 2) for s in SITES], strict=True):
+        assert ax.get_title() == f"after attempt {t}: {site}"
+        (ref,) = [ln for ln in ax.get_lines() if ln.get_label() == "dense-grid reference"]
+        np.testing.assert_allclose(ref.get_xdata(), refs[t].axes[site])
+        (mark,) = _true_pose_marks(ax)
+        assert mark.get_xdata()[0] == pytest.approx(SC.object.true_pose[SITES.index(site)])
+        unit = "deg" if site == "theta0" else "units"
+        assert ax.get_xlabel() == f"{site} ({unit})" and ax.get_ylabel() == f"density (1/{unit})"
+    plt.close(fig)
+
+
+def test_grid_reference_only_for_pose_only_models():
+    from probgrasp.models import load_scenario
+    from probgrasp.reports.figures import CAPTIONS, reference_available
+
+    assert reference_available(SC)
+    assert not reference_available(load_scenario("unknown-size"))  # x0, y0, theta0, length, width
+    assert "thick black" not in CAPTIONS["marginals_overlay_noref"]
+
+
+def test_ess_panel_reads_the_contract_and_tempering_any_engine(run_dir):
+    import matplotlib.pyplot as plt
+
+    from probgrasp.reports.figures import ess_panels, ess_tempering
+
+    dts = [dt.copy(deep=True) for dt in _belief_trees(run_dir, "smc-like")]
+    sched = {1: [0.1, 0.4, 1.0], 2: [0.5, 1.0]}
+    for t in (1, 2):  # a plugin-named engine that records the contract fields and a schedule
+        dt = dts[t]
+        dt["sample_stats"] = dt["sample_stats"].to_dataset().assign(
+            ess_before_resampling=("chain", [300.0 + t, 250.0 + t]),
+            distinct_ancestors=("chain", [90.0 + t, 80.0 + t]),
+            tempering=(("chain", "step"), np.tile(sched[t], (C, 1))))
+    fig = ess_tempering({"my-engine": dts})
+    a, b = fig.axes
+    ess = {ln.get_label(): ln for ln in a.get_lines()}
+    np.testing.assert_allclose(ess["my-engine: ESS before resampling"].get_ydata(), [251, 252])
+    np.testing.assert_allclose(ess["my-engine: distinct ancestors"].get_ydata(), [81, 82])
+    assert list(ess["my-engine: ESS before resampling"].get_xdata()) == [1, 2]  # no prior point
+    lines = {ln.get_label(): ln for ln in b.get_lines()}
+    for t, v in sched.items():
+        np.testing.assert_allclose(lines[f"my-engine attempt {t}"].get_ydata(), v)
+    plt.close(fig)
+    # an exact engine alone: nothing to draw, so no figure (not an empty panel)
+    exact = [_with_attrs(dt, kind="exact") for dt in _belief_trees(run_dir, "smc-like")]
+    assert ess_panels({"grid": exact}) == (False, False)
+    with pytest.raises(ValueError, match="no engine recorded"):
+        ess_tempering({"grid": exact})
+
+
+def test_run_figures_skip_the_ess_figure_for_an_exact_engine_without_warnings(run_dir, tmp_path):
+    import warnings
+
+    from probgrasp.reports.figures import generate_run_figures
+
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    shutil.rmtree(copy / "beliefs" / "smc-like")
+    (copy / "figures" / "ess_tempering.png").unlink()
+    for p in (copy / "beliefs" / "pf-bayes").glob("*.nc"):
+        save_datatree(_with_attrs(load_datatree(p), kind="exact"), p)  # a grid-like engine
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        figs = generate_run_figures(copy)
+    # e.g. matplotlib's "No artists with labels found to put in legend" for an empty ESS panel
+    assert [str(w.message) for w in caught if issubclass(w.category, UserWarning)] == []
+    names = {f.name for f in figs}
+    assert "ess_tempering" not in names and not (copy / "figures" / "ess_tempering.png").exists()
+    assert "marginals_overlay" in names
+
+
+def test_every_attempt_gets_its_figures(run_dir):
+    import matplotlib.pyplot as plt
+
+    from probgrasp.reports.figures import fig4d_planner, stability_landscape
+
+    names = {p.stem for p in (run_dir / "figures").glob("*.png")}
+    for engine in ("pf-bayes", "smc-like"):
+        for t in (1, 2):  # the bimodal first attempt too, not only the last
+            assert {f"{engine}-attempt{t}-pair", f"{engine}-attempt{t}-trace"} <= names
+    dts = _belief_trees(run_dir, "pf-bayes")
+    fig = stability_landscape(dts[1:], SC)
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert [t.split(":")[0] for t in titles] == ["after attempt 1"] * 2 + ["after attempt 2"] * 2
+    for lab in _axis_labels(fig):
+        assert lab == "P(S | G)" or lab.endswith(("(units)", "(deg)")), lab
+    plt.close(fig)
+    planned = [dt for dt in dts if "planner" in dt.children]
+    fig = fig4d_planner(planned)
+    assert [ax.get_title() for ax in fig.axes if ax.axison] == [
+        f"(d) planning attempt {t + 1}" for t in range(len(planned))]
+    plt.close(fig)
+
+
 # --- run directory + report ------------------------------------------------------------------
 
 
