@@ -31,7 +31,19 @@ SUMMARY_KEYS = ("scenario_name", "engine", "seed", "n_attempts", "stable", "trul
 _ATTEMPT_KEYS = ("attempt", "grasp", "distance", "touched")
 SBC_KEYS = ("engine", "scenario", "model", "sites", "grasps", "replications", "num_draws", "ranks",
             "alpha", "p_values", "passed", "chi2_p", "gamma", "collapsed", "mean_ess")
-_DIAG_COLUMNS = ("mean", "sd", "lb", "ub", "r_hat", "ess_bulk", "ess_tail", "mcse_mean")
+# arviz-stats summary columns: (column, header); lb/ub are found by suffix (eti94_lb, ...)
+_STAT_COLUMNS = (("mean", "mean"), ("sd", "sd"), ("lb", "{ci} low"), ("ub", "{ci} high"))
+_CHAIN_COLUMNS = (("r_hat", "R-hat"), ("ess_bulk", "ESS bulk"), ("ess_tail", "ESS tail"),
+                  ("mcse_mean", "MCSE mean"))
+# engine-level numbers of diagnose(): (stats key, header); shown where some attempt has them
+_HEALTH_COLUMNS = (("ess_before_resampling", "ESS before resampling"),
+                   ("distinct_ancestors", "distinct ancestors"),
+                   ("distinct_particles", "distinct particles"), ("max_weight", "max weight"),
+                   ("min_smc_acceptance", "min acceptance (tempering step)"),
+                   ("divergences", "divergences"))
+HEALTH_CAPTION = "Weighted-particle health (engine contract; the worst replicate)"
+CHAIN_DISAGREE = 0.2  # per-chain P(theta0 > 0) further apart: listed (3 MC sd at 100 draws)
+_KIND_TXT = {"weighted": "weighted particles", "mcmc": "MCMC", "exact": "exact reference draws"}
 
 
 class RunDirError(ValueError):
@@ -128,23 +140,63 @@ def _vec(v, digits=3) -> str:
 
 
 def _touch(a) -> str:
-    return ", ".join(f"{_num(d)} ({'touch' if t else 'miss'})" for d, t in
+    return ", ".join(_num(d) if t else f"{_num(d)} (miss)" for d, t in
                      zip(a["distance"], a["touched"], strict=False))
 
 
-def _attempt_rows(summary) -> list[dict]:
-    rows = []
-    for a in summary["attempts"]:
-        mean, sd = a.get("belief_mean") or {}, a.get("belief_sd") or {}
-        rows.append({
-            "attempt": a["attempt"], "grasp_txt": _vec(a["grasp"]),
-            "planned_txt": _num(a.get("planned_p_stable")), "touch_txt": _touch(a),
-            "belief_txt": {s: f"{_num(mean.get(s))} ± {_num(sd.get(s))}" for s in summary["sites"]},
-            "mass_txt": _num(a.get("mass_theta0_positive")), "p_txt": _num(a.get("p_stable")),
-            "ess_txt": _num(a.get("ess"), 1), "collapsed": bool(a.get("collapsed", False)),
-            "true_outcome": bool(a.get("true_outcome", False)),
-        })
-    return rows
+def _site_txt(site: str) -> str:
+    return site.replace("theta", "θ")
+
+
+def _timeline(summary) -> dict:
+    """The episode timeline: ``columns`` (``label``, ``md`` Markdown label, ``title`` tooltip,
+    ``left``) and ``rows`` of cells (``text``, optional ``badge`` class and ``note``).
+
+    A column whose value no attempt records (``None`` in every attempt, e.g. the planner's
+    P(S) of an offline comparison, or the ESS before resampling of an MCMC engine) is left out.
+    """
+    attempts = summary["attempts"]
+    sites = list(summary["sites"])
+
+    def cell(text, badge=None, note=None):
+        return {"text": text, "badge": badge, "note": note}
+
+    cols = [
+        ("attempt", "attempt", "", lambda a: cell(str(a["attempt"])), None),
+        ("grasp", "grasp (x, y, θ)", "gripper pose executed, world frame (units, units, deg)",
+         lambda a: cell(_vec(a["grasp"])), None),
+        ("planned", "planned P(S)", "the planner's expected P(S) of this grasp (eq. 4) under the "
+         "belief before it was made", lambda a: cell(_num(a.get("planned_p_stable"))), "planned_p_stable"),
+        ("touch", "d1, d2 (units)", "finger contact distances; (miss): the finger touched nothing",
+         lambda a: cell(_touch(a)), None),
+    ]
+    for x in sites:
+        cols.append((f"site:{x}", f"{_site_txt(x)} mean ± sd", f"belief after this attempt ({x})",
+                     lambda a, x=x: cell(f"{_num((a.get('belief_mean') or {}).get(x))} ± "
+                                         f"{_num((a.get('belief_sd') or {}).get(x))}"), None))
+    cols += [
+        ("mass", "P(θ0 > 0)", "mass of the belief on theta0 > 0 (the mirror mode)",
+         lambda a: cell(_num(a.get("mass_theta0_positive"))), "mass_theta0_positive"),
+        ("p", "P(S) of this grasp, updated belief", "expected P(S) of the grasp just made under the "
+         "belief updated on its readings (the stopping test)",
+         lambda a: cell(_num(a.get("p_stable"))), "p_stable"),
+        ("ess", "ESS before resampling", "Kish ESS 1/sum(w^2) of the particle weights after "
+         "weighing by this attempt, before resampling (after it, every weight is 1/N)",
+         lambda a: cell(_num(a.get("ess_before_resampling"), 1),
+                        "bad" if a.get("collapsed") else None,
+                        "collapsed" if a.get("collapsed") else None), "ess_before_resampling"),
+        ("anc", "distinct ancestors", "particles before the update that have descendants after it",
+         lambda a: cell(_num(a.get("distinct_ancestors"), 0)), "distinct_ancestors"),
+        ("outcome", "true outcome", "whether the executed grasp was truly stable (simulated ground truth)",
+         lambda a: cell("stable" if a.get("true_outcome") else "unstable",
+                        "ok" if a.get("true_outcome") else "bad"), None),
+    ]
+    keep = [c for c in cols if c[4] is None or any(a.get(c[4]) is not None for a in attempts)]
+    return {
+        "columns": [{"key": k, "label": lab, "md": lab, "title": title, "left": k == "outcome"}
+                    for k, lab, title, _, _ in keep],
+        "rows": [[fn(a) for _, _, _, fn, _ in keep] for a in attempts],
+    }
 
 
 def _scenario_facts(sc: Scenario):
@@ -159,28 +211,94 @@ def _scenario_facts(sc: Scenario):
     ]
 
 
+def chain_masses(dt) -> list[float] | None:
+    """Per-chain posterior mass of ``theta0 > 0`` (mean of ``theta0 > 0`` over each chain's
+    draws of the DataTree ``posterior``), or None without a ``theta0`` site."""
+    post = dt["posterior"]
+    if "theta0" not in post:
+        return None
+    return [float(v) for v in (post["theta0"] > 0).mean("draw").values.reshape(-1)]
+
+
+def _belief_paths(run_dir: Path):
+    paths = Path(run_dir, "beliefs").glob("*/attempt-*.nc")
+    return sorted(paths, key=lambda p: (p.parent.name, int(p.stem.split("-", 1)[1])))
+
+
 def _diagnostics(run_dir: Path) -> list[dict]:
+    """Per engine: the summary table, the weighted-particle health table and the notes.
+
+    Chain diagnostics (R-hat, bulk/tail ESS, MCSE) appear only where
+    ``diagnose(dt).stats["chain_diagnostics"]`` holds (MCMC chains, replicates); otherwise the
+    reason sentence is printed and the engine-contract numbers (ESS before resampling,
+    distinct ancestors, max weight) carry the belief's health.
+    """
+    from probgrasp.reports.io import load_datatree
+
+    ci = f"{int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()}"
+    engines: dict[str, dict] = {}
     try:
-        results = diag.diagnose_run(run_dir)
+        for path in _belief_paths(run_dir):
+            dt = load_datatree(path)
+            r = diag.diagnose(dt)
+            attempt = int(path.stem.split("-", 1)[1])
+            name = r.engine or path.parent.name
+            eng = engines.setdefault(name, {"name": name, "items": [], "flags": [], "n_flags": 0,
+                                            "kind": _KIND_TXT.get(r.stats.get("kind"), r.stats.get("kind"))})
+            eng["items"].append((attempt, r, chain_masses(dt) if r.stats.get("chain_diagnostics") else None))
+            if r.flags:
+                eng["flags"].append(f"attempt {attempt}: " + "; ".join(f.message for f in r.flags))
+            eng["n_flags"] += len(r.flags)
     except (ValueError, FileNotFoundError, KeyError) as e:
         raise RunDirError(f"{run_dir / 'beliefs'}: {e}") from None
-    engines: dict[str, dict] = {}
-    for r in results:
-        eng = engines.setdefault(r.engine, {"name": r.engine, "rows": [], "flags": [], "n_flags": 0})
-        table = r.summary
-        lb = next((c for c in table.columns if c.endswith("_lb")), None)
-        ub = next((c for c in table.columns if c.endswith("_ub")), None)
-        eng["columns"] = [{"lb": lb or "lb", "ub": ub or "ub"}.get(c, c) for c in _DIAG_COLUMNS]
-        for site, row in table.iterrows():
-            values = []
-            for c in _DIAG_COLUMNS:
-                key = {"lb": lb, "ub": ub}.get(c, c)
-                v = row.get(key) if key else None
-                values.append(_num(v, 0) if c.startswith("ess") else _num(v))
-            eng["rows"].append({"attempt": r.attempt, "site": site, "cells": values})
-        if r.flags:
-            eng["flags"].append(f"attempt {r.attempt}: " + "; ".join(f.message for f in r.flags))
-        eng["n_flags"] += len(r.flags)
+    for eng in engines.values():
+        items = eng.pop("items")
+        chains = any(r.stats.get("chain_diagnostics") for _, r, _ in items)
+        cols = [(c, h.format(ci=ci)) for c, h in _STAT_COLUMNS] + (list(_CHAIN_COLUMNS) if chains else [])
+        eng["columns"] = [h for _, h in cols]
+        eng["rows"] = []
+        for attempt, r, _ in items:
+            table = r.summary
+            found = {"lb": next((c for c in table.columns if c.endswith("_lb")), None),
+                     "ub": next((c for c in table.columns if c.endswith("_ub")), None)}
+            for site, row in table.iterrows():
+                cells = []
+                for c, _ in cols:
+                    key = found.get(c, c)
+                    v = row.get(key) if key in table.columns else None
+                    cells.append(_num(v, 0) if c.startswith("ess") else _num(v))
+                eng["rows"].append({"attempt": attempt, "site": site, "cells": cells})
+        # why no chain diagnostics (one sentence per distinct reason, with its attempts)
+        reasons: dict[str, list] = {}
+        for attempt, r, _ in items:
+            if not r.stats.get("chain_diagnostics") and r.stats.get("no_chain_diagnostics"):
+                reasons.setdefault(r.stats["no_chain_diagnostics"], []).append(attempt)
+        eng["no_chain"] = []
+        for why, ts in reasons.items():
+            where = "" if len(ts) == len(items) else " at attempt " + ", ".join(map(str, ts))
+            eng["no_chain"].append(f"No R-hat or bulk ESS{where}: {why}.")
+        # weighted-particle health per attempt (engine-contract sample stats)
+        hcols = [(k, h) for k, h in _HEALTH_COLUMNS if any(r.stats.get(k) is not None for _, r, _ in items)]
+        if not any(k == "ess_before_resampling" for k, _ in hcols) and not chains and any(
+                r.stats.get("min_kish_ess") is not None for _, r, _ in items):
+            hcols.insert(0, ("min_kish_ess", "Kish ESS of the weights"))
+        eng["health_columns"] = [h for _, h in hcols]
+        eng["health_rows"] = []
+        for attempt, r, _ in items:
+            vals = [r.stats.get(k) for k, _ in hcols]
+            if any(v is not None for v in vals):
+                eng["health_rows"].append(
+                    {"attempt": attempt, "n": r.stats.get("n_draws"),
+                     "cells": [_num(v, 0) if k in ("distinct_ancestors", "distinct_particles", "divergences")
+                               else _num(v, 1) if k.endswith("ess") or k == "ess_before_resampling"
+                               else _num(v) for (k, _), v in zip(hcols, vals, strict=True)]})
+        # chains that disagree about the theta0 mode
+        eng["chain_notes"] = []
+        for attempt, _, masses in items:
+            if masses and len(masses) > 1 and max(masses) - min(masses) > CHAIN_DISAGREE:
+                eng["chain_notes"].append(
+                    f"attempt {attempt}: chains disagree on the θ0 mode: P(θ0 > 0) per chain = "
+                    + ", ".join(_num(m, 2) for m in masses))
     return list(engines.values())
 
 
@@ -213,32 +331,31 @@ def _env():
     )
 
 
+def _md_table(columns, rows) -> list[str]:
+    return ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)] + [
+        "| " + " | ".join(r) + " |" for r in rows]
+
+
 def _markdown(ctx, figures) -> str:
-    s = ctx["s"]
-    out = ["# Probabilistic sensor-based grasping: run report", "",
-           f"scenario **{s['scenario_name']}**, engine **{s['engine']}**, seed {s['seed']}, "
-           f"{s['n_attempts']} attempts; believed stable: {_num(bool(s['stable']))}; "
-           f"truly stable: {_num(bool(s['truly_stable']))}; diagnostic flags: {ctx['n_flags']}", "",
+    out = ["# Probabilistic sensor-based grasping: run report", "", ctx["headline_md"], "",
            "## Scenario", "", ctx["scenario"].description, ""]
     out += [f"- **{k}**: {v}" for k, v in ctx["scenario_facts"]]
-    sites = ctx["sites"]
-    out += ["", "## Episode timeline", "",
-            "| attempt | grasp (x, y, θ) | planned P(S) | d1, d2 (touch) | "
-            + " | ".join(f"{x} mean ± sd" for x in sites) + " | mass θ0>0 | P(S) next | ESS | true outcome |",
-            "|" + "---|" * (8 + len(sites))]
-    for a in ctx["attempts"]:
-        out.append(f"| {a['attempt']} | {a['grasp_txt']} | {a['planned_txt']} | {a['touch_txt']} | "
-                   + " | ".join(a["belief_txt"][x] for x in sites)
-                   + f" | {a['mass_txt']} | {a['p_txt']} | {a['ess_txt']}"
-                   + (" (collapsed)" if a["collapsed"] else "")
-                   + f" | {'stable' if a['true_outcome'] else 'unstable'} |")
+    tl = ctx["timeline"]
+    out += ["", "## Offline sequence" if ctx["comparison_run"] else "## Episode timeline", "",
+            ctx["timeline_intro"], ""]
+    cells = [[c["text"] + (f" ({c['note']})" if c["note"] else "") for c in row] for row in tl["rows"]]
+    out += _md_table([c["md"] for c in tl["columns"]], cells)
     out += ["", "## Diagnostics per engine", ""]
     for eng in ctx["diagnostics"]:
-        out += [f"### {eng['name']} ({eng['n_flags']} flags)", "",
-                "| attempt | site | " + " | ".join(eng["columns"]) + " |",
-                "|" + "---|" * (2 + len(eng["columns"]))]
-        out += [f"| {r['attempt']} | {r['site']} | " + " | ".join(r["cells"]) + " |" for r in eng["rows"]]
-        out += [""] + [f"- ⚠ {f}" for f in eng["flags"]] + [""]
+        out += [f"### {eng['name']} ({eng['kind']}; {eng['n_flags']} flags)", ""]
+        out += [f"{why}" for why in eng["no_chain"]] + ([""] if eng["no_chain"] else [])
+        out += _md_table(["attempt", "site", *eng["columns"]],
+                         [[str(r["attempt"]), r["site"], *r["cells"]] for r in eng["rows"]])
+        if eng["health_rows"]:
+            out += ["", f"{HEALTH_CAPTION}:", ""]
+            out += _md_table(["attempt", *eng["health_columns"]],
+                             [[str(r["attempt"]), *r["cells"]] for r in eng["health_rows"]])
+        out += [""] + [f"- {n}" for n in eng["chain_notes"]] + [f"- ⚠ {f}" for f in eng["flags"]] + [""]
     comp = ctx["comparison"]
     if comp:
         out += ["## Engine comparison", "", "| " + " | ".join(comp["columns"]) + " |",
@@ -248,6 +365,27 @@ def _markdown(ctx, figures) -> str:
     for f in figures:
         out += [f"![{f.name}](figures/{f.path.name})", "", f"*{f.name}.* {f.caption}", ""]
     return "\n".join(out) + "\n"
+
+
+_TIMELINE_INTRO = (
+    "Each row is one grasp attempt: the grasp executed (world frame; x, y in units, θ in deg), "
+    "the planner's expected P(S) for it (planned P(S), under the belief before the grasp), "
+    "the finger readings, the belief after updating on them, the P(S) of the same grasp under "
+    "that updated belief (the stopping test: the loop stops once it exceeds the threshold), "
+    "the health of the particle set after the update (Kish ESS of the weights before "
+    "resampling and the number of distinct ancestors; after resampling every weight is 1/N), "
+    "and whether the executed grasp was truly stable (simulated ground truth).")
+def _headline(s, n_flags):
+    """The sub-title: ``(parts, badges, markdown)``; a part is ``(text, bold)``."""
+    n = s["n_attempts"]
+    parts = [("scenario", s["scenario_name"]), ("engine", s["engine"]), (f"seed {s['seed']}", ""),
+             (f"{n} attempt{'s' if n != 1 else ''}", "")]
+    badges = [("ok", "believed stable") if s["stable"] else ("bad", "not believed stable"),
+              ("ok", "truly stable") if s["truly_stable"] else ("bad", "truly unstable")]
+    badges.append(("warn", f"{n_flags} diagnostic flag{'s' if n_flags != 1 else ''}") if n_flags
+                  else ("ok", "no diagnostic flags"))
+    md = ", ".join(f"{t} **{b}**" if b else t for t, b in parts) + "; " + "; ".join(b for _, b in badges)
+    return parts, badges, md
 
 
 def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
@@ -275,18 +413,24 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
             raise RunDirError(f"{f.path}: corrupt PNG")
         embedded.append({"name": f.name, "caption": f.caption, "data": base64.b64encode(data).decode()})
     fb = s.get("final_belief") or {}
+    n_flags = sum(e["n_flags"] for e in diagnostics)
+    headline, badges, headline_md = _headline(s, n_flags)
+    true_pose = s.get("true_pose", sc.object.true_pose)
     ctx = {
         "s": s, "scenario": sc, "scenario_toml": sc.to_toml(), "scenario_facts": _scenario_facts(sc),
-        "sites": list(s["sites"]), "attempts": _attempt_rows(s),
+        "sites": list(s["sites"]), "timeline": _timeline(s), "comparison_run": False,
+        "timeline_intro": _TIMELINE_INTRO,
+        "note": s.get("note") or "", "headline": headline, "badges": badges, "headline_md": headline_md,
         "final_txt": {x: f"{_num((fb.get('mean') or {}).get(x))} ± {_num((fb.get('sd') or {}).get(x))}"
                       for x in s["sites"]},
-        "true_pose_txt": _vec(s.get("true_pose", sc.object.true_pose)),
+        "final_label": "Final belief",
+        "true_pose_txt": _vec(true_pose) if true_pose is not None else "",
         "timings": ", ".join(f"{k} {_num(v, 2)}" for k, v in (s.get("timings") or run["timings"]).items()),
-        "diagnostics": diagnostics, "n_flags": sum(e["n_flags"] for e in diagnostics),
+        "diagnostics": diagnostics, "n_flags": n_flags, "health_caption": HEALTH_CAPTION,
         "comparison": _comparison(run["comparison"]), "figures": embedded,
         "versions": s.get("versions") or {}, "figure_failures": failures,
         "ci_label": f"{int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()}",
-        "thresholds": {"rhat": diag.RHAT_MAX, "ess": diag.ESS_MIN,
+        "thresholds": {"rhat": diag.RHAT_MAX, "ess": diag.ESS_MIN, "disagree": CHAIN_DISAGREE,
                        "collapse": f"{diag.COLLAPSE_FRACTION:.0%}", "smc": diag.SMC_ACCEPT_MIN},
     }
     html = _env().get_template("report.html.j2").render(**ctx)

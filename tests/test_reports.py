@@ -4,6 +4,7 @@ Every DataTree here has 2 chains x 1000 draws and the paper scenario's capacity 
 model evaluations inside ``belief_to_datatree`` compile once per test process.
 """
 
+import html as html_lib
 import json
 import os
 import re
@@ -481,6 +482,91 @@ def test_broken_run_dir_raises_naming_the_file(report, run_dir, tmp_path, damage
         p.write_bytes(b"\x00garbage{")
     with pytest.raises(RunDirError, match=re.escape(named)):
         build_report(copy)
+
+
+def _copy_run(run_dir, dest):
+    shutil.copytree(run_dir, dest)
+    return dest
+
+
+def _edit_summary(path, fn):
+    s = json.loads((path / "summary.json").read_text())
+    fn(s)
+    atomic_write_text(path / "summary.json", json.dumps(s, indent=1))
+
+
+def _html_table(html, start):
+    """Header texts and row cell texts of the first <table> after ``start`` (tags stripped)."""
+    i = html.index(start)
+    tag = html.rfind("<", 0, i)
+    i = tag if html.startswith("<table", tag) else html.index("<table", i)  # start may be in the tag
+    table = html[i:html.index("</table>", i)]
+    rows = re.findall(r"<tr>(.*?)</tr>", table, re.S)
+
+    def cells(row, tag):
+        found = re.findall(rf"<{tag}[^>]*>(.*?)</{tag}>", row, re.S)
+        return [html_lib.unescape(re.sub(r"<[^>]+>", "", c)).strip() for c in found]
+
+    heads = [cells(r, "th") for r in rows if "<th" in r]
+    return heads, [cells(r, "td") for r in rows if "<td" in r]
+
+
+def test_timeline_shows_the_ess_before_resampling_and_says_which_p_stable(report, run_dir, tmp_path):
+    from probgrasp.reports.html import build_report
+
+    copy = _copy_run(run_dir, tmp_path / "run")
+
+    def contract(s):  # what the demo writes now: Kish ESS after resampling = N, and the truth
+        for i, a in enumerate(s["attempts"]):
+            a.update(ess=2000.0, ess_before_resampling=123.4 + i, distinct_ancestors=56.0 + i,
+                     collapsed=False)
+
+    _edit_summary(copy, contract)
+    html = build_report(copy)[0].read_text()
+    (heads,), rows = _html_table(html, 'id="timeline"')
+    assert "ESS before resampling" in heads and "distinct ancestors" in heads
+    assert "P(S) of this grasp, updated belief" in heads and "planned P(S)" in heads
+    assert "ESS" not in heads and "P(S) next" not in heads
+    col = heads.index("ESS before resampling")
+    assert [r[col] for r in rows] == ["123.4", "124.4"]
+    assert [r[heads.index("distinct ancestors")] for r in rows] == ["56", "57"]
+    assert not any("2000" in c for r in rows for c in r)
+    md = (copy / "report.md").read_text()
+    assert "| ESS before resampling | distinct ancestors |" in md
+
+
+def test_diagnostics_without_chains_give_the_reason_and_the_particle_health(run_dir, tmp_path):
+    from probgrasp.reports.html import build_report
+
+    copy = _copy_run(run_dir, tmp_path / "run")
+    for p in (copy / "beliefs" / "pf-bayes").glob("attempt-*.nc"):
+        one = load_datatree(p).isel(chain=slice(0, 1), missing_dims="ignore")  # one particle set
+        t = int(one.attrs["attempt"])
+        if t:
+            one["sample_stats"] = one["sample_stats"].to_dataset().assign(
+                ess_before_resampling=("chain", [41.5 + t]), distinct_ancestors=("chain", [17.0 + t]),
+                max_weight=("chain", [0.25]))
+        save_datatree(one, p)
+    # replicates of smc-like that disagree on the theta0 mode after attempt 1
+    p = copy / "beliefs" / "smc-like" / "attempt-1.nc"
+    dt = load_datatree(p)
+    th = np.abs(dt["posterior"]["theta0"].values)
+    th[0] *= -1
+    dt["posterior"]["theta0"].values[...] = th
+    save_datatree(dt, p)
+    html = build_report(copy)[0].read_text()
+    pf = html[html.index("<h3>pf-bayes"):html.index("<h3>smc-like")]
+    assert "No R-hat or bulk ESS: one weighted particle set: no chains" in pf
+    heads, rows = _html_table(pf, "<h3>")
+    assert heads == [["attempt", "site", "mean", "sd", "94% ETI low", "94% ETI high"]]
+    (health_heads,), health = _html_table(pf, "</table>")
+    assert health_heads[:4] == ["attempt", "ESS before resampling", "distinct ancestors", "max weight"]
+    assert health == [["1", "42.5", "18", "0.25"], ["2", "43.5", "19", "0.25"]]
+    smc = html[html.index("<h3>smc-like"):html.index('id="figures"')]
+    (heads,), _ = _html_table(smc, "<h3>")
+    assert {"R-hat", "ESS bulk", "ESS tail", "MCSE mean"} <= set(heads)
+    assert "attempt 1: chains disagree on the θ0 mode: P(θ0 &gt; 0) per chain = 0, 1" in smc
+    assert "attempt 0: chains disagree" not in smc  # the prior draws of both chains agree
 
 
 # --- as a user sees it: headless Chromium ---------------------------------------------------------
