@@ -28,7 +28,7 @@ the registry), so importing the package stays cheap.
 
 from __future__ import annotations
 
-import importlib
+from probgrasp._lazy import lazy_exports
 
 __all__ = [
     "Belief", "belief_summary", "EngineInfo", "Engine", "blank_info", "sample_stats",
@@ -46,11 +46,4 @@ _WHERE = {
 }
 
 
-def __getattr__(name):
-    if name in _WHERE:
-        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE, globals())

@@ -59,18 +59,14 @@ def _load_entry_points() -> None:
     global _entry_points_loaded
     if _entry_points_loaded:
         return
-    _entry_points_loaded = True
-    from importlib.metadata import entry_points
+    _entry_points_loaded = True  # before loading: a plugin may read the registry on import
+    from probgrasp.models.registry import load_entry_point_group
 
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name in _REGISTRY:
-            continue
-        try:
-            obj = ep.load()
-        except Exception as e:  # noqa: BLE001 - a broken third-party plugin must be named, not crash
-            raise ImportError(f"engine plugin {ep.name!r} ({ep.value}): cannot be loaded: {e}") from e
+    def handle(ep, obj):
         if callable(obj):
             register_engine(ep.name, obj, source=f"entry point {ep.value}")
+
+    load_entry_point_group(ENTRY_POINT_GROUP, "engine", _REGISTRY, handle)
 
 
 def available_engines() -> tuple[str, ...]:

@@ -41,25 +41,36 @@ def register(model: GraspModel, *, replace: bool = False) -> GraspModel:
     return model
 
 
+def load_entry_point_group(group: str, what: str, registered, handle) -> None:
+    """Load every entry point of ``group`` whose name is not in ``registered`` and pass it to
+    ``handle(entry_point, obj)``; a plugin that fails to load raises ``ImportError`` naming it.
+    Shared by the model and the engine registries."""
+    import importlib.metadata
+
+    for ep in importlib.metadata.entry_points(group=group):
+        if ep.name in registered:
+            continue
+        try:
+            obj = ep.load()
+        except Exception as e:  # noqa: BLE001 - a broken third-party plugin must be named, not crash
+            raise ImportError(f"{what} plugin {ep.name!r} ({ep.value}): cannot be loaded: {e}") from e
+        handle(ep, obj)
+
+
 def _load_entry_points() -> None:
     global _entry_points_loaded
     if _entry_points_loaded:
         return
     _entry_points_loaded = True  # before loading: a plugin may read the registry on import
-    from importlib.metadata import entry_points
 
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name in _REGISTRY:
-            continue
-        try:
-            obj = ep.load()
-        except Exception as e:  # noqa: BLE001 - a broken third-party plugin must be named, not crash
-            raise ImportError(f"model plugin {ep.name!r} ({ep.value}): cannot be loaded: {e}") from e
+    def handle(ep, obj):
         if isinstance(obj, GraspModel):
             register(obj)
         elif not isinstance(obj, ModuleType):
             raise ImportError(f"model plugin {ep.name!r} ({ep.value}): expected a GraspModel or a "
                               f"module that registers one, got {type(obj).__name__}")
+
+    load_entry_point_group(ENTRY_POINT_GROUP, "model", _REGISTRY, handle)
 
 
 def get_model(name: str) -> GraspModel:

@@ -18,7 +18,7 @@ The names in ``__all__`` are imported lazily, so ``import probgrasp.reports`` st
 
 from __future__ import annotations
 
-import importlib
+from probgrasp._lazy import lazy_exports
 
 __all__ = [
     "belief_to_datatree", "episode_to_datatrees", "save_datatree", "load_datatree", "diagnose",
@@ -34,11 +34,4 @@ _WHERE = {
 }
 
 
-def __getattr__(name):
-    if name in _WHERE:
-        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE, globals())
