@@ -19,10 +19,6 @@ from probgrasp.rundir import RunDirError, read_json, write_json
 
 __all__ = ["run_compare", "comparison_table"]
 
-COLUMNS = ("mean error (x0, y0, θ0)", "sd error (x0, y0, θ0)", "P(θ0>0) error", "energy dist.",
-           "log Z error", "ESS", "max R-hat", "compile s", "run s")
-
-
 def _prepare(out: Path, scenario: Scenario, *, force: bool, resume: bool) -> None:
     if force and out.exists():
         shutil.rmtree(out)
@@ -143,6 +139,7 @@ def _summary(scenario, model, records, versions) -> dict:
         })
     return {
         "scenario_name": scenario.name, "model": scenario.model, "engine": "comparison",
+        "mode": "comparison",  # the report reads this field (no stability badges), not the name
         "seed": scenario.seed, "versions": versions, "true_pose": list(scenario.object.true_pose),
         "sites": sites, "n_attempts": n, "max_attempts": scenario.loop.max_attempts,
         "stable": False, "truly_stable": bool(truth[n - 1]) if n else False, "attempts": attempts,
@@ -152,92 +149,42 @@ def _summary(scenario, model, records, versions) -> dict:
     }
 
 
-def _collect(records):
-    rows: dict = {}
-    for r in records:
-        key = (r.get("mode", "offline"), r["engine"], r["attempt"])
-        row = rows.setdefault(key, {})
-        if "site" in r:
-            row.setdefault(r["metric"], {})[r["site"]] = r["value"]
-        else:
-            row[r["metric"]] = r["value"]
-    return rows
-
-
 def comparison_table(records, title=""):
-    """A rich table: one row per engine and attempt (offline), then the closed-loop rows."""
+    """The rich tables of ``reports.html.comparison_tables`` (the report's tables, the same
+    cells): one row per engine and attempt (offline), then the closed-loop rows."""
+    from rich.console import Group
     from rich.table import Table
 
-    rows = _collect(records)
-    t = Table(title=title)
-    for col in ("engine", "attempt", *COLUMNS):
-        t.add_column(col)
-    for (mode, engine, attempt), v in rows.items():
-        if mode != "offline" or engine == "reference":
-            continue
-        rhat = v.get("rhat") or {}
-        t.add_row(
-            engine, str(attempt), _vec(v.get("mean_error")), _vec(v.get("sd_error")),
-            _fmt(v.get("mass_error_theta0_positive")), _fmt(v.get("energy_distance")),
-            _fmt(v.get("log_evidence_error")), _fmt(v.get("ess")),
-            _fmt(max(rhat.values())) if rhat and None not in rhat.values() else "—",
-            _fmt(v.get("compile_s")), _fmt(v.get("run_s")),
-        )
-    loop = Table(title="closed loop (each engine drives the grasp loop)")
-    for col in ("engine", "episodes", "mean attempts", "share stable", "share truly stable",
-                "final |error| (x0, y0, θ0)", "wall s"):
-        loop.add_column(col)
-    for (mode, engine, _), v in rows.items():
-        if mode != "closed-loop":
-            continue
-        loop.add_row(engine, _fmt(v.get("episodes")), _fmt(v.get("mean_attempts")),
-                     _fmt(v.get("share_stable")), _fmt(v.get("share_truly_stable")),
-                     _vec(v.get("final_pose_error")), _fmt(v.get("wall_s")))
-    from rich.console import Group
+    from probgrasp.reports.html import comparison_tables
 
-    return Group(t, loop) if loop.row_count else t
+    tables = comparison_tables(records)
+    out = []
+    for which, name in (("offline", title), ("closed", "closed loop (each engine drives the grasp loop)")):
+        spec = tables[which]
+        if spec is None:
+            continue
+        t = Table(title=name)
+        for col in spec["flat"]:
+            t.add_column(col)
+        for row in spec["rows"]:
+            t.add_row(*row)
+        out.append(t)
+    return Group(*out) if len(out) > 1 else out[0]
 
 
 def comparison_markdown(records) -> str:
     """The same tables as :func:`comparison_table`, as Markdown (``comparison.md``)."""
-    rows = _collect(records)
-    head = ["engine", "attempt", *COLUMNS]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for (mode, engine, attempt), v in rows.items():
-        if mode != "offline" or engine == "reference":
+    from probgrasp.reports.html import comparison_tables
+
+    lines = []
+    for spec in comparison_tables(records).values():
+        if spec is None:
             continue
-        rhat = v.get("rhat") or {}
-        cells = [engine, str(attempt), _vec(v.get("mean_error")), _vec(v.get("sd_error")),
-                 _fmt(v.get("mass_error_theta0_positive")), _fmt(v.get("energy_distance")),
-                 _fmt(v.get("log_evidence_error")), _fmt(v.get("ess")),
-                 _fmt(max(rhat.values())) if rhat and None not in rhat.values() else "—",
-                 _fmt(v.get("compile_s")), _fmt(v.get("run_s"))]
-        lines.append("| " + " | ".join(cells) + " |")
-    loop = [(e, v) for (m, e, _), v in rows.items() if m == "closed-loop"]
-    if loop:
-        lines += ["", "| engine | episodes | mean attempts | share stable | share truly stable | "
-                  "final abs. error (x0, y0, θ0) | wall s |", "|---|---|---|---|---|---|---|"]
-        for e, v in loop:
-            lines.append(f"| {e} | {_fmt(v.get('episodes'))} | {_fmt(v.get('mean_attempts'))} | "
-                         f"{_fmt(v.get('share_stable'))} | {_fmt(v.get('share_truly_stable'))} | "
-                         f"{_vec(v.get('final_pose_error'))} | {_fmt(v.get('wall_s'))} |")
+        if lines:
+            lines.append("")
+        lines += ["| " + " | ".join(spec["flat"]) + " |", "|" + "---|" * len(spec["flat"])]
+        lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in spec["rows"]]
     return "\n".join(lines) + "\n"
-
-
-def _vec(d):
-    if not d:
-        return "—"
-    return ", ".join(_fmt(x) for x in d.values())
-
-
-def _fmt(v):
-    if v is None:
-        return "—"
-    if abs(v) < 1e-12:
-        return "0"
-    if abs(v) >= 100 or (abs(v) < 1e-3 and v != 0):
-        return f"{v:.3g}"
-    return f"{v:.3f}"
 
 
 def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicates: int,

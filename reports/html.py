@@ -24,7 +24,8 @@ from probgrasp.models import Scenario, ScenarioError
 from probgrasp.reports import diagnostics as diag
 from probgrasp.reports.io import atomic_write_text
 
-__all__ = ["RunDirError", "build_report", "build_sbc_report", "load_run", "SUMMARY_KEYS", "SBC_KEYS"]
+__all__ = ["RunDirError", "build_report", "build_sbc_report", "load_run", "comparison_tables",
+           "format_value", "SUMMARY_KEYS", "SBC_KEYS"]
 
 SUMMARY_KEYS = ("scenario_name", "engine", "seed", "n_attempts", "stable", "truly_stable", "sites",
                 "attempts")
@@ -302,25 +303,132 @@ def _diagnostics(run_dir: Path) -> list[dict]:
     return list(engines.values())
 
 
-_KEYS = ("scenario", "mode", "engine", "attempt")
+# --- the engine comparison (comparison.json) ---------------------------------------------------
 
 
-def _comparison(records) -> dict | None:
-    if not records:
-        return None
-    keys = [k for k in _KEYS if any(k in r for r in records)]
-    metrics: list[str] = []
-    table: dict[tuple, dict] = {}
+def format_value(v) -> str:
+    """How a comparison number is written, in the terminal, Markdown and HTML tables alike."""
+    if v is None:
+        return "—"
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    if math.isnan(v):
+        return "n/a"
+    if abs(v) < 1e-12:
+        return "0"
+    if v.is_integer() and abs(v) < 1e6:  # counts (episodes, ancestors, ESS of N draws)
+        return str(int(v))
+    if math.isinf(v) or abs(v) >= 100 or abs(v) < 1e-3:
+        return f"{v:.3g}"
+    return f"{v:.3f}"
+
+
+def _collect(records):
+    """``(mode, engine, attempt) -> {metric: value or {site: value}}`` in record order."""
+    rows: dict = {}
     for i, r in enumerate(records):
-        if not isinstance(r, dict) or "metric" not in r or "value" not in r:
-            raise RunDirError(f"comparison.json: record {i} lacks 'metric' or 'value'")
-        key = tuple(r.get(k, "") for k in keys)
-        if r["metric"] not in metrics:
-            metrics.append(r["metric"])
-        table.setdefault(key, {})[r["metric"]] = r["value"]
-    rows = [[str(v) for v in key] + [_num(vals.get(m)) for m in metrics]
-            for key, vals in sorted(table.items(), key=lambda kv: tuple(str(x) for x in kv[0]))]
-    return {"columns": keys + metrics, "rows": rows, "n_keys": len(keys)}
+        if not isinstance(r, dict) or "metric" not in r or "value" not in r or "engine" not in r:
+            raise RunDirError(f"comparison.json: record {i} lacks 'engine', 'metric' or 'value'")
+        key = (r.get("mode", "offline"), r["engine"], r.get("attempt", 0))
+        row = rows.setdefault(key, {})
+        if r.get("site") is not None:
+            row.setdefault(r["metric"], {})[r["site"]] = r["value"]
+        else:
+            row[r["metric"]] = r["value"]
+    return rows
+
+
+def _sites_of(rows, metric) -> list[str]:
+    out: list[str] = []
+    for v in rows.values():
+        for s in (v.get(metric) or {}) if isinstance(v.get(metric), dict) else ():
+            if s not in out:
+                out.append(s)
+    return out
+
+
+def _max_rhat(v):
+    rhat = v.get("rhat") or {}
+    vals = list(rhat.values()) if isinstance(rhat, dict) else [rhat]
+    return max(vals) if vals and None not in vals else None
+
+
+def comparison_tables(records) -> dict:
+    """The comparison as tables: the one source of the terminal table
+    (``probgrasp.compare.comparison_table``), ``comparison.md`` and the report's section.
+
+    Returns ``{"offline": table, "closed": table or None}``; a table has ``columns`` (each a
+    ``(group, leaf)`` pair: the HTML header groups leaves under ``group``; ``flat`` labels join
+    them) and ``rows`` of formatted cells (:func:`format_value`). Offline: one row per engine
+    and attempt (the reference rows, ``engine = "reference"``, are the yardstick and left out),
+    one column per (site, metric): mean and sd error per site, mode mass error (P(theta0 > 0)),
+    energy distance, log Z error, ESS (before resampling and distinct ancestors, from the
+    engine contract, and of the stored draws), max R-hat over sites, compile and run time.
+    Closed loop: one row per engine.
+    """
+    rows = _collect(records)
+    offline = {k: v for k, v in rows.items() if k[0] == "offline" and k[1] != "reference"}
+    closed = {k: v for k, v in rows.items() if k[0] == "closed-loop"}
+    sites = _sites_of(offline, "mean_error") or _sites_of(offline, "mean")
+
+    def per_site(v, metric):
+        d = v.get(metric) if isinstance(v.get(metric), dict) else {}
+        return [format_value(d.get(s)) for s in sites]
+
+    cols = ([("", "engine"), ("", "attempt")] + [("mean error", _site_txt(s)) for s in sites]
+            + [("sd error", _site_txt(s)) for s in sites])
+    has_mass = any("mass_error_theta0_positive" in v for v in offline.values())
+    if has_mass:
+        cols.append(("mode mass error", "P(θ0 > 0)"))
+    cols += [("energy distance", ""), ("log Z error", ""), ("ESS", "before resampling"),
+             ("ESS", "distinct ancestors"), ("ESS", "of the draws"), ("max R-hat", ""),
+             ("time (s)", "compile"), ("time (s)", "run")]
+    out_rows = []
+    for (_, engine, attempt), v in offline.items():
+        cells = [engine, str(attempt), *per_site(v, "mean_error"), *per_site(v, "sd_error")]
+        if has_mass:
+            cells.append(format_value(v.get("mass_error_theta0_positive")))
+        cells += [format_value(v.get(k)) for k in ("energy_distance", "log_evidence_error",
+                                                   "info_ess_before_resampling",
+                                                   "info_distinct_ancestors", "ess")]
+        cells += [format_value(_max_rhat(v)), format_value(v.get("compile_s")), format_value(v.get("run_s"))]
+        out_rows.append(cells)
+    result = {"offline": _table(cols, out_rows, 2), "closed": None}
+    if closed:
+        err_sites = _sites_of(closed, "final_pose_error")
+        ccols = ([("", "engine"), ("", "episodes"), ("", "mean attempts"), ("share", "believed stable"),
+                  ("share", "truly stable")] + [("final abs. error", _site_txt(s)) for s in err_sites]
+                 + [("wall s", "")])
+        crow = []
+        for (_, engine, _), v in closed.items():
+            err = v.get("final_pose_error") if isinstance(v.get("final_pose_error"), dict) else {}
+            crow.append([engine] + [format_value(v.get(k)) for k in ("episodes", "mean_attempts",
+                                                                     "share_stable", "share_truly_stable")]
+                        + [format_value(err.get(s)) for s in err_sites] + [format_value(v.get("wall_s"))])
+        result["closed"] = _table(ccols, crow, 1)
+    return result
+
+
+def _table(cols, rows, n_keys) -> dict:
+    """``head1``/``head2``: two header rows (a group over its leaves; a lone column spans both)."""
+    head1: list[dict] = []
+    head2: list[str] = []
+    i = 0
+    while i < len(cols):
+        g, leaf = cols[i]
+        j = i + 1
+        while g and j < len(cols) and cols[j][0] == g:
+            j += 1
+        if j - i == 1 and not (g and leaf):
+            head1.append({"text": g or leaf, "rowspan": 2, "colspan": 1, "left": i < n_keys})
+        else:
+            head1.append({"text": g, "rowspan": 1, "colspan": j - i, "left": False})
+            head2 += [leaf for _, leaf in cols[i:j]]
+        i = j
+    return {"columns": cols, "flat": [f"{g} {leaf}".strip() for g, leaf in cols], "rows": rows,
+            "head1": head1, "head2": head2, "n_keys": n_keys}
 
 
 def _env():
@@ -358,9 +466,11 @@ def _markdown(ctx, figures) -> str:
         out += [""] + [f"- {n}" for n in eng["chain_notes"]] + [f"- ⚠ {f}" for f in eng["flags"]] + [""]
     comp = ctx["comparison"]
     if comp:
-        out += ["## Engine comparison", "", "| " + " | ".join(comp["columns"]) + " |",
-                "|" + "---|" * len(comp["columns"])]
-        out += ["| " + " | ".join(r) + " |" for r in comp["rows"]] + [""]
+        out += ["## Engine comparison", "", ctx["comparison_intro"], ""]
+        out += _md_table(comp["offline"]["flat"], comp["offline"]["rows"]) + [""]
+        if comp["closed"]:
+            out += ["Closed loop (each engine drives the grasp loop):", ""]
+            out += _md_table(comp["closed"]["flat"], comp["closed"]["rows"]) + [""]
     out += ["## Figures", ""] + [f"- figure {n} could not be made: {e}" for n, e in ctx["figure_failures"]]
     for f in figures:
         out += [f"![{f.name}](figures/{f.path.name})", "", f"*{f.name}.* {f.caption}", ""]
@@ -375,13 +485,43 @@ _TIMELINE_INTRO = (
     "the health of the particle set after the update (Kish ESS of the weights before "
     "resampling and the number of distinct ancestors; after resampling every weight is 1/N), "
     "and whether the executed grasp was truly stable (simulated ground truth).")
-def _headline(s, n_flags):
-    """The sub-title: ``(parts, badges, markdown)``; a part is ``(text, bold)``."""
+_COMPARISON_TIMELINE_INTRO = (
+    "The fixed offline sequence of grasps fed to every engine (world frame; x, y in units, θ in "
+    "deg), its finger readings, the dense-grid reference posterior after each attempt, and "
+    "whether the grasp was truly stable (simulated ground truth). No engine planned these "
+    "grasps, so there is no planned P(S) or stopping test.")
+_COMPARISON_INTRO = (
+    "From comparison.json, against the dense-grid reference posterior of the offline sequence: "
+    "one row per engine and attempt (means over replicates). Errors are engine minus "
+    "reference, in each site's units (x0, y0: units; θ0: deg); mode mass error: error of "
+    "P(θ0 > 0); energy distance between the engine's draws and the reference's "
+    "(sites scaled by the reference sd); log Z error: error of the log evidence estimate "
+    "(engines that estimate it); ESS before resampling and distinct ancestors: the engine "
+    "contract's numbers (weighted engines); ESS of the draws: Kish ESS of the stored weights "
+    "times replicates, or, for equally weighted draws, their bulk ESS across replicates; "
+    "max R-hat over sites across replicates (from the comparison's own equally weighted draws "
+    "of the replicates, so it can differ from the R-hat of the saved beliefs under Diagnostics, "
+    "most where few distinct particles remain). The same numbers as the table probgrasp "
+    "compare prints.")
+
+
+def _headline(s, n_flags, diagnostics, comparison_run):
+    """The sub-title: ``(parts, badges, markdown)``; a part is ``(text, bold)``.
+
+    Stability badges only for a run that drove the grasp loop: a comparison's attempts are a
+    fixed offline sequence, so "believed stable" and the attempt count say nothing there.
+    """
     n = s["n_attempts"]
-    parts = [("scenario", s["scenario_name"]), ("engine", s["engine"]), (f"seed {s['seed']}", ""),
-             (f"{n} attempt{'s' if n != 1 else ''}", "")]
-    badges = [("ok", "believed stable") if s["stable"] else ("bad", "not believed stable"),
-              ("ok", "truly stable") if s["truly_stable"] else ("bad", "truly unstable")]
+    if comparison_run:
+        engines = ", ".join(e["name"] for e in diagnostics)
+        parts = [("scenario", s["scenario_name"]), ("engine comparison:", engines),
+                 (f"seed {s['seed']}", ""), (f"offline sequence of {n} fixed grasps", "")]
+        badges = []
+    else:
+        parts = [("scenario", s["scenario_name"]), ("engine", s["engine"]), (f"seed {s['seed']}", ""),
+                 (f"{n} attempt{'s' if n != 1 else ''}", "")]
+        badges = [("ok", "believed stable") if s["stable"] else ("bad", "not believed stable"),
+                  ("ok", "truly stable") if s["truly_stable"] else ("bad", "truly unstable")]
     badges.append(("warn", f"{n_flags} diagnostic flag{'s' if n_flags != 1 else ''}") if n_flags
                   else ("ok", "no diagnostic flags"))
     md = ", ".join(f"{t} **{b}**" if b else t for t, b in parts) + "; " + "; ".join(b for _, b in badges)
@@ -392,7 +532,9 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     """Write ``report.html`` (self-contained) and ``report.md`` into ``run_dir``.
 
     Returns ``(html_path, md_path)``; raises :class:`RunDirError` when the run directory is
-    missing a file or one is corrupt.
+    missing a file or one is corrupt.  A comparison run (``summary.json`` with
+    ``"mode": "comparison"``) gets no stability badges: its attempts are a fixed offline
+    sequence that no engine planned.
     """
     from probgrasp.reports.figures import generate_run_figures
 
@@ -413,21 +555,23 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
             raise RunDirError(f"{f.path}: corrupt PNG")
         embedded.append({"name": f.name, "caption": f.caption, "data": base64.b64encode(data).decode()})
     fb = s.get("final_belief") or {}
+    comparison_run = s.get("mode") == "comparison"
     n_flags = sum(e["n_flags"] for e in diagnostics)
-    headline, badges, headline_md = _headline(s, n_flags)
+    headline, badges, headline_md = _headline(s, n_flags, diagnostics, comparison_run)
     true_pose = s.get("true_pose", sc.object.true_pose)
     ctx = {
         "s": s, "scenario": sc, "scenario_toml": sc.to_toml(), "scenario_facts": _scenario_facts(sc),
-        "sites": list(s["sites"]), "timeline": _timeline(s), "comparison_run": False,
-        "timeline_intro": _TIMELINE_INTRO,
+        "sites": list(s["sites"]), "timeline": _timeline(s), "comparison_run": comparison_run,
+        "timeline_intro": _COMPARISON_TIMELINE_INTRO if comparison_run else _TIMELINE_INTRO,
         "note": s.get("note") or "", "headline": headline, "badges": badges, "headline_md": headline_md,
         "final_txt": {x: f"{_num((fb.get('mean') or {}).get(x))} ± {_num((fb.get('sd') or {}).get(x))}"
                       for x in s["sites"]},
-        "final_label": "Final belief",
+        "final_label": "Final reference posterior (dense grid)" if comparison_run else "Final belief",
         "true_pose_txt": _vec(true_pose) if true_pose is not None else "",
         "timings": ", ".join(f"{k} {_num(v, 2)}" for k, v in (s.get("timings") or run["timings"]).items()),
         "diagnostics": diagnostics, "n_flags": n_flags, "health_caption": HEALTH_CAPTION,
-        "comparison": _comparison(run["comparison"]), "figures": embedded,
+        "comparison": comparison_tables(run["comparison"]) if run["comparison"] else None,
+        "comparison_intro": _COMPARISON_INTRO, "figures": embedded,
         "versions": s.get("versions") or {}, "figure_failures": failures,
         "ci_label": f"{int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()}",
         "thresholds": {"rhat": diag.RHAT_MAX, "ess": diag.ESS_MIN, "disagree": CHAIN_DISAGREE,

@@ -569,6 +569,104 @@ def test_diagnostics_without_chains_give_the_reason_and_the_particle_health(run_
     assert "attempt 0: chains disagree" not in smc  # the prior draws of both chains agree
 
 
+def _comparison_records(rng, engines=("pf-bayes", "smc", "grid"), attempts=(1, 2)):
+    """Records in the layout ``probgrasp compare`` writes (see inference.studies.comparison)."""
+    recs = []
+
+    def rec(mode, engine, attempt, metric, value, site=None):
+        r = {"scenario": "paper", "mode": mode, "engine": engine, "attempt": attempt, "metric": metric,
+             "value": float(value)}
+        if site is not None:
+            r["site"] = site
+        recs.append(r)
+
+    for t in attempts:
+        for m in ("run_s", "log_evidence", "n_points", "mass_theta0_positive"):
+            rec("offline", "reference", t, m, rng.normal())
+        for s in SITES:
+            rec("offline", "reference", t, "mean", rng.normal(), s)
+            rec("offline", "reference", t, "sd", rng.random(), s)
+    for e in engines:
+        for t in attempts:
+            for s in SITES:
+                for m in ("mean", "sd", "mean_error", "sd_error"):
+                    rec("offline", e, t, m, rng.normal() * 0.1, s)
+            for m in ("mass_theta0_positive", "mass_error_theta0_positive", "ess", "energy_distance",
+                      "log_evidence", "log_evidence_sd", "log_evidence_error", "collapsed", "compile_s",
+                      "run_s"):
+                rec("offline", e, t, m, abs(rng.normal()) * 10)
+            if e != "grid":
+                for s, v in zip(SITES, (1.3 + t, 1.1, 1.2), strict=True):  # max is x0's, not theta0's
+                    rec("offline", e, t, "rhat", v, s)
+                for f in ("ess_before_resampling", "distinct_ancestors", "max_weight", "acceptance"):
+                    rec("offline", e, t, f"info_{f}", abs(rng.normal()) * 100)
+        if e != "grid":
+            for m, v in (("episodes", 2), ("mean_attempts", 2.5), ("share_stable", 1.0),
+                         ("share_truly_stable", 0.5), ("wall_s", 22.2)):
+                rec("closed-loop", e, 0, m, v)
+            for s in SITES:
+                rec("closed-loop", e, 0, "final_pose_error", rng.random(), s)
+    return recs
+
+
+@pytest.fixture(scope="session")
+def comparison_run(built_run, tmp_path_factory):
+    """The synthetic run turned into a comparison run directory (records, summary) and its report."""
+    from probgrasp.reports.html import build_report
+
+    copy = _copy_run(built_run, tmp_path_factory.mktemp("comparison") / "run")
+    records = _comparison_records(np.random.default_rng(11))
+    atomic_write_text(copy / "comparison.json", json.dumps(records))
+
+    def offline(s):  # as probgrasp.compare._summary writes it
+        s.update(engine="comparison", mode="comparison", stable=False,
+                 note="offline comparison: the attempts are the recorded sequence fed to every engine")
+        for a in s["attempts"]:
+            a.update(p_stable=None, planned_p_stable=None, ess=None)
+
+    _edit_summary(copy, offline)
+    build_report(copy)
+    return copy, records
+
+
+def _rich_cells(table):
+    return [[str(c) for c in row] for row in zip(*(col._cells for col in table.columns), strict=True)]
+
+
+def test_comparison_tables_one_row_per_engine_attempt_same_as_terminal(comparison_run):
+    from probgrasp.compare import comparison_markdown, comparison_table
+
+    copy, records = comparison_run
+    html = (copy / "report.html").read_text()
+    head = html[html.index('<p class="sub">'):]
+    head = head[:head.index("</p>")]
+    assert "believed stable" not in head and "truly" not in head and "attempts" not in head
+    assert "engine comparison" in head
+    heads, rows = _html_table(html, 'id="comparison-offline"')
+    assert heads[0] == ["engine", "attempt", "mean error", "sd error", "mode mass error", "energy distance",
+                        "log Z error", "ESS", "max R-hat", "time (s)"]
+    assert heads[1] == ["x0", "y0", "θ0", "x0", "y0", "θ0", "P(θ0 > 0)", "before resampling",
+                        "distinct ancestors", "of the draws", "compile", "run"]
+    assert [r[:2] for r in rows] == [[e, str(t)] for e in ("pf-bayes", "smc", "grid") for t in (1, 2)]
+    offline_t, closed_t = comparison_table(records).renderables
+    assert rows == _rich_cells(offline_t)  # the numbers the terminal prints
+    rhat = [c.header for c in offline_t.columns].index("max R-hat")
+    assert [r[rhat] for r in rows] == ["2.300", "3.300", "2.300", "3.300", "—", "—"]  # max over sites
+    _, closed = _html_table(html, 'id="comparison-closed"')
+    assert closed == _rich_cells(closed_t) and [r[0] for r in closed] == ["pf-bayes", "smc"]
+    assert not any(c == "—" for r in closed for c in r)  # no rows of dashes
+    md = comparison_markdown(records)
+    for r in rows:
+        assert "| " + " | ".join(r) + " |" in md
+
+
+def test_compare_summary_says_it_is_a_comparison():
+    from probgrasp.compare import _summary
+
+    s = _summary(SC, MODEL, [], {})
+    assert s["mode"] == "comparison" and s["engine"] == "comparison"
+
+
 # --- as a user sees it: headless Chromium ---------------------------------------------------------
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -589,22 +687,30 @@ def _run_chromium(exe, *args, timeout=120):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
-def test_report_renders_in_headless_chromium(report):
+WINDOW_WIDTH = 1400  # px: the report's tables must fit a browser window this wide
+
+
+@pytest.mark.parametrize("which", ["demo", "comparison"])
+def test_report_renders_in_headless_chromium(report, comparison_run, which):
     exe = _chromium()
-    html_path, _ = report
+    html_path = report[0] if which == "demo" else comparison_run[0] / "report.html"
     url = html_path.resolve().as_uri()
     n_img = len(re.findall(r"<img ", html_path.read_text()))
-    # the report's own inline script marks data-status once every <img> has decoded
-    dom = _run_chromium(exe, "--virtual-time-budget=15000", "--dump-dom", url)
+    # the report's own inline script marks data-status once every <img> has decoded, and
+    # records the laid-out page's scrollWidth (wider than the window: something overflows)
+    dom = _run_chromium(exe, f"--window-size={WINDOW_WIDTH},900", "--virtual-time-budget=15000",
+                        "--dump-dom", url)
     assert dom.returncode == 0, dom.stderr[-2000:]
-    m = re.search(r'id="image-check" data-status="(\w+)" data-images="(\d+)"', dom.stdout)
+    m = re.search(r'id="image-check" data-status="(\w+)" data-images="(\d+)" data-scroll-width="(\d+)"',
+                  dom.stdout)
     assert m, "image self-check marker not found in the rendered DOM"
     assert m.group(1) == "ok" and int(m.group(2)) == n_img, m.group(0)
+    assert int(m.group(3)) <= WINDOW_WIDTH, f"page is {m.group(3)} px wide in a {WINDOW_WIDTH}-px window"
     console = [ln for ln in dom.stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
     assert console == [], console
     ARTIFACTS.mkdir(exist_ok=True)
-    shot = ARTIFACTS / "report.png"
-    res = _run_chromium(exe, "--window-size=1280,6000", f"--screenshot={shot}", url)
+    shot = ARTIFACTS / f"report-{which}.png"
+    res = _run_chromium(exe, f"--window-size={WINDOW_WIDTH},7000", f"--screenshot={shot}", url)
     assert res.returncode == 0 and shot.is_file() and shot.stat().st_size > 50_000, res.stderr[-2000:]
 
 
