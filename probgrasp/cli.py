@@ -124,8 +124,9 @@ def estimate_memory_bytes(scenario, engine_name: str, n_particles: int, *, popul
 
     ``N * P * (4 (M + 4 L + 2 A + 8 S + 8) + 56 B (S + 2))`` with
 
-    * ``N`` particles of one population (``n_particles``; NUTS keeps ``chains * samples`` draws
-      whatever the particle count), ``P`` populations held at once (``populations``: vmapped
+    * ``N`` particles of one population (``n_particles``: the size of the engine's belief, e.g.
+      ``chains * samples`` draws for NUTS whatever the particle count), ``P`` populations
+      held at once (``populations``: vmapped
       replicates or episodes side by side);
     * float32 device work arrays (4 bytes each): ``M = planner.n_particles`` when the run plans
       grasps (``planning``; Alg. 2 evaluates ``P(S|G, O)`` for its ``M`` candidates against
@@ -147,8 +148,6 @@ def estimate_memory_bytes(scenario, engine_name: str, n_particles: int, *, popul
     """
     from probgrasp.models import get_model, latent_sites
 
-    if engine_name == "nuts":
-        n_particles = scenario.nuts.chains * scenario.nuts.samples
     s = len(latent_sites(get_model(scenario.model), scenario))
     a = scenario.loop.max_attempts
     b = a + 1 if beliefs is None else beliefs
@@ -184,6 +183,17 @@ def available_memory_bytes() -> int | None:
     return min(found) if found else None
 
 
+def _belief_size(engine) -> int:
+    """Particles (or draws) in the engine's belief, from its shape alone: ``jax.eval_shape``
+    traces ``init``/``belief`` without allocating (asked of the engine, never by its name)."""
+    import math
+
+    import jax
+
+    shape = jax.eval_shape(lambda: engine.belief(engine.init(jax.random.key(0))).log_weights).shape
+    return math.prod(shape)
+
+
 def _check_memory(sc, runs) -> None:
     """Refuse before any work when a run would not fit: ``runs`` is ``[(engine name, engine,
     estimate_memory_bytes keywords), ...]``, the largest estimate is compared with
@@ -193,8 +203,7 @@ def _check_memory(sc, runs) -> None:
         return
     worst = None
     for name, engine, kw in runs:
-        n = (sc.nuts.chains * sc.nuts.samples if name == "nuts" else getattr(engine, "n_particles", None)
-             or getattr(engine, "n_samples", None) or max(sc.filter.n_particles, sc.smc.n_particles))
+        n = _belief_size(engine)
         est = estimate_memory_bytes(sc, name, n, **kw)
         if worst is None or est > worst[0]:
             worst = (est, name, n)

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import pytest
 
 from probgrasp.cli import main
-from probgrasp.models import Scenario
+from probgrasp.models import Scenario, get_model
 
 _capsys = None
 
@@ -242,8 +242,14 @@ def test_memory_estimate_formula():
     assert estimate_memory_bytes(sc, "pf-paper", 10**8) == per_particle * 10**8
     assert estimate_memory_bytes(sc, "smc", 1000, planning=False, draws=99, populations=200,
                                  beliefs=1) == 1000 * 200 * (4 * (4 * 99 + 2 * 6 + 8 * 3 + 8) + 56 * 5)
-    # NUTS keeps chains x samples draws whatever the particle count
-    assert estimate_memory_bytes(sc, "nuts", 10**8) == estimate_memory_bytes(sc, "pf-paper", 4 * 500)
+    # the population is the engine's belief size, read from its shape (NUTS: chains x samples
+    # draws whatever the particle count)
+    from probgrasp.cli import _belief_size
+    from probgrasp.inference.engines import make_engine
+
+    big = sc.replace(**{"filter.n_particles": 10**8, "smc.n_particles": 10**8})
+    assert _belief_size(make_engine("nuts", get_model("paper"), big)) == sc.nuts.chains * sc.nuts.samples
+    assert _belief_size(make_engine("pf-bayes", get_model("paper"), big)) == 10**8
 
 
 def test_resume_without_an_interrupted_run(tmp_path):
