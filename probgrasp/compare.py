@@ -165,7 +165,7 @@ def comparison_table(records, title=""):
             continue
         t = Table(title=name)
         for col in spec["flat"]:
-            t.add_column(col)
+            t.add_column(col, overflow="fold")  # wrap long headers, never cut them
         for row in spec["rows"]:
             t.add_row(*row)
         out.append(t)

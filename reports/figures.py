@@ -384,7 +384,7 @@ def fig4d_planner(plans, threshold: float = 0.5) -> Figure:
         ax.set_ylabel("planner particles")
         t = int(plan.attrs.get("attempt", k)) + 1 if isinstance(plan, xr.DataTree) else None
         ax.set_title(f"(d) planning attempt {t}" if t is not None else "(d) planner's grasp particles")
-        ax.legend(fontsize=8, loc="upper left")
+        ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     return fig
 

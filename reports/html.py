@@ -176,7 +176,7 @@ def _timeline(summary) -> dict:
                      lambda a, x=x: cell(f"{_num((a.get('belief_mean') or {}).get(x))} ± "
                                          f"{_num((a.get('belief_sd') or {}).get(x))}"), None))
     cols += [
-        ("mass", "P(θ0 > 0)", "mass of the belief on theta0 > 0 (the mirror mode)",
+        ("mass", "P(θ0>0)", "mass of the belief on theta0 > 0 (the mirror mode)",
          lambda a: cell(_num(a.get("mass_theta0_positive"))), "mass_theta0_positive"),
         ("p", "P(S) of this grasp, updated belief", "expected P(S) of the grasp just made under the "
          "belief updated on its readings (the stopping test)",
@@ -482,8 +482,9 @@ _TIMELINE_INTRO = (
     "the planner's expected P(S) for it (planned P(S), under the belief before the grasp), "
     "the finger readings, the belief after updating on them, the P(S) of the same grasp under "
     "that updated belief (the stopping test: the loop stops once it exceeds the threshold), "
-    "the health of the particle set after the update (Kish ESS of the weights before "
-    "resampling and the number of distinct ancestors; after resampling every weight is 1/N), "
+    "the health of the particle set after the update where the engine records it (Kish ESS of "
+    "the weights before resampling and the number of distinct ancestors; after resampling "
+    "every weight is 1/N), "
     "and whether the executed grasp was truly stable (simulated ground truth).")
 _COMPARISON_TIMELINE_INTRO = (
     "The fixed offline sequence of grasps fed to every engine (world frame; x, y in units, θ in "
