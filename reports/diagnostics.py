@@ -173,7 +173,9 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
     if kish:
         stats["min_kish_ess"] = min(kish)
         if min(kish) < ESS_MIN:
-            flags.append(Flag("ess", f"ESS before resampling {min(kish):.0f} < {ESS_MIN}"))
+            what = ("ESS before resampling" if ess_before is not None and min(kish) == ess_before
+                    else "Kish ESS of the weights")
+            flags.append(Flag("ess", f"{what} {min(kish):.0f} < {ESS_MIN}"))
     anc = stats.get("distinct_ancestors")
     if anc is not None and anc < ESS_MIN:
         flags.append(Flag("ess", f"only {anc:.0f} distinct ancestors of {n_particles} particles"))

@@ -99,15 +99,15 @@ def energy_distance(x, y):
 
 
 def _equal_weight_draws(rng_key, belief: Belief, n: int):
-    """``(C, n)`` equally weighted draws per chain (systematic resampling of each row)."""
-    c, d = belief.shape
+    """``(C, n)`` equally weighted draws per chain: i.i.d. multinomial draws of each row.
+
+    Not systematic resampling: its indices are sorted, so the draws would follow the particles'
+    storage order (copies side by side) and R-hat / bulk ESS would read that order as
+    autocorrelation -- the same reason the DataTree conversion draws i.i.d.
+    """
+    c, _ = belief.shape
     keys = jax.random.split(rng_key, c)
-
-    def one(key, lw):
-        u = (jax.random.uniform(key) + jnp.arange(n)) / n
-        return jnp.clip(jnp.searchsorted(jnp.cumsum(jnp.exp(lw)), u), 0, d - 1)
-
-    idx = jax.vmap(one)(keys, belief.log_weights)
+    idx = jax.vmap(lambda k, lw: jax.random.categorical(k, lw, shape=(n,)))(keys, belief.log_weights)
     return {s: jnp.take_along_axis(v, idx, 1) for s, v in belief.particles.items()}
 
 
