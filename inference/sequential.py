@@ -33,7 +33,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.special import logsumexp
 from numpyro.infer import Predictive
 
 from probgrasp.inference.belief import Belief, normalise_log_weights
@@ -145,11 +144,6 @@ def distinct_values(x):
     no move has changed count once."""
     xs = jnp.sort(x)
     return (1 + jnp.sum(xs[1:] != xs[:-1])).astype(jnp.float32)
-
-
-def log_mean_exp(x):
-    """``log mean exp x`` (the importance-sampling evidence of log weights ``x``), ``-inf``-safe."""
-    return logsumexp(x) - math.log(x.shape[0])
 
 
 # --- the skeleton ----------------------------------------------------------------------------
