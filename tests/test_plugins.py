@@ -189,6 +189,25 @@ def test_readme_recipe_as_a_user_plugin(outside):
     assert "x0" in proc.stdout
 
 
+@pytest.mark.slow
+def test_readme_recipe_runs_through_demo_and_report(outside):
+    """The issue's must-show: a plugin file outside the repository that registers the README
+    recipe's model runs through ``demo --plugin FILE --scenario its.toml`` and ``report``."""
+    readme = (REPO / "README.md").read_text()
+    section = readme.split("### Defining an alternative model", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    name = re.search(r'name="([^"]+)"', code).group(1)
+    (outside / "recipe.py").write_text(code)
+    toml = (EXAMPLES / "finger-bias.toml").read_text()
+    (outside / "recipe.toml").write_text(re.sub(r'(?m)^model = ".*"$', f'model = "{name}"', toml))
+    proc = run_cli(outside, "demo", "--plugin", "recipe.py", "--scenario", "recipe.toml",
+                   "--engine", "smc", "--particles", "300", "--out", "run")
+    assert_ok(proc)
+    summary = json.loads((outside / "run" / "summary.json").read_text())
+    assert summary["model"] == name
+    assert_ok(run_cli(outside, "report", "run"))
+
+
 # --- in-process units --------------------------------------------------------------------------
 
 
