@@ -170,7 +170,7 @@ def bench_pf(cfg) -> list[Figure]:
                                              min_total_s=cfg.min_time)
     _, info = compiled(jax.random.key(3), state, obs)
     figs.append(_fig("pf", f"PF paper-mode update to convergence, N={n}", "ms", [t * 1e3 for t in times],
-                     compile_s=comp, note=f"{int(info.iterations)} iterations"))
+                     compile_s=comp, note=f"{int(info.steps)} iterations"))
     return figs
 
 
@@ -351,8 +351,8 @@ def _bench_engine(cfg, name, model, sc, obs, ref_mean, ref_sd, ours) -> list[Fig
                 m, s_ = _moments(eng.belief(st))
                 means.append(m)
                 sds.append(s_)
-            ess_bulk = [min(i["ess_bulk"].values()) for _, i in results]
-            steps = [float(np.mean(i["num_steps"])) for _, i in results]
+            ess_bulk = [float(i.extra["ess_bulk_min"]) for _, i in results]
+            steps = [float(np.mean(i.extra["n_steps"])) for _, i in results]
             extra = {"ess_bulk_min": ess_bulk, "leapfrog_steps_mean": steps}
             note_extra = (f"; numpyro ESS_bulk {np.median(ess_bulk):.0f} "
                           f"({np.median(ess_bulk) / np.median(totals):.0f}/s), "
