@@ -79,7 +79,6 @@ from probgrasp.inference.sequential import (
     ParticleState,
     SequentialEngine,
     attempt_slice,
-    distinct_values,
     max_weight,
     prior_log_density_fn,
     resample,
@@ -225,6 +224,9 @@ _RWMH_SCALES = (1.0, 1.0 / 3.0, 0.1)
 def _rwmh(rng_key, x, log_weights, logp, target_fn, n_steps, floor_sd):
     """``n_steps`` random-walk Metropolis moves per particle, proposal ``2.38^2/d`` x cov.
 
+    Returns ``(x, logp, mean acceptance, moved)``; ``moved`` marks the particles that accepted
+    at least one proposal.
+
     Each move draws its scale factor uniformly from ``(1, 1/3, 1/10)`` independently of the
     state (a mixture of symmetric proposals is symmetric, so MH stays exact): the full scale
     can jump between the ``theta0 = +-15`` modes, the small ones move within a mode, where the
@@ -242,7 +244,7 @@ def _rwmh(rng_key, x, log_weights, logp, target_fn, n_steps, floor_sd):
     batched_target = jax.vmap(target_fn)
 
     def body(i, carry):
-        x, logp, acc = carry
+        x, logp, acc, moved = carry
         k_prop, k_acc, k_scale = jax.random.split(jax.random.fold_in(rng_key, i), 3)
         scale = jnp.asarray(_RWMH_SCALES, x.dtype)[jax.random.randint(k_scale, (n,), 0, 3)]
         prop = x + scale[:, None] * (jax.random.normal(k_prop, x.shape, x.dtype) @ chol.T)
@@ -251,10 +253,11 @@ def _rwmh(rng_key, x, log_weights, logp, target_fn, n_steps, floor_sd):
         accept = jnp.isfinite(logp_prop) & (log_u < logp_prop - logp)
         x = jnp.where(accept[:, None], prop, x)
         logp = jnp.where(accept, logp_prop, logp)
-        return x, logp, acc + jnp.mean(accept)
+        return x, logp, acc + jnp.mean(accept), moved | accept
 
-    x, logp, acc = jax.lax.fori_loop(0, n_steps, body, (x, logp, jnp.zeros((), x.dtype)))
-    return x, logp, acc / max(n_steps, 1)
+    x, logp, acc, moved = jax.lax.fori_loop(0, n_steps, body,
+                                            (x, logp, jnp.zeros((), x.dtype), jnp.zeros((n,), bool)))
+    return x, logp, acc / max(n_steps, 1), moved
 
 
 # --- the engine ------------------------------------------------------------------------------
@@ -355,6 +358,7 @@ class ParticleFilterEngine(SequentialEngine):
         idx = jnp.where(do_res, idx, jnp.arange(n, dtype=jnp.int32))
         steps = self.scenario.filter.rejuvenation_steps
         acc = jnp.zeros(())
+        moved = jnp.zeros((n,), bool)
         if steps > 0:
             obs_t = obs.upto(t + 1)
 
@@ -365,13 +369,13 @@ class ParticleFilterEngine(SequentialEngine):
             x = _stack(particles, self.sites)
             logp = jax.vmap(target)(x)
             floor = jnp.asarray([1e-3 * self.scales[s] for s in self.sites])
-            x, _, acc = _rwmh(k_mh, x, lw, logp, target, steps, floor)
+            x, _, acc, moved = _rwmh(k_mh, x, lw, logp, target, steps, floor)
             particles = _unstack(x, self.sites)
         collapsed = self._collapsed(weight_collapse, ess_before, idx)
         info = blank_info(
             log_evidence_increment=log_z, ess_before_resampling=ess_before,
             distinct_ancestors=distinct_count(idx, n),
-            distinct_particles=distinct_values(particles[self.sites[0]]), max_weight=w_max,
+            distinct_particles=_distinct_after_moves(idx, moved, n), max_weight=w_max,
             acceptance=acc, steps=jnp.asarray(steps, jnp.int32), unexplained=weight_collapse,
             collapsed=collapsed,
             converged=jnp.ones((), bool),
@@ -444,6 +448,16 @@ class ParticleFilterEngine(SequentialEngine):
                          log_evidence=st.log_evidence + log_z, collapsed=collapsed,
                          carry=st.carry.at[t].set(beta))
         return st, info
+
+
+def _distinct_after_moves(ancestors, moved, n):
+    """Distinct particle values after resample-move, in O(N): a particle that accepted a move
+    holds a value of its own (continuous proposals), one that did not is a copy of its ancestor,
+    so the count is the moved particles plus the distinct ancestors of the unmoved ones (the
+    population before the update counted as distinct, as after any earlier move)."""
+    unmoved_anc = jnp.where(moved, n, ancestors)  # index n: a discard slot
+    hit = jnp.zeros((n + 1,), jnp.int32).at[unmoved_anc].max(1)
+    return (jnp.sum(moved) + jnp.sum(hit[:n])).astype(jnp.float32)
 
 
 def _fit_exponents(exponents, capacity):

@@ -305,3 +305,12 @@ def test_bayes_second_attempt_matches_grid(bayes):
     names = [f"mean {x}" for x in eng.sites] + [f"sd {x}" for x in eng.sites] + ["mass", "log Z"]
     for name, e, s, sc in zip(names, err, se, scale, strict=True):
         assert e < 4 * s + 0.02 * sc, (name, e, s)
+
+
+def test_bayes_distinct_particles_counts_unique_values(bayes, bayes_first_grasp):
+    # the O(N) count (moved particles + distinct ancestors of the unmoved) against np.unique
+    eng, _, _ = bayes
+    _, st, info = bayes_first_grasp
+    for r in range(REPLICATES):
+        x = np.stack([np.asarray(st.particles[s][r]) for s in eng.sites], -1)
+        assert float(info.distinct_particles[r]) == len(np.unique(x, axis=0))
