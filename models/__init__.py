@@ -22,6 +22,12 @@ from probgrasp.models.grasp_model import (
 )
 from probgrasp.models.observations import MeasurementError, Observations
 from probgrasp.models.predictive import posterior_predictive, prior_predictive
+from probgrasp.models.recorded import (
+    ObservationFileError,
+    Recording,
+    read_observations,
+    write_observations,
+)
 from probgrasp.models.registry import available_models, get_model, register
 from probgrasp.models.scenario import Scenario, ScenarioError, load_scenario
 
@@ -31,5 +37,6 @@ __all__ = [
     "object_prior", "stability_log_prob", "stability_model", "stability_prob_fn",
     "stability_prob_matrix", "tactile_model", "touch_and_distance", "MeasurementError",
     "Observations", "available_models", "get_model", "register", "Scenario", "ScenarioError",
-    "load_scenario", "prior_predictive", "posterior_predictive",
+    "load_scenario", "prior_predictive", "posterior_predictive", "ObservationFileError", "Recording",
+    "read_observations", "write_observations",
 ]

@@ -517,6 +517,10 @@ def scenarios(plugin: list[str] = _plugin_option()):  # noqa: B008
     typer.echo("engines: " + ", ".join(available_engines()))
 
 
+# commands defined in their own modules register themselves on ``app`` when imported
+from probgrasp import cli_models, cli_session, cli_sweep  # noqa: E402,F401
+
+
 def _full_short_help() -> None:
     """``probgrasp --help`` shows each command's first docstring paragraph in full (Click cuts
     it at the first full stop or 45 characters: "Run the paper's demonstration (Sec.")."""
