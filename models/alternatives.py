@@ -3,12 +3,15 @@
 * ``student-t``: heavy-tailed contact noise, robust to outlier contacts.
 * ``logistic-plateau``: stability is a flat plateau with logistic edges rather than a bump.
 * ``unknown-size``: the rectangle's length and width are latent (the paper's future work).
+* ``per-finger-bias``: a latent calibration offset per finger (``bias1``, ``bias2``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
@@ -25,6 +28,9 @@ __all__ = [
     "STUDENT_T_MODEL",
     "LOGISTIC_PLATEAU_MODEL",
     "UNKNOWN_SIZE_MODEL",
+    "PER_FINGER_BIAS_MODEL",
+    "BiasedObject",
+    "BIAS_SD_FACTOR",
 ]
 
 
@@ -78,4 +84,45 @@ UNKNOWN_SIZE_MODEL = dataclasses.replace(
     PAPER_MODEL, name="unknown-size",
     description="Rectangle length and width latent, with truncated-Normal priors.",
     object_prior=unknown_size_prior,
+)
+
+
+# --- per-finger calibration offsets -----------------------------------------------------------
+
+BIAS_SD_FACTOR = 3.0  # prior sd of each offset, in units of sensor.noise_sd
+
+
+class BiasedObject(NamedTuple):
+    """:class:`ObjectState` plus the per-finger distance offsets ``bias`` ``(..., 2)``."""
+
+    pose: jax.Array
+    shape: object
+    bias: jax.Array
+
+
+def per_finger_bias_prior(scenario: Scenario) -> BiasedObject:
+    """The paper's pose prior, then ``bias_k ~ Normal(0, BIAS_SD_FACTOR * noise_sd)``, k = 1, 2.
+
+    The offsets are a calibration error a few noise sds large: with a prior as narrow as the noise
+    the model could hardly be told from the paper's, with a wide one the evidence would penalise
+    it for the offsets it never needs.
+    """
+    obj = object_prior(scenario)
+    sd = BIAS_SD_FACTOR * scenario.sensor.noise_sd
+    bias1 = numpyro.sample("bias1", dist.Normal(0.0, sd))
+    bias2 = numpyro.sample("bias2", dist.Normal(0.0, sd))
+    return BiasedObject(obj.pose, obj.shape, jnp.stack([bias1, bias2], -1))
+
+
+def per_finger_bias_tactile_model(scenario: Scenario, obj: BiasedObject, obs):
+    """``d_k ~ Normal(d*_k(G, O) + bias_k, noise_sd)`` for each touching finger ``k``."""
+    sd = scenario.sensor.noise_sd
+    bias = obj.bias[..., None, :]  # (..., 1 attempt, 2 fingers) against d_star (..., A, 2)
+    return touch_and_distance(scenario, obj, obs, lambda d_star: dist.Normal(d_star + bias, sd))
+
+
+PER_FINGER_BIAS_MODEL = dataclasses.replace(
+    PAPER_MODEL, name="per-finger-bias",
+    description="A latent distance offset per finger (bias1, bias2 ~ N(0, 3 noise_sd)).",
+    object_prior=per_finger_bias_prior, tactile_model=per_finger_bias_tactile_model,
 )

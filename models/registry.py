@@ -11,7 +11,12 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from probgrasp.models.alternatives import LOGISTIC_PLATEAU_MODEL, STUDENT_T_MODEL, UNKNOWN_SIZE_MODEL
+from probgrasp.models.alternatives import (
+    LOGISTIC_PLATEAU_MODEL,
+    PER_FINGER_BIAS_MODEL,
+    STUDENT_T_MODEL,
+    UNKNOWN_SIZE_MODEL,
+)
 from probgrasp.models.grasp_model import PAPER_MODEL, GraspModel
 
 __all__ = ["register", "get_model", "available_models", "BUILTIN_MODELS", "ENTRY_POINT_GROUP"]
@@ -89,7 +94,8 @@ def available_models() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-for _m in (PAPER_MODEL, STUDENT_T_MODEL, LOGISTIC_PLATEAU_MODEL, UNKNOWN_SIZE_MODEL):
+for _m in (PAPER_MODEL, STUDENT_T_MODEL, LOGISTIC_PLATEAU_MODEL, UNKNOWN_SIZE_MODEL,
+           PER_FINGER_BIAS_MODEL):
     register(_m)
 
 BUILTIN_MODELS = tuple(_REGISTRY)
