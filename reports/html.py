@@ -539,8 +539,16 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     """
     from probgrasp.reports.figures import generate_run_figures
 
+    if (Path(run_dir) / "sweep.json").is_file():  # probgrasp sweep: its own report
+        from probgrasp.reports.sweep import build_sweep_report
+
+        return build_sweep_report(run_dir)
     if (Path(run_dir) / "sbc.json").is_file() and not (Path(run_dir) / "summary.json").exists():
         return build_sbc_report(run_dir, force_figures=force_figures)
+    if (Path(run_dir) / "model_comparison.json").is_file() and not (Path(run_dir) / "summary.json").exists():
+        from probgrasp.reports.model_comparison import build_model_comparison_report
+
+        return build_model_comparison_report(run_dir, force_figures=force_figures)
     run = load_run(run_dir)
     run_dir, s, sc = run["run_dir"], run["summary"], run["scenario"]
     diagnostics = _diagnostics(run_dir)

@@ -1,0 +1,632 @@
+"""Sweeps: a study over a grid of scenario settings, cut into independent units of work.
+
+A *sweep file* (TOML) names a base scenario, the axes to vary (any scenario field by dotted
+name), the engines, the seeds and the task run at every point::
+
+    scenario = "paper"              # base: a shipped name or a scenario file
+    task = "offline"                # offline | closed-loop | calibrate
+    engines = ["smc", "pf-bayes"]
+    seeds = [0]
+    [axes]
+    "sensor.noise_sd" = [0.03, 0.05]
+
+Optional: ``seeds_per_unit`` (seeds a unit runs, default 1), ``[set]`` (fixed dotted scenario
+changes applied to the base before the axes, e.g. ``"filter.n_particles" = 500``) and
+``[task_options]`` (:data:`TASK_OPTIONS`).  :func:`parse_sweep` validates the whole file as a
+scenario is validated: a bad key, axis name or axis value is one :class:`SweepError` line
+naming it (``axes."sensor.noise_sd": -1: must be > 0``).
+
+The *unit* of work is one sweep point (axis values) x one engine x one chunk of seeds (and,
+for ``closed-loop``, one chunk of episodes, so a slow engine's episodes spread over workers).
+:func:`sweep_units` lists them; a unit's id is a hash of everything that determines its result
+(the point's full scenario, engine, seeds, episodes, task options), so a finished unit is
+recognised whatever the file's order.  :func:`run_unit` computes one unit in the current
+process and returns tidy records; it keeps what it builds (engines, compiled functions, grid
+references) per process (:func:`functools.lru_cache` keyed on the scenario TOML and the engine
+name), so a worker compiles once per scenario and engine and later units only run.  It splits
+its wall time into ``compile_s`` (JAX tracing, lowering and XLA compilation or persistent-cache
+loads, from JAX's monitoring events) and ``run_s`` (the rest).
+
+Tasks, at each point, engine and seed (the numbers equal those of the single-machine command
+at the same seed):
+
+``offline``
+    :func:`~probgrasp.inference.studies.comparison.compare_offline`: the offline sequence
+    simulated at ``seed`` is fed to the engine (``replicates`` runs) and scored against the
+    grid reference after each attempt (``attempt`` column).
+``closed-loop``
+    :func:`~probgrasp.inference.studies.scale_study.closed_loop_study` (``make study``):
+    ``episodes`` episodes at ``true_pose`` from the root ``seed``; units of
+    ``episodes_per_unit`` episodes each; :func:`summarise_closed_loop` merges them in episode
+    order and summarises them as ``closed_loop_study`` does.
+``calibrate``
+    :func:`~probgrasp.inference.studies.calibration.run_sbc` (``probgrasp calibrate --seed``):
+    ``replications`` SBC replications with ``draws`` draws and ``attempts`` fixed grasps.
+
+This module knows nothing of Dask: :mod:`probgrasp.sweep` ships :func:`run_unit` to workers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import itertools
+import json
+import math
+import os
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+__all__ = ["SweepError", "Sweep", "Unit", "TASKS", "TASK_OPTIONS", "parse_sweep", "load_sweep",
+           "sweep_units", "run_unit", "summarise_closed_loop", "RESULT_COLUMNS", "UNIT_FORMAT"]
+
+TASKS = ("offline", "closed-loop", "calibrate")
+UNIT_FORMAT = 1  # part of every unit id: bump when a unit's records change meaning
+# (name, type check, default, what it must be); defaults None are filled in later
+TASK_OPTIONS: dict[str, dict[str, tuple]] = {
+    "offline": {"replicates": (int, 4, lambda v: v >= 2, "an integer >= 2 (R-hat needs chains)")},
+    "closed-loop": {
+        "episodes": (int, 100, lambda v: v >= 1, "an integer >= 1"),
+        "episodes_per_unit": (int, None, lambda v: v >= 1, "an integer >= 1"),
+        "true_pose": (str, "paper", lambda v: v in ("paper", "prior"), "'paper' or 'prior'"),
+    },
+    "calibrate": {
+        "replications": (int, 200, lambda v: v >= 2, "an integer >= 2"),
+        "draws": (int, 99, lambda v: v >= 1, "an integer >= 1"),
+        "attempts": (int, 1, lambda v: v in (1, 2), "1 or 2"),
+    },
+}
+_TOP_KEYS = ("scenario", "task", "engines", "seeds", "seeds_per_unit", "axes", "set", "task_options")
+# The tidy table: one column per axis first, then these
+RESULT_COLUMNS = ("engine", "seed", "attempt", "metric", "site", "value")
+
+
+class SweepError(ValueError):
+    """An invalid sweep file; the message starts with the offending key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    """A validated sweep file."""
+
+    scenario: str  # as written (a path is resolved against the sweep file's folder)
+    base_toml: str  # the base scenario after ``[set]``, as TOML
+    task: str
+    engines: tuple[str, ...]
+    seeds: tuple[int, ...]
+    seeds_per_unit: int
+    axes: tuple[tuple[str, tuple], ...]  # (dotted field, values), in file order
+    fixed: tuple[tuple[str, Any], ...]  # the [set] table
+    options: tuple[tuple[str, Any], ...]  # task options with defaults filled in
+    text: str = ""  # the file as read
+
+    @property
+    def axis_names(self) -> tuple[str, ...]:
+        return tuple(a for a, _ in self.axes)
+
+    @property
+    def n_points(self) -> int:
+        return math.prod(len(v) for _, v in self.axes)
+
+    def option(self, name):
+        return dict(self.options)[name]
+
+    def points(self):
+        """Every combination of axis values, as ``((field, value), ...)`` (the first axis slowest)."""
+        names = self.axis_names
+        for combo in itertools.product(*(v for _, v in self.axes)):
+            yield tuple(zip(names, combo, strict=True))
+
+
+@dataclasses.dataclass(frozen=True)
+class Unit:
+    """One unit of work: a sweep point, an engine, a chunk of seeds (and of episodes)."""
+
+    id: str
+    task: str
+    point: tuple[tuple[str, Any], ...]
+    engine: str
+    seeds: tuple[int, ...]
+    scenario_toml: str
+    options: tuple[tuple[str, Any], ...]
+    episodes: tuple[int, int] | None = None  # closed-loop: episodes [start, stop) of each seed
+
+    def label(self) -> str:
+        where = ", ".join(f"{k}={v}" for k, v in self.point) or "base"
+        eps = f" episodes {self.episodes[0]}-{self.episodes[1] - 1}" if self.episodes else ""
+        return f"{self.engine} @ {where} seeds {','.join(map(str, self.seeds))}{eps}"
+
+    def to_dict(self) -> dict:
+        return {"id": self.id, "task": self.task, "point": [list(p) for p in self.point],
+                "engine": self.engine, "seeds": list(self.seeds),
+                "episodes": list(self.episodes) if self.episodes else None}
+
+
+# --- the sweep file --------------------------------------------------------------------------
+
+
+def _plain(value):
+    """TOML values as hashable Python (lists become tuples)."""
+    if isinstance(value, list):
+        return tuple(_plain(v) for v in value)
+    return value
+
+
+def _listed(v):
+    return list(v) if isinstance(v, tuple) else v
+
+
+def _fmt(value) -> str:
+    return json.dumps(_listed(value)) if not isinstance(value, str) else repr(value)
+
+
+def load_sweep(path) -> Sweep:
+    """Read and validate a sweep file (:func:`parse_sweep`); a missing file is a ``SweepError``."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise SweepError(f"{path}: cannot read ({getattr(e, 'strerror', None) or e})") from None
+    return parse_sweep(text, base_dir=path.resolve().parent)
+
+
+def parse_sweep(text: str, *, base_dir=None, check_engines: bool = True) -> Sweep:
+    """Validate a sweep file's text; every problem is one :class:`SweepError` line naming its key.
+
+    ``base_dir`` resolves a relative ``scenario`` path.  ``check_engines`` builds each engine at
+    one point of every model (a grid engine refuses a model with latent size sites) and needs
+    the plugins that register models and engines to be loaded first.
+    """
+    from probgrasp.models.scenario import ScenarioError, builtin_scenarios, load_scenario
+
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SweepError(f"sweep file is not valid TOML: {e}") from None
+    for k in data:
+        if k not in _TOP_KEYS:
+            raise SweepError(f"{k}: unknown key; a sweep file has {', '.join(_TOP_KEYS)}")
+    for k in ("scenario", "task", "engines", "seeds"):
+        if k not in data:
+            raise SweepError(f"{k}: missing")
+
+    # base scenario
+    scen = data["scenario"]
+    if not isinstance(scen, str) or not scen.strip():
+        raise SweepError("scenario: expected a shipped scenario name or a .toml file")
+    where = scen
+    if scen not in builtin_scenarios() and base_dir is not None and not Path(scen).is_absolute():
+        where = str(Path(base_dir) / scen)
+    try:
+        base = load_scenario(where)
+    except ScenarioError as e:
+        raise SweepError(f"scenario: {scen!r}: {e}") from None
+    fixed = data.get("set", {})
+    if not isinstance(fixed, dict):
+        raise SweepError("set: expected a table of dotted scenario fields")
+    try:
+        base = base.replace(**fixed) if fixed else base
+    except ScenarioError as e:
+        raise SweepError(f"set.{e}") from None
+
+    task = data["task"]
+    if task not in TASKS:
+        raise SweepError(f"task: {_fmt(task)}: choose from {', '.join(TASKS)}")
+
+    engines = data["engines"]
+    if (not isinstance(engines, list) or not engines
+            or not all(isinstance(e, str) and e for e in engines)):
+        raise SweepError("engines: expected a non-empty list of engine names")
+    if check_engines:
+        from probgrasp.inference.engines import available_engines
+
+        for e in engines:
+            if e not in available_engines():
+                raise SweepError(f"engines: unknown engine {e!r}; "
+                                 f"choose from {', '.join(available_engines())}")
+    for e in engines:
+        if engines.count(e) > 1:
+            raise SweepError(f"engines: {e} given more than once")
+
+    seeds = data["seeds"]
+    if (not isinstance(seeds, list) or not seeds
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31 for s in seeds)):
+        raise SweepError("seeds: expected a non-empty list of integers in 0 .. 2**31 - 1")
+    for s in seeds:
+        if seeds.count(s) > 1:
+            raise SweepError(f"seeds: {s} given more than once")
+    spu = data.get("seeds_per_unit", 1)
+    if not isinstance(spu, int) or isinstance(spu, bool) or spu < 1:
+        raise SweepError(f"seeds_per_unit: must be an integer >= 1, got {_fmt(spu)}")
+
+    axes = data.get("axes", {})
+    if not isinstance(axes, dict):
+        raise SweepError("axes: expected a table: \"dotted.field\" = [values]")
+    clean_axes = []
+    for name, values in axes.items():
+        label = f'axes."{name}"' if "." in name else f"axes.{name}"
+        if name in fixed:
+            raise SweepError(f"{label}: also fixed in [set]; give it in one place")
+        if name == "seed":
+            raise SweepError(f"{label}: use the top-level seeds list to vary seeds")
+        if not isinstance(values, list) or not values:
+            raise SweepError(f"{label}: expected a non-empty list of values")
+        vals = tuple(_plain(v) for v in values)
+        for v in vals:
+            if vals.count(v) > 1:
+                raise SweepError(f"{label}: {_fmt(v)} given more than once")
+            try:
+                base.replace(**{name: _listed(v)})
+            except ScenarioError as e:
+                msg = str(e)
+                field, _, what = msg.partition(":")
+                if field == name and "unknown field" in what:
+                    raise SweepError(f"{label}: unknown scenario field") from None
+                raise SweepError(f"{label}: {_fmt(v)}: {what.strip() if field == name else msg}") from None
+        clean_axes.append((name, vals))
+
+    opts = data.get("task_options", {})
+    if not isinstance(opts, dict):
+        raise SweepError("task_options: expected a table")
+    known = TASK_OPTIONS[task]
+    filled = {}
+    for k, v in opts.items():
+        if k not in known:
+            raise SweepError(f"task_options.{k}: unknown option for task {task}; "
+                             f"choose from {', '.join(known) or 'none'}")
+        typ, _, ok, what = known[k]
+        if not isinstance(v, typ) or isinstance(v, bool) or not ok(v):
+            raise SweepError(f"task_options.{k}: must be {what}, got {_fmt(v)}")
+        filled[k] = v
+    for k, (_, default, _, _) in known.items():
+        filled.setdefault(k, default)
+    if task == "closed-loop":
+        if filled["episodes_per_unit"] is None:
+            filled["episodes_per_unit"] = filled["episodes"]
+        filled["episodes_per_unit"] = min(filled["episodes_per_unit"], filled["episodes"])
+
+    sweep = Sweep(scenario=scen, base_toml=base.to_toml(), task=task, engines=tuple(engines),
+                  seeds=tuple(seeds), seeds_per_unit=spu, axes=tuple(clean_axes),
+                  fixed=tuple((k, _plain(v)) for k, v in fixed.items()),
+                  options=tuple(sorted(filled.items())), text=text)
+    # every point is a valid scenario (combinations too), and every engine fits its model
+    checked_models = set()
+    for point in sweep.points():
+        sc = _point_scenario(sweep, point)
+        if check_engines and sc.model not in checked_models:
+            checked_models.add(sc.model)
+            _check_engines(sweep, sc, point)
+    return sweep
+
+
+def _point_scenario(sweep: Sweep, point):
+    from probgrasp.models.scenario import Scenario, ScenarioError
+
+    base = Scenario.from_toml(sweep.base_toml)
+    try:
+        return base.replace(**{k: _listed(v) for k, v in point})
+    except ScenarioError as e:
+        where = ", ".join(f"{k} = {_fmt(v)}" for k, v in point)
+        raise SweepError(f"axes: the point ({where}): {e}") from None
+
+
+def _check_engines(sweep, sc, point):
+    from probgrasp.inference.engines import make_engine
+    from probgrasp.models.registry import get_model
+
+    try:
+        model = get_model(sc.model)
+    except (KeyError, ValueError) as e:
+        raise SweepError(f"model: {e}") from None
+    for name in sweep.engines:
+        try:
+            make_engine(name, model, sc)
+        except ValueError as e:
+            where = ", ".join(f"{k} = {_fmt(v)}" for k, v in point) or "the base scenario"
+            raise SweepError(f"engines: {name} at {where}: {str(e).splitlines()[0]}") from None
+
+
+def sweep_units(sweep: Sweep) -> list[Unit]:
+    """Every unit of the sweep: points x engines x seed chunks (x episode chunks)."""
+    units = []
+    chunks = [tuple(sweep.seeds[i:i + sweep.seeds_per_unit])
+              for i in range(0, len(sweep.seeds), sweep.seeds_per_unit)]
+    episode_chunks = [None]
+    if sweep.task == "closed-loop":
+        n, per = sweep.option("episodes"), sweep.option("episodes_per_unit")
+        episode_chunks = [(a, min(a + per, n)) for a in range(0, n, per)]
+    for point in sweep.points():
+        sc = _point_scenario(sweep, point)
+        toml = sc.to_toml()
+        for engine in sweep.engines:
+            for seeds in chunks:
+                for eps in episode_chunks:
+                    ident = {"format": UNIT_FORMAT, "task": sweep.task, "scenario": toml,
+                             "engine": engine, "seeds": list(seeds), "options": sweep.options,
+                             "episodes": list(eps) if eps else None}
+                    uid = hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()
+                                         ).hexdigest()[:16]
+                    units.append(Unit(id=uid, task=sweep.task, point=point, engine=engine,
+                                      seeds=seeds, scenario_toml=toml, options=sweep.options,
+                                      episodes=eps))
+    return units
+
+
+# --- computing a unit (in a worker process) --------------------------------------------------
+
+
+class _CompileClock:
+    """Seconds JAX spends tracing, lowering and compiling (or loading from the persistent
+    cache), from its monitoring events; one listener per process."""
+
+    EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+              "/jax/core/compile/jaxpr_to_mlir_module_duration",
+              "/jax/core/compile/backend_compile_duration")
+
+    def __init__(self):
+        self.seconds = 0.0
+        self.cache_hits = 0
+        import jax.monitoring as mon
+
+        mon.register_event_duration_secs_listener(self._duration)
+        mon.register_event_listener(self._event)
+
+    def _duration(self, event, duration, **_):
+        if event in self.EVENTS:
+            self.seconds += float(duration)
+
+    def _event(self, event, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            self.cache_hits += 1
+
+
+@functools.cache
+def _clock() -> _CompileClock:
+    return _CompileClock()
+
+
+@functools.lru_cache(maxsize=64)
+def _built(scenario_toml: str, engine_name: str):
+    """``(scenario, model, engine)``, built once per process per scenario and engine."""
+    from probgrasp.inference.engines import make_engine
+    from probgrasp.models.registry import get_model
+    from probgrasp.models.scenario import Scenario
+
+    sc = Scenario.from_toml(scenario_toml)
+    model = get_model(sc.model)
+    return sc, model, make_engine(engine_name, model, sc)
+
+
+@functools.lru_cache(maxsize=64)
+def _offline_functions(scenario_toml: str, engine_name: str, replicates: int):
+    """The replicated ``init``/``update`` of a jittable engine, jitted once per process."""
+    from probgrasp.inference.studies.comparison import _replicated
+
+    _, _, engine = _built(scenario_toml, engine_name)
+    return _replicated(engine, replicates)
+
+
+@functools.lru_cache(maxsize=16)
+def _offline_reference(scenario_toml: str, seed: int):
+    """The offline sequence at ``seed`` and its grid references (shared by the engines)."""
+    import jax
+
+    from probgrasp.inference.studies.comparison import offline_sequence, reference_posteriors
+    from probgrasp.models.registry import get_model
+    from probgrasp.models.scenario import Scenario
+
+    sc = Scenario.from_toml(scenario_toml)
+    model = get_model(sc.model)
+    key = jax.random.key(seed)
+    obs = offline_sequence(sc, jax.random.fold_in(key, 0))
+    refs = reference_posteriors(model, sc, obs, key)
+    return obs, refs
+
+
+def _offline(unit: Unit, seed: int, rec) -> None:
+    """:func:`compare_offline` of one engine at one seed, with this process's cached engine,
+    compiled update and grid reference (same keys, same numbers)."""
+    import zlib
+
+    import jax
+
+    from probgrasp.inference.studies.comparison import _belief_rows, _record_all
+
+    sc, model, engine = _built(unit.scenario_toml, unit.engine)
+    from probgrasp.models.grasp_model import latent_sites
+
+    sites = latent_sites(model, sc)
+    replicates = dict(unit.options)["replicates"]
+    obs, (refs, ref_draws) = _offline_reference(unit.scenario_toml, seed)
+    n_att = int(obs.count)
+    key = jax.random.key(seed)
+    ekey = jax.random.fold_in(key, zlib.crc32(unit.engine.encode()) % 2**31)
+
+    def r(engine_name, t, metric, value, site=None):
+        rec(seed=seed, attempt=t, metric=metric, value=value, site=site)
+
+    clock = _clock()
+    if engine.jittable:
+        keys = jax.random.split(ekey, replicates)
+        init, update = _offline_functions(unit.scenario_toml, unit.engine, replicates)
+        states = init(keys)
+        for t in range(1, n_att + 1):
+            o = obs.upto(t)
+            ukeys = jax.vmap(lambda k, t=t: jax.random.fold_in(k, t))(keys)
+            c0, t0 = clock.seconds, time.perf_counter()
+            states, info = update(ukeys, states, o)
+            jax.block_until_ready(states)
+            wall = time.perf_counter() - t0
+            compile_s = min(clock.seconds - c0, wall)
+            belief = _belief_rows(engine, states, replicates)
+            _record_all(r, unit.engine, t, belief, sites, refs[t], ref_draws[t], compile_s,
+                        wall - compile_s, jax.random.fold_in(ekey, 77 + t), engine, info)
+    else:
+        state = engine.init(ekey)
+        for t in range(1, n_att + 1):
+            o = obs.upto(t)
+            c0, t0 = clock.seconds, time.perf_counter()
+            state, info = engine.update(jax.random.fold_in(ekey, t), state, o)
+            jax.block_until_ready(state)
+            wall = time.perf_counter() - t0
+            compile_s = min(clock.seconds - c0, wall)
+            _record_all(r, unit.engine, t, engine.belief(state), sites, refs[t], ref_draws[t],
+                        compile_s, wall - compile_s, jax.random.fold_in(ekey, 77 + t), engine, info)
+
+
+_EPISODE_FIELDS = ("n_attempts", "stable", "truly_stable", "collapsed", "first_true_outcome")
+
+
+def _closed_loop(unit: Unit, seed: int, rec) -> None:
+    """Episodes ``[start, stop)`` of :func:`closed_loop_study` at root ``seed`` (the same keys
+    and true poses as the whole study, so the merged units give its numbers)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from probgrasp.inference.loop import find_stable_grasp, run_episodes
+    from probgrasp.inference.studies.scale_study import _true_poses
+
+    sc, model, engine = _built(unit.scenario_toml, unit.engine)
+    opts = dict(unit.options)
+    episodes = opts["episodes"]
+    start, stop = unit.episodes
+    k_pose, k_ep = jax.random.split(jax.random.PRNGKey(seed))
+    poses = _true_poses(k_pose, model, sc, episodes, opts["true_pose"])[start:stop]
+    keys = jax.random.split(k_ep, episodes)[start:stop]
+    if engine.jittable:
+        per = opts["episodes_per_unit"]
+        n = keys.shape[0]
+        if n < per:  # pad: every chunk of a sweep has one shape, one compilation
+            keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], per - n, 0)])
+            poses = jnp.concatenate([poses, jnp.repeat(poses[-1:], per - n, 0)])
+        ep = run_episodes(keys, engine, model, sc, poses)
+        data = {f: np.asarray(getattr(ep, f))[:n] for f in ("n_attempts", "stable", "truly_stable",
+                                                            "final_pose_error", "collapsed", "made",
+                                                            "true_outcome")}
+    else:
+        eps = [find_stable_grasp(keys[i], engine, model, sc, poses[i], keep_beliefs=False)
+               for i in range(keys.shape[0])]
+        data = {f: np.stack([np.asarray(getattr(e, f)) for e in eps])
+                for f in ("n_attempts", "stable", "truly_stable", "final_pose_error", "collapsed",
+                          "made", "true_outcome")}
+    collapsed = np.any(np.asarray(data["collapsed"], bool) & np.asarray(data["made"], bool), -1)
+    first = np.asarray(data["true_outcome"], bool).reshape(len(collapsed), -1)[:, 0]
+    err = np.asarray(data["final_pose_error"], float)
+    from probgrasp.models.grasp_model import POSE_SITES
+
+    for i in range(len(collapsed)):
+        e = start + i
+        for f, v in (("n_attempts", data["n_attempts"][i]), ("stable", data["stable"][i]),
+                     ("truly_stable", data["truly_stable"][i]), ("collapsed", collapsed[i]),
+                     ("first_true_outcome", first[i])):
+            rec(seed=seed, attempt=0, metric=f, value=float(v), episode=e)
+        for k, s in enumerate(POSE_SITES[: err.shape[-1]]):
+            rec(seed=seed, attempt=0, metric="final_pose_error", value=float(err[i, k]), site=s,
+                episode=e)
+
+
+def _calibrate(unit: Unit, seed: int, rec) -> dict:
+    """:func:`run_sbc` at ``seed`` (``probgrasp calibrate --seed seed``); the SBC result dict."""
+    import jax
+
+    from probgrasp.inference.studies.calibration import DEFAULT_GRASPS, run_sbc
+
+    sc, model, _ = _built(unit.scenario_toml, unit.engine)
+    sc = sc.replace(seed=seed)
+    opts = dict(unit.options)
+    res = run_sbc(unit.engine, model, sc, replications=opts["replications"], num_draws=opts["draws"],
+                  grasps=DEFAULT_GRASPS["one" if opts["attempts"] == 1 else "two"],
+                  rng_key=jax.random.key(sc.seed))
+    for s in res.sites:
+        rec(seed=seed, attempt=0, metric="p_value", value=res.p_values[s], site=s)
+        rec(seed=seed, attempt=0, metric="p_adjusted", value=res.p_adjusted[s], site=s)
+        rec(seed=seed, attempt=0, metric="chi2_p", value=res.chi2_p[s], site=s)
+        rec(seed=seed, attempt=0, metric="miscalibrated", value=float(res.verdicts[s] == "MISCALIBRATED"),
+            site=s)
+    rec(seed=seed, attempt=0, metric="power", value=res.power)
+    rec(seed=seed, attempt=0, metric="mean_ess", value=res.mean_ess)
+    rec(seed=seed, attempt=0, metric="collapsed", value=float(res.collapsed))
+    if res.mode_disagreement_share is not None:
+        rec(seed=seed, attempt=0, metric="mode_disagreement_share", value=res.mode_disagreement_share)
+    return {"seed": seed, "verdict": res.verdict, "verdicts": res.verdicts, "sbc": res.to_dict()}
+
+
+def run_unit(unit: Unit) -> dict:
+    """Compute one unit here; returns ``{"records": [...], "compile_s", "run_s", "wall_s",
+    "cache_hits", "host", "pid", "extra"}`` (records: :data:`RESULT_COLUMNS` plus ``episode``;
+    closed-loop records are per episode).  A debugging delay ``PROBGRASP_SWEEP_UNIT_DELAY_S``
+    (seconds) is slept first, so tests can stop a worker while it holds a unit."""
+    import socket
+
+    delay = float(os.environ.get("PROBGRASP_SWEEP_UNIT_DELAY_S", "0") or 0)
+    if delay > 0:
+        time.sleep(delay)
+    clock = _clock()
+    c0, h0, t0 = clock.seconds, clock.cache_hits, time.perf_counter()
+    records: list[dict] = []
+    extra = []
+
+    def rec(*, seed, attempt, metric, value, site=None, episode=None):
+        records.append({"engine": unit.engine, "seed": int(seed), "attempt": int(attempt),
+                        "metric": metric, "site": site,
+                        "value": None if value is None else float(value), "episode": episode})
+
+    for seed in unit.seeds:
+        if unit.task == "offline":
+            _offline(unit, seed, rec)
+        elif unit.task == "closed-loop":
+            _closed_loop(unit, seed, rec)
+        elif unit.task == "calibrate":
+            extra.append(_calibrate(unit, seed, rec))
+        else:  # pragma: no cover - parse_sweep refuses it
+            raise SweepError(f"task: {unit.task!r}")
+    wall = time.perf_counter() - t0
+    compile_s = min(clock.seconds - c0, wall)
+    return {"records": records, "compile_s": compile_s, "run_s": wall - compile_s, "wall_s": wall,
+            "cache_hits": clock.cache_hits - h0, "host": socket.gethostname(), "pid": os.getpid(),
+            "extra": extra}
+
+
+# --- merging ---------------------------------------------------------------------------------
+
+
+def summarise_closed_loop(episode_rows, scenario) -> list[dict]:
+    """Per-episode rows of one (point, engine, seed), merged in episode order, summarised as
+    :func:`~probgrasp.inference.studies.scale_study.closed_loop_study` summarises its episodes.
+
+    Returns ``(summary dict, records)``: the summary (``study_table`` row material) and tidy
+    records ``{"metric", "site", "value"}``.
+    """
+    import numpy as np
+
+    from probgrasp.inference.studies.scale_study import summarise_episodes
+    from probgrasp.models.grasp_model import POSE_SITES
+
+    by = {}
+    for r in episode_rows:
+        by.setdefault((r["metric"], r["site"]), {})[int(r["episode"])] = r["value"]
+    order = sorted(by[("n_attempts", None)])
+    col = {k: np.asarray([v[e] for e in order]) for k, v in by.items()}
+    err = np.stack([col[("final_pose_error", s)] for s in POSE_SITES if ("final_pose_error", s) in col], -1)
+    data = {"n_attempts": col[("n_attempts", None)].astype(int),
+            "stable": col[("stable", None)].astype(bool),
+            "truly_stable": col[("truly_stable", None)].astype(bool),
+            "final_pose_error": err,
+            "collapsed": col[("collapsed", None)].astype(bool)[:, None],
+            "made": np.ones((len(order), 1), bool),
+            "true_outcome": col[("first_true_outcome", None)].astype(bool)[:, None]}
+    s = summarise_episodes(data, scenario)
+    out = []
+    for k, v in s.items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            out.append({"metric": k, "site": None, "value": float(v)})
+    for k, n in s["attempts_histogram"].items():
+        out.append({"metric": f"stopped_after_{k}", "site": None, "value": float(n)})
+    for name in ("final_error_mean", "final_error_sd", "final_error_abs_mean"):
+        for site, v in zip(POSE_SITES, s[name], strict=False):
+            out.append({"metric": name, "site": site, "value": float(v)})
+    return s, out
