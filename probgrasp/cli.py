@@ -480,7 +480,8 @@ def _print_attempts(summary: dict) -> None:
 
 @app.command()
 def report(
-    run_dir: Path = typer.Argument(help="a run directory written by demo/compare/calibrate"),  # noqa: B008
+    run_dir: Path = typer.Argument(  # noqa: B008
+        help="a run directory written by demo/compare/calibrate/infer, or a grasp session directory"),
     plugin: list[str] = _plugin_option(),  # noqa: B008
 ):
     """Rebuild report.html and report.md from a saved run directory alone.
@@ -496,6 +497,11 @@ def report(
     _plugins(plugin)
     load_recorded_plugins(run_dir, replacements=bool(plugin),
                           warn=lambda msg: typer.echo(f"warning: {msg}", err=True))
+    if (run_dir / "session.json").is_file():  # a grasp session: its views from the committed steps
+        from probgrasp.inference.session import GraspSession, session_lock
+
+        with session_lock(run_dir):
+            GraspSession.load(run_dir).refresh_views()
     from probgrasp.reports.html import build_report
 
     html, md = build_report(run_dir)
@@ -536,11 +542,12 @@ _full_short_help()
 
 
 def _known_errors():
+    from probgrasp.inference.session import SessionError
     from probgrasp.models import MeasurementError, ScenarioError
     from probgrasp.plugins import PluginError
     from probgrasp.rundir import RunDirError
 
-    errs = [CLIError, ScenarioError, MeasurementError, RunDirError, PluginError]
+    errs = [CLIError, ScenarioError, MeasurementError, RunDirError, PluginError, SessionError]
     try:
         from probgrasp.reports.html import RunDirError as ReportRunDirError
 

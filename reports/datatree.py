@@ -163,6 +163,7 @@ def belief_to_datatree(
     plan=None,
     n_prior: int | None = None,
     extra_attrs: dict[str, Any] | None = None,
+    true_pose: Any = "scenario",
 ) -> xr.DataTree:
     """One engine's belief after ``attempt`` attempts as an ArviZ 1.x DataTree.
 
@@ -206,6 +207,10 @@ def belief_to_datatree(
         Number of prior / prior-predictive draws (one chain); default: as many as posterior draws.
     extra_attrs : dict, optional
         More root attributes (numbers or strings).
+    true_pose : (3,), "scenario" or None
+        The object's true pose, stored in ``constant_data`` (default: the scenario's, for
+        simulated runs).  ``None`` for measurements from outside: no true pose is stored and the
+        tree's ``data_source`` attribute is ``"recorded"`` (figures then draw no truth).
     """
     if not isinstance(engine, str):  # an engine object: read the contract
         if info is not None and sample_stats is None:
@@ -294,13 +299,12 @@ def belief_to_datatree(
     # attempt; outputs are trimmed to the n attempts made
     full_obs = obs.upto(n)
     coords = _coords_attempt(n)
-    groups["constant_data"] = _dataset(
-        {
-            "grasp": (("attempt", "pose"), np.asarray(t_obs.grasp, float).reshape(n, 3)),
-            "true_pose": (("pose",), np.asarray(scenario.object.true_pose, float)),
-        },
-        coords,
-    )
+    constant = {"grasp": (("attempt", "pose"), np.asarray(t_obs.grasp, float).reshape(n, 3))}
+    if isinstance(true_pose, str) and true_pose == "scenario":
+        true_pose = scenario.object.true_pose
+    if true_pose is not None:
+        constant["true_pose"] = (("pose",), np.asarray(true_pose, float).reshape(3))
+    groups["constant_data"] = _dataset(constant, coords)
     if n > 0:
         observed = {
             "distance": (("attempt", "finger"), np.asarray(t_obs.distance, float)),
@@ -352,6 +356,7 @@ def belief_to_datatree(
         "kind": str(kind),
         "log_evidence": float(np.mean(np.asarray(belief.log_evidence))),
         "weighted": int(not _is_uniform(lw)),
+        "data_source": "simulated" if true_pose is not None else "recorded",
         **{f"version_{k}": v for k, v in package_versions().items()},
     }
     attrs.update({k: _as_attr(v) for k, v in (extra_attrs or {}).items()})

@@ -181,9 +181,11 @@ def true_pose_of(dt: xr.DataTree, scenario: Scenario | None = None):
 
     Read from ``constant_data.true_pose`` (simulated runs store the scenario's true pose there);
     a tree without that variable falls back to ``scenario.object.true_pose`` when a scenario is
-    given.  A run from recorded measurements may know no true pose (absent, or not finite):
+    given.  A run from recorded measurements (``data_source = "recorded"``) knows no true pose:
     then None, and figures draw no true pose.
     """
+    if dt.attrs.get("data_source") == "recorded":
+        return None
     if "constant_data" in dt.children and "true_pose" in dt["constant_data"]:
         v = np.asarray(dt["constant_data"]["true_pose"].values, float).reshape(-1)
     elif scenario is not None and scenario.object.true_pose is not None:

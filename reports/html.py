@@ -29,6 +29,8 @@ __all__ = ["RunDirError", "build_report", "build_sbc_report", "load_run", "compa
 
 SUMMARY_KEYS = ("scenario_name", "engine", "seed", "n_attempts", "stable", "truly_stable", "sites",
                 "attempts")
+# measurements from outside (probgrasp infer, grasp sessions): no ground truth to require
+RECORDED_SUMMARY_KEYS = tuple(k for k in SUMMARY_KEYS if k != "truly_stable")
 _ATTEMPT_KEYS = ("attempt", "grasp", "distance", "touched")
 SBC_KEYS = ("engine", "scenario", "model", "sites", "grasps", "replications", "num_draws", "ranks",
             "alpha", "p_values", "passed", "chi2_p", "gamma", "collapsed", "mean_ess")
@@ -98,7 +100,9 @@ def _open_run_dir(run_dir) -> tuple[Path, Scenario]:
 def load_run(run_dir) -> dict:
     """Validate a run directory and read its small files: scenario, summary, comparison."""
     run_dir, scenario = _open_run_dir(run_dir)
-    summary = _read_record(run_dir / "summary.json", SUMMARY_KEYS)
+    summary = _read_json(run_dir / "summary.json", True)
+    recorded = isinstance(summary, dict) and summary.get("mode") == "recorded"
+    summary = _read_record(run_dir / "summary.json", RECORDED_SUMMARY_KEYS if recorded else SUMMARY_KEYS)
     for i, a in enumerate(summary["attempts"]):
         gone = [k for k in _ATTEMPT_KEYS if k not in a]
         if gone:
@@ -188,10 +192,19 @@ def _timeline(summary) -> dict:
                         "collapsed" if a.get("collapsed") else None), "ess_before_resampling"),
         ("anc", "distinct ancestors", "particles before the update that have descendants after it",
          lambda a: cell(_num(a.get("distinct_ancestors"), 0)), "distinct_ancestors"),
-        ("outcome", "true outcome", "whether the executed grasp was truly stable (simulated ground truth)",
-         lambda a: cell("stable" if a.get("true_outcome") else "unstable",
-                        "ok" if a.get("true_outcome") else "bad"), None),
     ]
+    if summary.get("mode") == "recorded":
+        cols.append(("outcome", "observed S", "the outcome the robot observed when it lifted at this "
+                     "grasp (—: it did not lift); an observed outcome conditions the belief",
+                     lambda a: cell("—" if a.get("stable") is None else
+                                    ("stable" if a["stable"] else "unstable"),
+                                    None if a.get("stable") is None else ("ok" if a["stable"] else "bad")),
+                     None))
+    else:
+        cols.append(("outcome", "true outcome", "whether the executed grasp was truly stable "
+                     "(simulated ground truth)",
+                     lambda a: cell("stable" if a.get("true_outcome") else "unstable",
+                                    "ok" if a.get("true_outcome") else "bad"), None))
     keep = [c for c in cols if c[4] is None or any(a.get(c[4]) is not None for a in attempts)]
     return {
         "columns": [{"key": k, "label": lab, "md": lab, "title": title, "left": k == "outcome"}
@@ -200,10 +213,11 @@ def _timeline(summary) -> dict:
     }
 
 
-def _scenario_facts(sc: Scenario):
+def _scenario_facts(sc: Scenario, recorded: bool = False):
+    truth = [] if recorded else [("true pose", _vec(sc.object.true_pose))]
     return [
         ("model", sc.model), ("object", f"{sc.object.shape} {sc.object.length:g} x {sc.object.width:g}"),
-        ("true pose", _vec(sc.object.true_pose)), ("prior sd", _vec(sc.prior.sigma_init)),
+        *truth, ("prior sd", _vec(sc.prior.sigma_init)),
         ("contact noise sd", _num(sc.sensor.noise_sd)), ("touch error", _num(sc.sensor.contact_error)),
         ("stability widths", _vec(sc.stability.widths)), ("P(S) threshold", _num(sc.stability.threshold)),
         ("filter particles", sc.filter.n_particles), ("planner particles", sc.planner.n_particles),
@@ -446,7 +460,7 @@ def _md_table(columns, rows) -> list[str]:
 
 def _markdown(ctx, figures) -> str:
     out = ["# Probabilistic sensor-based grasping: run report", "", ctx["headline_md"], "",
-           "## Scenario", "", ctx["scenario"].description, ""]
+           "## Scenario", "", ctx["scenario_description"], ""]
     out += [f"- **{k}**: {v}" for k, v in ctx["scenario_facts"]]
     tl = ctx["timeline"]
     out += ["", "## Offline sequence" if ctx["comparison_run"] else "## Episode timeline", "",
@@ -486,6 +500,14 @@ _TIMELINE_INTRO = (
     "the weights before resampling and the number of distinct ancestors; after resampling "
     "every weight is 1/N), "
     "and whether the executed grasp was truly stable (simulated ground truth).")
+_RECORDED_TIMELINE_INTRO = (
+    "Each row is one recorded grasp attempt, in the order it was made: the grasp executed (world "
+    "frame; x, y in units, θ in deg), the planner's expected P(S) for it where this package "
+    "planned it, the finger readings, the belief after updating on them, the P(S) of the same "
+    "grasp under that updated belief (the stopping test), the health of the particle set where "
+    "the engine records it, and the outcome the robot observed where it lifted. The measurements "
+    "came from outside the package: there is no ground truth, so nothing here is scored against "
+    "a true pose.")
 _COMPARISON_TIMELINE_INTRO = (
     "The fixed offline sequence of grasps fed to every engine (world frame; x, y in units, θ in "
     "deg), its finger readings, the dense-grid reference posterior after each attempt, and "
@@ -513,7 +535,13 @@ def _headline(s, n_flags, diagnostics, comparison_run):
     fixed offline sequence, so "believed stable" and the attempt count say nothing there.
     """
     n = s["n_attempts"]
-    if comparison_run:
+    if s.get("mode") == "recorded":
+        src = "grasp session" if s.get("source") == "session" else "recorded data"
+        parts = [("scenario", s["scenario_name"]), ("engine", s["engine"]), (src, ""),
+                 (f"{n} attempt{'s' if n != 1 else ''}", "")]
+        badges = [("ok", "believed stable") if s["stable"] else ("bad", "not believed stable"),
+                  ("warn", "no ground truth (measurements from outside)")]
+    elif comparison_run:
         engines = ", ".join(e["name"] for e in diagnostics)
         parts = [("scenario", s["scenario_name"]), ("engine comparison:", engines),
                  (f"seed {s['seed']}", ""), (f"offline sequence of {n} fixed grasps", "")]
@@ -567,11 +595,17 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     comparison_run = s.get("mode") == "comparison"
     n_flags = sum(e["n_flags"] for e in diagnostics)
     headline, badges, headline_md = _headline(s, n_flags, diagnostics, comparison_run)
-    true_pose = s.get("true_pose", sc.object.true_pose)
+    recorded = s.get("mode") == "recorded"
+    true_pose = None if recorded else s.get("true_pose", sc.object.true_pose)
     ctx = {
-        "s": s, "scenario": sc, "scenario_toml": sc.to_toml(), "scenario_facts": _scenario_facts(sc),
+        "s": s, "scenario": sc, "scenario_toml": sc.to_toml(),
+        "scenario_facts": _scenario_facts(sc, recorded),
+        "scenario_description": (f"Measurements from outside the package, interpreted with the "
+                                 f"gripper, sensor, prior and model of scenario {sc.name!r} (its "
+                                 "true pose is not used)." if recorded else sc.description),
         "sites": list(s["sites"]), "timeline": _timeline(s), "comparison_run": comparison_run,
-        "timeline_intro": _COMPARISON_TIMELINE_INTRO if comparison_run else _TIMELINE_INTRO,
+        "timeline_intro": (_COMPARISON_TIMELINE_INTRO if comparison_run else
+                           _RECORDED_TIMELINE_INTRO if recorded else _TIMELINE_INTRO),
         "note": s.get("note") or "", "headline": headline, "badges": badges, "headline_md": headline_md,
         "final_txt": {x: f"{_num((fb.get('mean') or {}).get(x))} ± {_num((fb.get('sd') or {}).get(x))}"
                       for x in s["sites"]},
