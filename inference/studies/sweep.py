@@ -252,6 +252,11 @@ def parse_sweep(text: str, *, base_dir=None, check_engines: bool = True) -> Swee
             raise SweepError(f"{label}: also fixed in [set]; give it in one place")
         if name == "seed":
             raise SweepError(f"{label}: use the top-level seeds list to vary seeds")
+        node = base.to_dict()
+        for part in name.split("."):
+            if not isinstance(node, dict) or part not in node:
+                raise SweepError(f"{label}: unknown scenario field")
+            node = node[part]
         if not isinstance(values, list) or not values:
             raise SweepError(f"{label}: expected a non-empty list of values")
         vals = tuple(_plain(v) for v in values)
