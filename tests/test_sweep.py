@@ -256,3 +256,74 @@ def test_worker_killed_mid_unit_loses_only_that_unit(tmp_path, dask_cluster):
     per_cell = table[table["metric"] == "mass_error_theta0_positive"].groupby(["sensor.noise_sd", "engine"])
     assert per_cell.size().tolist() == [1, 1, 1, 1]  # every unit exactly once
     assert json.loads((out / "sweep.json").read_text())["computed"] == 4
+
+
+# --- the same numbers as the single-machine studies at the same seeds ------------------------
+
+
+@pytest.mark.slow
+def test_offline_unit_gives_compare_offline_numbers():
+    from probgrasp.inference.studies.comparison import compare_offline
+    from probgrasp.inference.studies.sweep import run_unit
+    from probgrasp.models.scenario import Scenario
+
+    unit = sweep_units(parse_sweep(SMALL.replace('["pf-paper", "pf-bayes"]', '["pf-bayes"]')))[1]
+    got = run_unit(unit)["records"]
+    ref = compare_offline(Scenario.from_toml(unit.scenario_toml), ["pf-bayes"], replicates=2, seed=0)
+    timing = {"compile_s", "run_s"}
+    key = lambda r: (r["attempt"], r["metric"], r.get("site"))  # noqa: E731
+    want = {key(r): r["value"] for r in ref if r["engine"] == "pf-bayes" and r["metric"] not in timing}
+    have = {key(r): r["value"] for r in got if r["metric"] not in timing}
+    assert have.keys() == want.keys()
+    for k, v in want.items():  # the same keys and data: equal up to float32 round-off
+        assert have[k] == pytest.approx(v, rel=1e-5, abs=1e-6, nan_ok=True), k
+
+
+@pytest.mark.slow
+def test_closed_loop_sweep_on_a_local_cluster_merges_to_closed_loop_study(tmp_path, capsys):
+    import pandas as pd
+
+    from probgrasp.inference.studies.scale_study import closed_loop_study
+    from probgrasp.models import load_scenario
+
+    f = tmp_path / "cl.toml"
+    f.write_text('scenario = "paper"\ntask = "closed-loop"\nengines = ["pf-paper"]\nseeds = [3]\n'
+                 '[set]\n"filter.n_particles" = 300\n'
+                 '[task_options]\nepisodes = 5\nepisodes_per_unit = 3\ntrue_pose = "prior"\n')
+    out = tmp_path / "out"
+    rc = main(["sweep", str(f), "--out", str(out), "--workers", "1"])
+    assert rc == 0, capsys.readouterr().err
+    summary = json.loads((out / "sweep.json").read_text())
+    assert (summary["units"], summary["scheduler"], summary["workers"]) == (2, "local", 1)
+    sc = load_scenario("paper").replace(**{"filter.n_particles": 300})
+    want = closed_loop_study("pf-paper", sc, episodes=5, true_pose="prior", seed=3, chunk_size=5)
+    (got,) = summary["task_results"]
+    for k in ("episodes_run", "attempts_histogram", "never_stable", "share_truly_stable",
+              "mean_attempts", "share_false_success", "collapsed_episodes"):
+        assert got[k] == want[k], k
+    assert got["final_error_abs_mean"] == pytest.approx(want["final_error_abs_mean"], rel=1e-5)
+    table = pd.read_parquet(out / "results.parquet")
+    v = table[table["metric"] == "share_truly_stable"]["value"].tolist()
+    assert v == [want["share_truly_stable"]]
+    assert (out / "closed_loop.md").read_text().startswith("| engine |")
+
+
+@pytest.mark.slow
+def test_calibrate_unit_gives_run_sbc_numbers():
+    import jax
+
+    from probgrasp.inference.studies.calibration import run_sbc
+    from probgrasp.inference.studies.sweep import run_unit
+    from probgrasp.models import get_model, load_scenario
+
+    text = ('scenario = "paper"\ntask = "calibrate"\nengines = ["pf-bayes"]\nseeds = [7]\n'
+            '[set]\n"filter.n_particles" = 300\n[task_options]\nreplications = 12\ndraws = 9\n')
+    (unit,) = sweep_units(parse_sweep(text))
+    got = run_unit(unit)
+    sc = load_scenario("paper").replace(**{"filter.n_particles": 300, "seed": 7})
+    want = run_sbc("pf-bayes", get_model(sc.model), sc, replications=12, num_draws=9,
+                   rng_key=jax.random.key(7))
+    (extra,) = got["extra"]
+    assert extra["sbc"]["ranks"] == want.to_dict()["ranks"]
+    p = {r["site"]: r["value"] for r in got["records"] if r["metric"] == "p_value"}
+    assert p == pytest.approx(want.p_values)

@@ -599,7 +599,7 @@ def run_unit(unit: Unit) -> dict:
 # --- merging ---------------------------------------------------------------------------------
 
 
-def summarise_closed_loop(episode_rows, scenario) -> list[dict]:
+def summarise_closed_loop(episode_rows, scenario) -> tuple[dict, list[dict]]:
     """Per-episode rows of one (point, engine, seed), merged in episode order, summarised as
     :func:`~probgrasp.inference.studies.scale_study.closed_loop_study` summarises its episodes.
 
@@ -613,7 +613,8 @@ def summarise_closed_loop(episode_rows, scenario) -> list[dict]:
 
     by = {}
     for r in episode_rows:
-        by.setdefault((r["metric"], r["site"]), {})[int(r["episode"])] = r["value"]
+        site = r["site"] if isinstance(r["site"], str) else None  # None comes back from Parquet as NaN
+        by.setdefault((r["metric"], site), {})[int(r["episode"])] = r["value"]
     order = sorted(by[("n_attempts", None)])
     col = {k: np.asarray([v[e] for e in order]) for k, v in by.items()}
     err = np.stack([col[("final_pose_error", s)] for s in POSE_SITES if ("final_pose_error", s) in col], -1)
