@@ -79,7 +79,8 @@ def sweep(
     run = sorted(x["run_s"] for x in t)
     typer.echo(f"{summary['units']} units: {summary['computed']} computed, {summary['reused']} reused"
                + (f", on {summary['workers']} worker(s) ({summary['scheduler']}) in "
-                  f"{summary['compute_s']:.1f} s ({ups:.3g} units/s)" if summary["computed"] else "")
+                  f"{summary['compute_s']:.1f} s ({ups:.3g} units/s; cluster start-up "
+                  f"{summary['startup_s']:.1f} s before)" if summary["computed"] else "")
                + f"; per unit compile {comp[len(comp) // 2]:.2f} s, run {run[len(run) // 2]:.2f} s (median)")
     typer.echo(f"run directory: {out}  (results.parquet: {summary['rows']} rows, "
                f"report: {out / 'report.html'})")

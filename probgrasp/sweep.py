@@ -22,7 +22,8 @@ cache otherwise) and the run's plugins imported.
 
 At the end, ``results.parquet`` (one column per axis, then ``engine, seed, attempt, metric,
 site, value``), ``sweep.json`` (units, workers, wall time, units/s, compile and run time per
-unit) and the report (:mod:`probgrasp.reports.sweep`).
+unit; ``compute_s`` runs from the first submission to the last result, ``startup_s`` is the
+cluster's start-up and worker set-up before it) and the report (:mod:`probgrasp.reports.sweep`).
 """
 
 from __future__ import annotations
@@ -220,7 +221,8 @@ def run_sweep(sweep, out, *, scheduler: str | None = None, workers: int | None =
     cache = default_cache_dir()
     cache_dir = str(cache) if cache is not None else None
     n_workers, where = 0, scheduler or "local"
-    t0 = time.perf_counter()
+    t_start = time.perf_counter()
+    t0 = t_start
     if todo:
         from distributed import as_completed
 
@@ -229,6 +231,7 @@ def run_sweep(sweep, out, *, scheduler: str | None = None, workers: int | None =
             remote_cache = cache_dir if where == "local" else None
             client.register_plugin(SweepWorkerSetup(plugins, remote_cache))
             n_workers = len(client.scheduler_info()["workers"])
+            t0 = time.perf_counter()  # the cluster is up: units/s counts from here
             token = uuid.uuid4().hex[:8]  # a unit's Dask key is new in every run
             futures = {client.submit(_unit_task, u, tuple(plugins), remote_cache, retries=retries,
                                      key=f"probgrasp-unit-{u.id}-{token}", pure=False): u for u in todo}
@@ -247,12 +250,15 @@ def run_sweep(sweep, out, *, scheduler: str | None = None, workers: int | None =
                     if progress is not None:
                         progress(finished, total, unit.label())
                 n_workers = max(n_workers, len(client.scheduler_info()["workers"]))
+                compute_s = time.perf_counter() - t0
             finally:
                 for f in futures:
                     f.cancel()
-    compute_s = time.perf_counter() - t0
+    else:
+        compute_s = 0.0
+    total_s = time.perf_counter() - t_start
     return finish_sweep(out, sweep, units, computed=len(todo), reused=len(done), workers=n_workers,
-                        scheduler=where, compute_s=compute_s)
+                        scheduler=where, compute_s=compute_s, startup_s=total_s - compute_s)
 
 
 def _axis_value(v):
@@ -260,7 +266,7 @@ def _axis_value(v):
 
 
 def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int, scheduler: str,
-                 compute_s: float) -> dict:
+                 compute_s: float, startup_s: float = 0.0) -> dict:
     """Merge the unit files into ``results.parquet``, write ``sweep.json`` and the report."""
     import pandas as pd
 
@@ -322,7 +328,7 @@ def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int,
         "axes": [[a, [_axis_value(v) for v in vals]] for a, vals in sweep.axes],
         "engines": list(sweep.engines), "seeds": list(sweep.seeds), "options": dict(sweep.options),
         "units": len(units), "computed": computed, "reused": reused, "workers": workers,
-        "scheduler": scheduler, "compute_s": compute_s,
+        "scheduler": scheduler, "compute_s": compute_s, "startup_s": startup_s,
         "units_per_s": (computed / compute_s) if computed and compute_s > 0 else None,
         "rows": int(len(table)), "unit_timings": timings, "task_results": extras,
         "versions": package_versions(),

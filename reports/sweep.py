@@ -203,7 +203,8 @@ def build_sweep_report(run_dir) -> tuple[Path, Path]:
                   f"{summary['reused']} reused)"),
         ("workers", f"{summary['workers']} ({summary['scheduler']})"),
         ("compute wall time", f"{summary['compute_s']:.1f} s"
-         + (f" ({ups:.3g} units/s)" if ups else "")),
+         + (f" ({ups:.3g} units/s)" if ups else "")
+         + f"; cluster start-up {summary.get('startup_s', 0.0):.1f} s before it"),
         ("per unit (median)", f"compile {_median(comp):.2f} s, run {_median(run):.2f} s"),
         ("rows in results.parquet", str(summary["rows"])),
     ]
