@@ -41,8 +41,14 @@ lint: .venv/.synced
 bench: .venv/.synced
 	.venv/bin/python -m benchmarks.run
 
-study: .venv/.synced  # the closed loop at 1,000 episodes per engine and true-pose setting (resumable)
-	.venv/bin/python -m benchmarks.closed_loop
+# the closed loop at 1,000 episodes per engine and true-pose setting, as sweeps (probgrasp sweep;
+# resumable: a second `make study` continues): SWEEP_ARGS="--scheduler tcp://HOST:8786" runs it
+# on a Dask cluster, SWEEP_ARGS="--workers N" sizes the local one
+SWEEP_ARGS ?=
+study: .venv/.synced
+	@for pose in paper prior; do d=runs/study-$$pose; \
+	  .venv/bin/probgrasp sweep benchmarks/sweeps/study-$$pose.toml --out $$d $(SWEEP_ARGS) \
+	    $$([ -f $$d/manifest.json ] && echo --resume) || exit 1; done
 
 clean:
 	rm -rf .venv .tools runs .pytest_cache
