@@ -86,6 +86,15 @@ def attempt_keys(k_loop, t: int):
 
 
 @functools.lru_cache(maxsize=16)
+def _built_engine(name: str, model, scenario):
+    """One engine object per (name, model, scenario) in a process, so sessions of the same
+    scenario share its compiled functions (engines hold configuration only, no state)."""
+    from probgrasp.inference.engines import make_engine
+
+    return make_engine(name, model, scenario)
+
+
+@functools.lru_cache(maxsize=16)
 def _updater(engine):
     """``engine.update`` compiled once per engine object (jittable engines); the data are
     arguments, so a new reading never recompiles."""
@@ -318,13 +327,12 @@ class GraspSession:
 
     def __init__(self, scenario, engine="pf-paper", *, seed: int | None = None, directory=None,
                  plugins=None, _restore=None):
-        from probgrasp.inference.engines import make_engine
         from probgrasp.models import get_model
 
         self.scenario = scenario
         self.model = get_model(scenario.model)
         self.engine_name = engine if isinstance(engine, str) else engine.name
-        self.engine = make_engine(engine, self.model, scenario) if isinstance(engine, str) else engine
+        self.engine = _built_engine(engine, self.model, scenario) if isinstance(engine, str) else engine
         self.seed = int(scenario.seed if seed is None else seed)
         self.directory = None if directory is None else Path(directory)
         self.plugins = list(plugins or [])

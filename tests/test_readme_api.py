@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
@@ -30,3 +32,49 @@ def test_readme_python_api_runs_from_a_user_folder(tmp_path):
         assert re.search(rf"^{site}\s", out, re.M), out
     ess = float(out.split()[-1])
     assert 1.0 <= ess <= 2000.0, out
+
+
+def _session_block() -> str:
+    section = README.read_text().split("## Using it with a real gripper", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+ROBOT = '''
+import jax, numpy as np
+from probgrasp import sim
+from probgrasp.models import load_scenario
+
+
+class Robot:  # a simulated robot: the paper's object at its true pose
+    sc = load_scenario("paper")
+    t = 0
+
+    def close_fingers_at(self, grasp):
+        self.t += 1
+        s = self.sc.sensor
+        d, touched = sim.sense(jax.random.key(self.t), self.sc.shape, self.sc.gripper_model,
+                               np.asarray(grasp, np.float32), np.asarray(self.sc.object.true_pose),
+                               s.noise_sd, s.contact_error)
+        return float(d[0]), float(d[1]), bool(touched[0]), bool(touched[1])
+
+    def lift_at(self, grasp):
+        print("lift", self.t, grasp)
+
+
+robot = Robot()
+'''
+
+
+@pytest.mark.slow
+def test_readme_session_loop_runs_from_a_user_folder(tmp_path):
+    """The README's robot loop, with a simulated robot, from a user's folder: it stops with a
+    grasp to lift at and leaves a session on disk."""
+    script = tmp_path / "robot_program.py"
+    script.write_text(ROBOT + _session_block())
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lift = proc.stdout.strip().splitlines()[-1]
+    assert lift.startswith("lift "), proc.stdout
+    assert 1 <= int(lift.split()[1]) <= 6
+    assert (tmp_path / "runs" / "s1" / "session.json").is_file()
