@@ -16,7 +16,8 @@ def _worker_specs(records) -> list[str]:
 
 @app.command()
 def sweep(
-    file: Path = typer.Argument(help="the sweep file (TOML): base scenario, axes, engines, seeds, task"),  # noqa: B008
+    file: Path = typer.Argument(help="the sweep file (TOML): base scenario, axes, engines, seeds, task",  # noqa: B008
+                                metavar="FILE"),
     out: Path = typer.Option("runs/sweep", help="run directory to write"),  # noqa: B008
     scheduler: str = typer.Option(None, help="address of a running `dask scheduler` (tcp://HOST:PORT); "
                                   "default: a local cluster"),

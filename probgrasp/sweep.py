@@ -169,13 +169,13 @@ def _client(scheduler: str | None, workers: int | None, *, timeout_s: float = 30
             raise SweepRunError(f"--scheduler: cannot connect to {scheduler}: "
                                 f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
         try:
-            if workers:
-                try:
-                    client.wait_for_workers(workers, timeout=timeout_s)
-                except TimeoutError:
-                    have = len(client.scheduler_info()["workers"])
-                    raise SweepRunError(f"--workers: {workers} workers asked for, {have} joined "
-                                        f"{scheduler} within {timeout_s:g} s") from None
+            try:  # with no worker at all the units would wait for ever
+                client.wait_for_workers(workers or 1, timeout=timeout_s)
+            except TimeoutError:
+                have = len(client.scheduler_info()["workers"])
+                what = (f"--workers: {workers} workers asked for, {have}" if workers
+                        else "--scheduler: no worker")
+                raise SweepRunError(f"{what} joined {scheduler} within {timeout_s:g} s") from None
             yield client, scheduler
         finally:
             client.close()

@@ -473,13 +473,22 @@ def _offline(unit: Unit, seed: int, rec) -> None:
         state = engine.init(ekey)
         for t in range(1, n_att + 1):
             o = obs.upto(t)
+            k = jax.random.fold_in(ekey, t)
             c0, t0 = clock.seconds, time.perf_counter()
-            state, info = engine.update(jax.random.fold_in(ekey, t), state, o)
+            state, info = engine.update(k, state, o)
             jax.block_until_ready(state)
             wall = time.perf_counter() - t0
             compile_s = min(clock.seconds - c0, wall)
+            run_s = wall - compile_s
+            if t == 1:
+                # compare_offline updates twice at the first attempt (the second call's time is
+                # its run time); the same here, so that NUTS's warm state and numbers agree
+                t0 = time.perf_counter()
+                state, info = engine.update(k, state, o)
+                jax.block_until_ready(state)
+                run_s = time.perf_counter() - t0
             _record_all(r, unit.engine, t, engine.belief(state), sites, refs[t], ref_draws[t],
-                        compile_s, wall - compile_s, jax.random.fold_in(ekey, 77 + t), engine, info)
+                        compile_s, run_s, jax.random.fold_in(ekey, 77 + t), engine, info)
 
 
 _EPISODE_FIELDS = ("n_attempts", "stable", "truly_stable", "collapsed", "first_true_outcome")
