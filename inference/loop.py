@@ -29,7 +29,8 @@ import numpy as np
 
 from probgrasp import sim
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
-from probgrasp.inference.planner import PlanResult, expected_stability, plan_relative_motion
+from probgrasp.inference.planner import PlanResult, expected_stability
+from probgrasp.inference.planning import STOP_KEY, believed_stable, plan_grasp
 from probgrasp.models import latent_sites
 from probgrasp.models.observations import Observations
 
@@ -81,7 +82,7 @@ class _Carry(NamedTuple):
 def _plan_and_grasp(rng_key, model, scenario, particles, log_weights, obs, true_pose):
     """Phases 2/5 and 3: plan a grasp, execute it at the true pose, record the reading."""
     k_plan, k_sense = jax.random.split(rng_key)
-    plan = plan_relative_motion(k_plan, model, scenario, particles, log_weights)
+    plan = plan_grasp(k_plan, model, scenario, particles, log_weights)  # planner.kind
     s = scenario.sensor
     distance, touched = sim.sense(k_sense, scenario.shape, scenario.gripper_model, plan.grasp,
                                   true_pose, s.noise_sd, s.contact_error)
@@ -133,8 +134,13 @@ def attempt_step(rng_key, carry: _Carry, t, *, engine, model, scenario, true_pos
     state, info = engine.update(k_upd, carry.state, obs)
     new_belief = engine.belief(state)
     rec = assess(model, scenario, new_belief, plan.grasp, true_pose)
-    done = rec["p_stable"] > scenario.stability.threshold
-    rec = dict(rec, grasp=plan.grasp, planned_p=plan.p_stable, distance=distance, touched=touched,
+    if scenario.stability.stop == "threshold":  # the paper's test, traced as before
+        done = rec["p_stable"] > scenario.stability.threshold
+    else:
+        new_parts, new_lw = flat_particles(new_belief)
+        done = believed_stable(jax.random.fold_in(k_upd, STOP_KEY), model, scenario, new_parts,
+                               new_lw, rec["p_stable"])
+    rec = dict(rec, stop=done, grasp=plan.grasp, planned_p=plan.p_stable, distance=distance, touched=touched,
                plan=plan, made=jnp.ones((), bool), belief=_belief_fields(new_belief),
                info=_info_record(info, keep_extra))
     return _Carry(state, obs, done), rec
@@ -195,7 +201,7 @@ def _finish(recs, carry, belief0, model, scenario, true_pose, keep_beliefs):
         touched=recs["touched"], p_stable=recs["p_stable"], true_outcome=recs["true_outcome"],
         mean=recs["mean"], sd=recs["sd"], mass_theta0_positive=recs["mass_theta0_positive"],
         ess=recs["ess"], collapsed=recs["collapsed"], made=made, n_attempts=n,
-        stable=recs["p_stable"][last] > scenario.stability.threshold,
+        stable=recs["stop"][last] & (n > 0),  # the stop rule fired (stability.stop)
         truly_stable=recs["true_outcome"][last] & (n > 0),
         final_pose_error=err, obs=carry.obs, beliefs=beliefs, plans=recs["plan"], info=recs["info"],
     )

@@ -49,11 +49,15 @@ class ScenarioError(ValueError):
 MAX_LENGTH = 1e3
 
 
-def _f(default, *, check=None, doc="", n=None):
-    """A scenario field with a validity check (``pos``, ``nonneg``, ``prob``, ``int>=1`` ...)."""
+def _f(default, *, check=None, doc="", n=None, optional=False):
+    """A scenario field with a validity check (``pos``, ``nonneg``, ``prob``, ``int>=1`` ...).
+
+    ``optional``: a field added after scenario files were written; a file without it loads its
+    default (which keeps the behaviour the file was written for) instead of failing as truncated.
+    """
     factory = (lambda: default) if isinstance(default, tuple) else None
     kw = {"default_factory": factory} if factory else {"default": default}
-    return field(metadata={"check": check, "doc": doc, "n": n}, **kw)
+    return field(metadata={"check": check, "doc": doc, "n": n, "optional": optional}, **kw)
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,13 @@ class StabilitySpec:
         (0.1, 0.03, 1.5), check="pos", n=3, doc="logistic-plateau model only: edge softness"
     )
     threshold: float = _f(0.5, check="prob_open", doc="stop when P(S) exceeds this (paper)")
+    stop: str = _f("threshold", check=("threshold", "decision"), optional=True,
+                   doc="stop rule: 'threshold' (paper: P(S) > threshold) or 'decision' (lift when "
+                   "its expected value is positive and beats one more attempt; inference/planning.py)")
+    reward: float = _f(1.0, check="pos", optional=True, doc="decision stop: value of a stable lift")
+    cost_fail: float = _f(1.0, check="pos", optional=True, doc="decision stop: cost of a failed lift")
+    cost_attempt: float = _f(0.05, check="nonneg", optional=True,
+                             doc="decision stop: cost of one more grasp attempt")
 
 
 @dataclass(frozen=True)
@@ -144,6 +155,17 @@ class PlannerSpec:
     sigma_2_factor: float = _f(0.2, check="pos", doc="sigma_2 = factor * sigma_init (paper)")
     max_iterations: int = _f(20, check="int>=1", doc="Alg. 2 loop cap")
     convergence_tol: float = _f(1e-3, check="pos", doc="Alg. 2 stops when best P(S) gains < tol")
+    kind: str = _f("paper", check=("paper", "info-gain", "lookahead"), optional=True,
+                   doc="planner: 'paper' (Alg. 2, max P(S)), 'info-gain' (P(S) + info_weight * "
+                   "expected information gain), 'lookahead' (two-step; inference/planning.py)")
+    n_candidates: int = _f(32, check="int>=2", optional=True,
+                           doc="info-gain/lookahead: candidate grasps (Alg. 2's best + G1 draws)")
+    n_touches: int = _f(8, check="int>=1", optional=True,
+                        doc="info-gain/lookahead: posterior-predictive touches per candidate")
+    belief_particles: int = _f(256, check="int>=2", optional=True,
+                               doc="info-gain/lookahead: belief particles resampled for the predictive terms")
+    info_weight: float = _f(0.25, check="nonneg", optional=True,
+                            doc="info-gain: score = P(S) + info_weight * EIG (nats)")
 
 
 @dataclass(frozen=True)
@@ -319,7 +341,7 @@ def _from_plain(cls, data, prefix, partial=True):
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name not in data:
-            if not partial:
+            if not partial and not f.metadata.get("optional"):
                 raise ScenarioError(
                     f"{prefix}{f.name}: missing (a scenario file lists every field; is it truncated? "
                     "start from a copy of models/scenarios/paper.toml)"
@@ -416,6 +438,8 @@ def _check_one(v, check, name):
         raise ScenarioError(f"{name}: a coordinate must have |value| <= {MAX_LENGTH:g}, got {v!r}")
     elif check == "int>=0" and not (isinstance(v, int) and v >= 0):
         raise ScenarioError(f"{name}: must be an integer >= 0, got {v!r}")
+    elif check == "nonneg" and not v >= 0:
+        raise ScenarioError(f"{name}: must be >= 0, got {v!r}")
 
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
