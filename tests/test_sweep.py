@@ -327,3 +327,26 @@ def test_calibrate_unit_gives_run_sbc_numbers():
     assert extra["sbc"]["ranks"] == want.to_dict()["ranks"]
     p = {r["site"]: r["value"] for r in got["records"] if r["metric"] == "p_value"}
     assert p == pytest.approx(want.p_values)
+
+
+@pytest.mark.slow
+def test_plugin_model_reaches_the_workers(tmp_path, capsys):
+    # the model exists only in the plugin file: a worker that did not import it fails the unit
+    plugin = tmp_path / "sweep_plugin_model.py"
+    plugin.write_text("import dataclasses\n"
+                      "from probgrasp.models import PAPER_MODEL, register\n"
+                      "register(dataclasses.replace(PAPER_MODEL, name='sweep-plugin-model', "
+                      "description='test'))\n")
+    f = tmp_path / "p.toml"
+    f.write_text(SMALL.replace('["pf-paper", "pf-bayes"]', '["pf-paper"]')
+                 .replace("[0.03, 0.05]", "[0.03]") + 'model = ["sweep-plugin-model"]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(f), "--out", str(tmp_path / "nope")]) == 2  # no plugin: unknown model
+    assert "sweep-plugin-model" in capsys.readouterr().err
+    rc = main(["sweep", str(f), "--out", str(out), "--workers", "1", "--plugin", str(plugin)])
+    assert rc == 0, capsys.readouterr().err
+    import pandas as pd
+
+    table = pd.read_parquet(out / "results.parquet")
+    assert set(table["model"]) == {"sweep-plugin-model"}
+    assert json.loads((out / "plugins.json").read_text())[0]["path"] == str(plugin.resolve())
