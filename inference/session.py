@@ -238,6 +238,8 @@ def recorded_summary(engine, model, scenario, seed, attempts, *, source, version
         "stable": stable,
         "observations_file": None if observations_file is None else str(observations_file),
         "attempts": attempts,
+        # "final" (the documented name) and "final_belief" (the name the report reads for every run)
+        "final": {"mean": dict(last["belief_mean"]), "sd": dict(last["belief_sd"])} if last else None,
         "final_belief": {"mean": dict(last["belief_mean"]), "sd": dict(last["belief_sd"])} if last else None,
         "log_evidence": last["log_evidence"] if last else None,
     }

@@ -532,7 +532,12 @@ def _full_short_help() -> None:
     it at the first full stop or 45 characters: "Run the paper's demonstration (Sec.")."""
     import inspect
 
-    for info in app.registered_commands:
+    commands = list(app.registered_commands)
+    for group in app.registered_groups:  # command groups (``session``): their commands too
+        commands += group.typer_instance.registered_commands
+        if group.short_help is None and group.help:
+            group.short_help = " ".join(group.help.split())
+    for info in commands:
         if info.short_help is None and info.callback is not None and info.callback.__doc__:
             first = inspect.cleandoc(info.callback.__doc__).split("\n\n")[0]
             info.short_help = " ".join(first.split())

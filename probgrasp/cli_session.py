@@ -181,7 +181,7 @@ def _echo_json(data, *, indent=None) -> None:
 
 @session_app.command("new")
 def session_new(
-    directory: Path = typer.Argument(help="session directory to create"),  # noqa: B008
+    directory: Path = typer.Argument(help="session directory to create", metavar="DIR"),  # noqa: B008
     scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
     engine: str = typer.Option("smc", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid, or a "
                                "plugin's"),
@@ -207,7 +207,7 @@ def session_new(
 
 
 @session_app.command("plan")
-def session_plan(directory: Path = typer.Argument(help="a session directory")):  # noqa: B008
+def session_plan(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
     """Print the next grasp as one JSON line {"attempt", "grasp", "p_stable", "stop", "reason"}
     (Alg. 2 on the current belief; stop: the last grasp is believed stable, was observed stable,
     or the attempt cap is reached -- then grasp is the one to lift at)."""
@@ -223,7 +223,7 @@ def session_plan(directory: Path = typer.Argument(help="a session directory")): 
 
 @session_app.command("observe")
 def session_observe(
-    directory: Path = typer.Argument(help="a session directory"),  # noqa: B008
+    directory: Path = typer.Argument(help="a session directory", metavar="DIR"),  # noqa: B008
     d1: float = typer.Option(..., "--d1", help="contact distance of finger 1 (>= 0)"),
     d2: float = typer.Option(..., "--d2", help="contact distance of finger 2 (>= 0)"),
     touched1: str = typer.Option("1", "--touched1", help="finger 1 reported a contact: 0 or 1"),
@@ -254,7 +254,7 @@ def session_observe(
 
 
 @session_app.command("show")
-def session_show(directory: Path = typer.Argument(help="a session directory")):  # noqa: B008
+def session_show(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
     """Print the session's history, current belief and status as JSON."""
     _setup_jax()
     _existing_session(directory)

@@ -277,25 +277,41 @@ def _commands():
 
     from probgrasp.cli import app
 
-    return typer.main.get_command(app).commands
+    out = {}
+    for name, cmd in typer.main.get_command(app).commands.items():
+        subs = getattr(cmd, "commands", None)  # a command group (``session``): its commands
+        if subs:
+            out.update({f"{name} {sub}": c for sub, c in subs.items()})
+        else:
+            out[name] = cmd
+    return out
 
 
 def test_top_level_help_shows_each_command_description_in_full():
     import inspect
 
-    proc = run_cli("--help")
-    assert proc.returncode == 0
-    flat = " ".join(proc.stdout.split())
+    helps = {}
     for name, cmd in _commands().items():
+        group = name.split()[:-1]  # a group's commands are listed by ``probgrasp GROUP --help``
+        if tuple(group) not in helps:
+            proc = run_cli(*group, "--help")
+            assert proc.returncode == 0
+            helps[tuple(group)] = " ".join(proc.stdout.split())
         first = inspect.cleandoc(cmd.callback.__doc__).split("\n\n")[0]
-        assert " ".join(first.split()) in flat, (name, proc.stdout)
+        assert " ".join(first.split()) in helps[tuple(group)], (name, helps[tuple(group)])
 
 
 def test_readme_synopsis_lists_every_option():
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     section = readme.split("## The command line", 1)[1].split("\n## ", 1)[0]
     block = section.split("```sh", 1)[1].split("```", 1)[0]
-    lines = {ln.split()[1]: ln for ln in block.splitlines() if ln.startswith("probgrasp ")}
+    lines = {}
+    for ln in block.splitlines():
+        if ln.startswith("probgrasp "):
+            words = ln.split()
+            # "probgrasp session plan|show DIR": one line for the group's commands plan and show
+            names = [words[1]] if words[1] != "session" else [f"session {w}" for w in words[2].split("|")]
+            lines.update(dict.fromkeys(names, ln))
     for name, cmd in _commands().items():
         assert name in lines, name
         for p in cmd.params:
@@ -303,7 +319,7 @@ def test_readme_synopsis_lists_every_option():
                 if opt.startswith("--") and opt != "--help":
                     assert re.search(rf"(?<![\w-]){re.escape(opt)}(?![\w-])", lines[name]), (name, opt)
             if not p.opts[0].startswith("-"):
-                assert p.name.upper() in lines[name], (name, p.name)
+                assert (p.metavar or p.name.upper()) in lines[name], (name, p.name)
 
 
 def test_demo_table_labels_p_stable_after_the_update(capsys):
