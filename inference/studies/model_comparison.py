@@ -58,7 +58,8 @@ from probgrasp.models.scenario import Scenario
 
 __all__ = [
     "ModelFit", "ModelComparison", "RECORD_KEYS", "simulate_observations", "fit_model",
-    "compare_models", "combine_log_evidence", "evidence_note", "LOO_NOTE", "FEW_POINTS",
+    "compare_models", "combine_log_evidence", "evidence_note", "check_engine", "selection_study",
+    "STUDY_GRASPS", "LOO_NOTE", "FEW_POINTS",
 ]
 
 RECORD_KEYS = ("model", "log_evidence", "log_evidence_sd", "log_bayes_factor",
@@ -364,3 +365,84 @@ def compare_models(models, scenario: Scenario, obs: Observations, engine_name: s
 def _finite(x) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+# --- simulation study: does the comparison pick the model that made the data? ----------------
+
+# Six grasps that see the object from different sides: the paper's two (G = 0 and its correction),
+# the short sides (90 deg: the only view of x0), corners (+-60 deg) and a 30 deg view.
+STUDY_GRASPS = ((0.0, 0.0, 0.0), (0.07, -0.32, -14.3), (0.0, 0.0, 90.0), (0.0, 0.0, 60.0),
+                (0.0, 0.0, -60.0), (0.0, 0.0, 30.0))
+
+
+@functools.lru_cache(maxsize=16)
+def _batched(model: GraspModel, scenario: Scenario, n_particles: int):
+    """SMC ``init``/``update`` over (data set, replicate), each data set its own observations."""
+    engine = make_engine("smc", model, scenario, n_particles=n_particles)
+    init = jax.jit(jax.vmap(jax.vmap(engine.init)))
+    upd = jax.vmap(jax.vmap(engine.update, in_axes=(0, 0, None)), in_axes=(0, 0, 0))
+
+    @jax.jit
+    def update(keys, states, obs):
+        states, _ = upd(keys, states, obs)
+        return states, jax.vmap(jax.vmap(engine.belief))(states).log_evidence[..., 0]
+
+    return init, update
+
+
+def selection_study(generators, candidates, scenario: Scenario, *, n_datasets: int = 50,
+                    attempts=(1, 2, 4, 6), grasps=STUDY_GRASPS, replicates: int = 2,
+                    n_particles: int = 300, seed: int = 0, progress=None) -> dict:
+    """Share of simulated data sets on which the generating model has the highest evidence.
+
+    For each generating model, ``n_datasets`` data sets: an object pose (and the model's other
+    latents) drawn from its prior, readings simulated from that model at ``grasps``.  Every
+    candidate is fitted by SMC (``replicates`` runs of ``n_particles``, all data sets and
+    replicates vmapped in one batch); after ``t`` attempts the evidence of each candidate is the
+    log-mean-exp over the replicates, and the data set counts as a hit when the generator has the
+    largest (= the highest posterior probability under a uniform model prior).  Returns
+    ``{"share": {generator: {t: share}}, "mean_probability": {generator: {t: mean P(generator)}},
+    "counts", "n_datasets", ..., "wall_s"}``.
+    """
+    t0 = time.perf_counter()
+    grasps = jnp.asarray(grasps, jnp.zeros(()).dtype)
+    attempts = tuple(int(t) for t in attempts)
+    if max(attempts) > grasps.shape[0]:
+        raise ValueError(f"attempts: at most {grasps.shape[0]} (the grasps given), got {attempts}")
+    key = jax.random.key(seed)
+    obs_parts = []
+    for i, g in enumerate(generators):
+        keys = jax.random.split(jax.random.fold_in(key, i), n_datasets)
+        sim = jax.jit(jax.vmap(lambda k, g=g: simulate_observations(g, scenario, grasps, k)[0]))
+        obs_parts.append(sim(keys))
+    obs = jax.tree.map(lambda *a: jnp.concatenate(a), *obs_parts)  # (G * D, A, ...)
+    n_total = len(generators) * n_datasets
+    log_z = np.zeros((len(candidates), n_total, len(attempts)))
+    for j, m in enumerate(candidates):
+        if progress is not None:
+            progress(f"fitting {m.name}", j, len(candidates))
+        init, update = _batched(m, scenario, n_particles)
+        k = jax.random.fold_in(key, 1000 + j)
+        keys = jax.random.split(k, n_total * replicates).reshape(n_total, replicates)
+        states = init(keys)
+        for t in range(1, max(attempts) + 1):
+            ukeys = jax.vmap(jax.vmap(lambda kk, t=t: jax.random.fold_in(kk, t)))(keys)
+            states, lz = update(ukeys, states, obs.upto(t))
+            if t in attempts:
+                pooled = logsumexp(jnp.asarray(lz, jnp.float32), -1) - math.log(replicates)
+                log_z[j, :, attempts.index(t)] = np.asarray(pooled, np.float64)
+    prob = np.exp(log_z - np.asarray(logsumexp(jnp.asarray(log_z), 0))[None])
+    winner = np.argmax(log_z, 0)  # (G * D, T)
+    names = [c.name for c in candidates]
+    share, mean_p, counts = {}, {}, {}
+    for i, g in enumerate(generators):
+        rows = slice(i * n_datasets, (i + 1) * n_datasets)
+        gi = names.index(g.name)
+        share[g.name] = {t: float(np.mean(winner[rows, k] == gi)) for k, t in enumerate(attempts)}
+        mean_p[g.name] = {t: float(np.mean(prob[gi, rows, k])) for k, t in enumerate(attempts)}
+        counts[g.name] = {t: {names[c]: int(np.sum(winner[rows, k] == c)) for c in range(len(names))}
+                          for k, t in enumerate(attempts)}
+    return {"share": share, "mean_probability": mean_p, "counts": counts, "n_datasets": n_datasets,
+            "attempts": list(attempts), "candidates": names, "generators": [g.name for g in generators],
+            "replicates": replicates, "n_particles": n_particles, "grasps": np.asarray(grasps).tolist(),
+            "scenario": scenario.name, "seed": seed, "wall_s": time.perf_counter() - t0}
