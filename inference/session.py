@@ -49,7 +49,8 @@ import numpy as np
 
 from probgrasp.inference.belief import belief_summary, flat_particles
 from probgrasp.inference.contract import INFO_FIELDS
-from probgrasp.inference.planner import expected_stability, plan_relative_motion
+from probgrasp.inference.planner import expected_stability
+from probgrasp.inference.planning import STOP_KEY, believed_stable, plan_grasp
 from probgrasp.models import latent_sites
 from probgrasp.models.observations import MeasurementError, Observations, check_measurement
 
@@ -115,6 +116,22 @@ def _assessor(model, scenario):
     return jax.jit(assess)
 
 
+def _believed_stable(session, last) -> bool:
+    """The scenario's stop rule (``stability.stop``) on the last attempt, with the loop's keys."""
+    sc = session.scenario
+    if sc.stability.stop == "threshold":
+        return bool(last["p_stable"] > sc.stability.threshold)
+    from probgrasp.inference.belief import Belief
+
+    b = session.belief
+    b = Belief(b.particles, b.log_weights, jnp.zeros(b.log_weights.shape[:1]),
+               jnp.zeros(b.log_weights.shape[:1], bool))
+    parts, lw = flat_particles(b)
+    k = jax.random.fold_in(attempt_keys(session._k_loop, session.n_attempts - 1)[1], STOP_KEY)
+    stop = jax.jit(believed_stable, static_argnums=(1, 2))
+    return bool(stop(k, session.model, sc, parts, lw, jnp.asarray(last["p_stable"])))
+
+
 @functools.lru_cache(maxsize=16)
 def _planner(model, scenario):
     def plan(key, particles, log_weights):
@@ -123,7 +140,7 @@ def _planner(model, scenario):
         b = Belief(particles, log_weights, jnp.zeros(log_weights.shape[:1]),
                    jnp.zeros(log_weights.shape[:1], bool))
         parts, lw = flat_particles(b)
-        return plan_relative_motion(key, model, scenario, parts, lw)
+        return plan_grasp(key, model, scenario, parts, lw)  # planner.kind (inference/planning.py)
 
     return jax.jit(plan)
 
@@ -433,7 +450,7 @@ class GraspSession:
             last = self.history[-1]
             if last.get("stable") == 1:
                 return {"stop": True, "reason": "observed-stable"}
-            if last["p_stable"] > self.scenario.stability.threshold:
+            if _believed_stable(self, last):
                 return {"stop": True, "reason": "believed-stable"}
         if self.n_attempts >= self.scenario.loop.max_attempts:
             return {"stop": True, "reason": "attempt-cap"}

@@ -65,7 +65,7 @@ def _versions() -> dict:
     return package_versions()
 
 
-def _load(scenario: str, *, seed=None, particles=None, model=None):
+def _load(scenario: str, *, seed=None, particles=None, model=None, planner=None, stop=None):
     from probgrasp.models import ScenarioError, load_scenario
 
     sc = load_scenario(scenario)
@@ -77,11 +77,15 @@ def _load(scenario: str, *, seed=None, particles=None, model=None):
         changes["smc.n_particles"] = particles
     if model is not None:
         changes["model"] = model
+    if planner is not None:
+        changes["planner.kind"] = planner
+    if stop is not None:
+        changes["stability.stop"] = stop
     try:
         return sc.replace(**changes) if changes else sc
     except ScenarioError as e:
         opt = {"seed": "--seed", "filter.n_particles": "--particles", "smc.n_particles": "--particles",
-               "model": "--model"}
+               "model": "--model", "planner.kind": "--planner", "stability.stop": "--stop"}
         field = str(e).split(":", 1)[0]
         raise CLIError(f"{opt.get(field, field)}: {str(e).split(':', 1)[1].strip()}") from None
 
@@ -243,6 +247,10 @@ def demo(
     out: Path = typer.Option("runs/demo", help="run directory to write"),  # noqa: B008
     force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
     plugin: list[str] = _plugin_option(),  # noqa: B008
+    planner: str = typer.Option(None, help="grasp planner: paper (Alg. 2), info-gain, lookahead "
+                                "(default: the scenario's planner.kind); docs/planning.md"),
+    stop: str = typer.Option(None, help="stop rule: threshold (paper) or decision (default: the "
+                             "scenario's stability.stop)"),
 ):
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
     _setup_jax()
@@ -250,7 +258,7 @@ def demo(
     from probgrasp.rundir import check_destination, check_writable, staged_run_dir, write_json
 
     plugins = _plugins(plugin)
-    sc = _load(scenario, seed=seed, particles=particles)
+    sc = _load(scenario, seed=seed, particles=particles, planner=planner, stop=stop)
     check_destination(out, force=force)
     (name,) = _engine_names(engine, "--engine", single=True)
     fitted = _check_engines_fit([name], sc, "--engine")

@@ -56,6 +56,8 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> di
         "scenario_name": scenario.name,
         "model": scenario.model,
         "engine": engine_name,
+        "planner": scenario.planner.kind,
+        "stop_rule": scenario.stability.stop,
         "seed": seed,
         "versions": versions,
         "true_pose": list(scenario.object.true_pose),

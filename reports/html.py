@@ -220,6 +220,7 @@ def _scenario_facts(sc: Scenario, recorded: bool = False):
         *truth, ("prior sd", _vec(sc.prior.sigma_init)),
         ("contact noise sd", _num(sc.sensor.noise_sd)), ("touch error", _num(sc.sensor.contact_error)),
         ("stability widths", _vec(sc.stability.widths)), ("P(S) threshold", _num(sc.stability.threshold)),
+        ("planner", sc.planner.kind), ("stop rule", sc.stability.stop),
         ("filter particles", sc.filter.n_particles), ("planner particles", sc.planner.n_particles),
         ("max attempts", sc.loop.max_attempts),
         ("finger width / opening", f"{sc.gripper.finger_width:g} / {sc.gripper.max_opening:g}"),
