@@ -172,7 +172,7 @@ def dask_cluster(tmp_path, request):
                 p.terminate()
         for p in procs:
             try:
-                p.wait(timeout=20)
+                p.wait(timeout=5)  # a worker may take long to close gracefully: then SIGKILL
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
