@@ -270,7 +270,11 @@ def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int,
     """Merge the unit files into ``results.parquet``, write ``sweep.json`` and the report."""
     import pandas as pd
 
-    from probgrasp.inference.studies.sweep import RESULT_COLUMNS, summarise_closed_loop
+    from probgrasp.inference.studies.sweep import (
+        RESULT_COLUMNS,
+        summarise_calibration,
+        summarise_closed_loop,
+    )
     from probgrasp.models.scenario import Scenario
     from probgrasp.reports.io import atomic_path
     from probgrasp.rundir import read_json, write_json
@@ -316,6 +320,28 @@ def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int,
 
         extras = study_rows
         (out / "closed_loop.md").write_text(study_table(study_rows) + "\n")
+    elif sweep.task == "calibrate":
+        with atomic_path(out / "replications.parquet", suffix=".parquet") as tmp:
+            raw.to_parquet(tmp, index=False)
+        rows, extras = [], []
+        walls = {}
+        by_point = {}
+        for u in units:
+            by_point.setdefault((u.point, u.engine), u)
+            walls[(u.point, u.engine)] = walls.get((u.point, u.engine), 0.0) + read_json(
+                _unit_paths(out, u.id)[1])["wall_s"]
+        for (point, engine), u in by_point.items():
+            for seed in sweep.seeds:
+                sel = raw[(raw["engine"] == engine) & (raw["seed"] == seed)]
+                for a, v in point:
+                    sel = sel[sel[a] == _axis_value(v)]
+                result, recs = summarise_calibration(sel.to_dict("records"), u.options, engine,
+                                                     u.scenario_toml, seed, walls[(point, engine)])
+                extras.append({**result, "engine": engine, "point": [list(p) for p in point]})
+                for r in recs:
+                    rows.append({**{a: _axis_value(v) for a, v in point}, "engine": engine, "seed": seed,
+                                 "attempt": 0, **r})
+        table = pd.DataFrame.from_records(rows, columns=axes + list(RESULT_COLUMNS))
     else:
         table = raw[axes + list(RESULT_COLUMNS)]
     table = table.astype({"value": "float64"})

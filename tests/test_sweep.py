@@ -309,23 +309,31 @@ def test_closed_loop_sweep_on_a_local_cluster_merges_to_closed_loop_study(tmp_pa
 
 
 @pytest.mark.slow
-def test_calibrate_unit_gives_run_sbc_numbers():
+def test_calibrate_sweep_in_replication_units_gives_run_sbc_numbers(tmp_path, capsys):
     import jax
 
     from probgrasp.inference.studies.calibration import run_sbc
-    from probgrasp.inference.studies.sweep import run_unit
     from probgrasp.models import get_model, load_scenario
 
-    text = ('scenario = "paper"\ntask = "calibrate"\nengines = ["pf-bayes"]\nseeds = [7]\n'
-            '[set]\n"filter.n_particles" = 300\n[task_options]\nreplications = 12\ndraws = 9\n')
-    (unit,) = sweep_units(parse_sweep(text))
-    got = run_unit(unit)
+    f = tmp_path / "sbc.toml"
+    f.write_text('scenario = "paper"\ntask = "calibrate"\nengines = ["pf-bayes"]\nseeds = [7]\n'
+                 '[set]\n"filter.n_particles" = 300\n'
+                 '[task_options]\nreplications = 12\ndraws = 9\nreplications_per_unit = 5\n')
+    assert len(sweep_units(parse_sweep(f.read_text()))) == 3  # replications 0-4, 5-9, 10-11
+    out = tmp_path / "out"
+    rc = main(["sweep", str(f), "--out", str(out), "--workers", "1"])
+    assert rc == 0, capsys.readouterr().err
     sc = load_scenario("paper").replace(**{"filter.n_particles": 300, "seed": 7})
     want = run_sbc("pf-bayes", get_model(sc.model), sc, replications=12, num_draws=9,
                    rng_key=jax.random.key(7))
-    (extra,) = got["extra"]
-    assert extra["sbc"]["ranks"] == want.to_dict()["ranks"]
-    p = {r["site"]: r["value"] for r in got["records"] if r["metric"] == "p_value"}
+    (got,) = json.loads((out / "sweep.json").read_text())["task_results"]
+    assert got["sbc"]["ranks"] == want.to_dict()["ranks"]  # the same replications, in order
+    assert got["sbc"]["p_values"] == pytest.approx(want.p_values)
+    assert got["verdict"] == want.verdict and got["sbc"]["seed"] == want.seed
+    import pandas as pd
+
+    table = pd.read_parquet(out / "results.parquet")
+    p = table[table["metric"] == "p_value"].set_index("site")["value"].to_dict()
     assert p == pytest.approx(want.p_values)
 
 

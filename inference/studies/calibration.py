@@ -87,6 +87,9 @@ from probgrasp.sim.sensing import sense
 __all__ = [
     "SBCResult",
     "run_sbc",
+    "sbc_settings",
+    "sbc_replications",
+    "sbc_result",
     "simulate_dataset",
     "posterior_draws",
     "ranks_of_truth",
@@ -512,15 +515,37 @@ def run_sbc(engine_name_or_factory, model, scenario: Scenario, *, replications: 
     if grasps.shape[0] > scenario.loop.max_attempts:
         raise ValueError(f"grasps: {grasps.shape[0]} attempts exceed loop.max_attempts")
     engine = _resolve_engine(engine_name_or_factory, model, scenario)
+    how, simulator = sbc_settings(engine, model, draws, simulator)
+    rng_key = jax.random.PRNGKey(scenario.seed) if rng_key is None else rng_key
+    seed = int(jax.random.randint(rng_key, (), 0, 2**31 - 1))
+    keys = jax.random.split(rng_key, replications)
+    t0 = time.perf_counter()
+    out = sbc_replications(engine, model, scenario, keys, grasps, num_draws, how, simulator,
+                           chunk_size=chunk_size, progress=progress)
+    wall = time.perf_counter() - t0
+    return sbc_result(engine_name_or_factory, engine, model, scenario, grasps, out, num_draws=num_draws,
+                      alpha=alpha, null_sims=null_sims, simulator=simulator, how=how, seed=seed,
+                      wall=wall)
+
+
+def sbc_settings(engine, model, draws: str = "auto", simulator: str = "auto") -> tuple[str, str]:
+    """``(how, simulator)`` of :func:`run_sbc`: ``auto`` thins MCMC draws (``kind = "mcmc"``) and
+    resamples the rest; ``auto`` simulates with ``sim`` for the Gaussian tactile model."""
     # autocorrelated MCMC draws are thinned; particle sets and exact draws are resampled
     how = draws if draws != "auto" else ("thin" if engine.kind == "mcmc" else "resample")
     if simulator == "auto":
         simulator = "sim" if model.tactile_model is gaussian_tactile_model else "model"
-    rng_key = jax.random.PRNGKey(scenario.seed) if rng_key is None else rng_key
-    seed = int(jax.random.randint(rng_key, (), 0, 2**31 - 1))
-    keys = jax.random.split(rng_key, replications)
+    return how, simulator
+
+
+def sbc_replications(engine, model, scenario, keys, grasps, num_draws, how, simulator, *,
+                     chunk_size: int | None = None, progress=None) -> tuple:
+    """The replications of ``keys`` (any slice of :func:`run_sbc`'s ``split(rng_key, R)``):
+    ``(ranks (n, S), collapsed (n,), ess (n,), chain_mass (n, C))``; each replication depends on
+    its key alone, so slices computed apart (sweep units) concatenate to the whole run."""
+    grasps = np.asarray(DEFAULT_GRASPS["one"] if grasps is None else grasps, float).reshape(-1, 3)
     g = jnp.asarray(grasps, jnp.float32)
-    t0 = time.perf_counter()
+    replications = int(keys.shape[0])
     out = []
     if engine.jittable:
         chunk = min(replications, chunk_size or 250)
@@ -542,7 +567,16 @@ def run_sbc(engine_name_or_factory, model, scenario: Scenario, *, replications: 
                         np.asarray(m)[None]))
             if progress is not None:
                 progress(i + 1, replications)
-    wall = time.perf_counter() - t0
+    return tuple(np.concatenate([o[k] for o in out]) for k in range(4))
+
+
+def sbc_result(engine_name_or_factory, engine, model, scenario, grasps, out, *, num_draws: int,
+               alpha: float = 0.01, null_sims: int = 5000, simulator: str, how: str, seed: int,
+               wall: float) -> SBCResult:
+    """The :class:`SBCResult` of replications ``out`` (:func:`sbc_replications`, in key order)."""
+    grasps = np.asarray(DEFAULT_GRASPS["one"] if grasps is None else grasps, float).reshape(-1, 3)
+    replications = int(np.asarray(out[0]).shape[0])
+    out = [tuple(out)]
     ranks = np.concatenate([o[0] for o in out]).astype(int)
     collapsed = int(np.sum(np.concatenate([o[1] for o in out])))
     ess = float(np.mean(np.concatenate([o[2] for o in out])))

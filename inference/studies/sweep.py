@@ -41,7 +41,9 @@ at the same seed):
     order and summarises them as ``closed_loop_study`` does.
 ``calibrate``
     :func:`~probgrasp.inference.studies.calibration.run_sbc` (``probgrasp calibrate --seed``):
-    ``replications`` SBC replications with ``draws`` draws and ``attempts`` fixed grasps.
+    ``replications`` SBC replications with ``draws`` draws and ``attempts`` fixed grasps, in
+    units of ``replications_per_unit`` (the same keys); :func:`summarise_calibration` merges
+    the units' ranks and runs the tests.
 
 This module knows nothing of Dask: :mod:`probgrasp.sweep` ships :func:`run_unit` to workers.
 """
@@ -61,7 +63,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["SweepError", "Sweep", "Unit", "TASKS", "TASK_OPTIONS", "parse_sweep", "load_sweep",
-           "sweep_units", "run_unit", "summarise_closed_loop", "RESULT_COLUMNS", "UNIT_FORMAT"]
+           "sweep_units", "run_unit", "summarise_closed_loop", "summarise_calibration", "RESULT_COLUMNS",
+           "UNIT_FORMAT"]
 
 TASKS = ("offline", "closed-loop", "calibrate")
 UNIT_FORMAT = 1  # part of every unit id: bump when a unit's records change meaning
@@ -77,6 +80,7 @@ TASK_OPTIONS: dict[str, dict[str, tuple]] = {
         "replications": (int, 200, lambda v: v >= 2, "an integer >= 2"),
         "draws": (int, 99, lambda v: v >= 1, "an integer >= 1"),
         "attempts": (int, 1, lambda v: v in (1, 2), "1 or 2"),
+        "replications_per_unit": (int, None, lambda v: v >= 1, "an integer >= 1"),
     },
 }
 _TOP_KEYS = ("scenario", "task", "engines", "seeds", "seeds_per_unit", "axes", "set", "task_options")
@@ -132,11 +136,13 @@ class Unit:
     seeds: tuple[int, ...]
     scenario_toml: str
     options: tuple[tuple[str, Any], ...]
-    episodes: tuple[int, int] | None = None  # closed-loop: episodes [start, stop) of each seed
+    # closed-loop: episodes [start, stop) of each seed; calibrate: its replications [start, stop)
+    episodes: tuple[int, int] | None = None
 
     def label(self) -> str:
         where = ", ".join(f"{k}={v}" for k, v in self.point) or "base"
-        eps = f" episodes {self.episodes[0]}-{self.episodes[1] - 1}" if self.episodes else ""
+        what = "replications" if self.task == "calibrate" else "episodes"
+        eps = f" {what} {self.episodes[0]}-{self.episodes[1] - 1}" if self.episodes else ""
         return f"{self.engine} @ {where} seeds {','.join(map(str, self.seeds))}{eps}"
 
     def to_dict(self) -> dict:
@@ -288,10 +294,9 @@ def parse_sweep(text: str, *, base_dir=None, check_engines: bool = True) -> Swee
         filled[k] = v
     for k, (_, default, _, _) in known.items():
         filled.setdefault(k, default)
-    if task == "closed-loop":
-        if filled["episodes_per_unit"] is None:
-            filled["episodes_per_unit"] = filled["episodes"]
-        filled["episodes_per_unit"] = min(filled["episodes_per_unit"], filled["episodes"])
+    for total, per in (("episodes", "episodes_per_unit"), ("replications", "replications_per_unit")):
+        if per in filled:
+            filled[per] = min(filled[per] or filled[total], filled[total])
 
     sweep = Sweep(scenario=scen, base_toml=base.to_toml(), task=task, engines=tuple(engines),
                   seeds=tuple(seeds), seeds_per_unit=spu, axes=tuple(clean_axes),
@@ -340,9 +345,10 @@ def sweep_units(sweep: Sweep) -> list[Unit]:
     chunks = [tuple(sweep.seeds[i:i + sweep.seeds_per_unit])
               for i in range(0, len(sweep.seeds), sweep.seeds_per_unit)]
     episode_chunks = [None]
-    if sweep.task == "closed-loop":
-        n, per = sweep.option("episodes"), sweep.option("episodes_per_unit")
-        episode_chunks = [(a, min(a + per, n)) for a in range(0, n, per)]
+    for total, per in (("episodes", "episodes_per_unit"), ("replications", "replications_per_unit")):
+        if per in dict(sweep.options):
+            n, k = sweep.option(total), sweep.option(per)
+            episode_chunks = [(a, min(a + k, n)) for a in range(0, n, k)]
     for point in sweep.points():
         sc = _point_scenario(sweep, point)
         toml = sc.to_toml()
@@ -543,30 +549,85 @@ def _closed_loop(unit: Unit, seed: int, rec) -> None:
                 episode=e)
 
 
-def _calibrate(unit: Unit, seed: int, rec) -> dict:
-    """:func:`run_sbc` at ``seed`` (``probgrasp calibrate --seed seed``); the SBC result dict."""
+def _sbc_parts(unit_or_options, engine_name, scenario_toml, seed):
+    """The engine, model, scenario (seed set), grasps, ``(how, simulator)`` of a calibrate unit."""
+    from probgrasp.inference.studies.calibration import DEFAULT_GRASPS, sbc_settings
+
+    sc, model, engine = _built(scenario_toml, engine_name)
+    opts = dict(unit_or_options)
+    grasps = DEFAULT_GRASPS["one" if opts["attempts"] == 1 else "two"]
+    how, simulator = sbc_settings(engine, model)
+    return engine, model, sc.replace(seed=seed), grasps, how, simulator, opts
+
+
+def _calibrate(unit: Unit, seed: int, rec) -> None:
+    """Replications ``[start, stop)`` of :func:`run_sbc` at ``seed`` (``probgrasp calibrate --seed
+    seed``: the same keys, ``split(key(seed), replications)``), one row per replication and
+    value; :func:`summarise_calibration` merges the units into the run's SBC result."""
     import jax
+    import numpy as np
 
-    from probgrasp.inference.studies.calibration import DEFAULT_GRASPS, run_sbc
+    from probgrasp.inference.studies.calibration import sbc_replications
 
-    sc, model, _ = _built(unit.scenario_toml, unit.engine)
-    sc = sc.replace(seed=seed)
-    opts = dict(unit.options)
-    res = run_sbc(unit.engine, model, sc, replications=opts["replications"], num_draws=opts["draws"],
-                  grasps=DEFAULT_GRASPS["one" if opts["attempts"] == 1 else "two"],
-                  rng_key=jax.random.key(sc.seed))
+    engine, model, sc, grasps, how, simulator, opts = _sbc_parts(unit.options, unit.engine,
+                                                                unit.scenario_toml, seed)
+    start, stop = unit.episodes
+    keys = jax.random.split(jax.random.key(sc.seed), opts["replications"])[start:stop]
+    ranks, collapsed, ess, chain_mass = sbc_replications(engine, model, sc, keys, grasps, opts["draws"],
+                                                         how, simulator)
+    from probgrasp.models.grasp_model import latent_sites
+
+    sites = latent_sites(model, sc)
+    chain_mass = np.asarray(chain_mass, float).reshape(len(ranks), -1)
+    for i in range(len(ranks)):
+        for k, site in enumerate(sites):
+            rec(seed=seed, attempt=0, metric="rank", value=float(ranks[i][k]), site=site, episode=start + i)
+        rec(seed=seed, attempt=0, metric="collapsed", value=float(collapsed[i]), episode=start + i)
+        rec(seed=seed, attempt=0, metric="ess", value=float(ess[i]), episode=start + i)
+        for c, m in enumerate(chain_mass[i]):
+            rec(seed=seed, attempt=0, metric="chain_mass", value=float(m), site=f"chain{c}",
+                episode=start + i)
+
+
+def summarise_calibration(rows, options, engine_name, scenario_toml, seed, wall_s):
+    """The units' per-replication rows of one (point, engine, seed), merged in replication
+    order, tested as :func:`run_sbc` tests them: ``(SBC result dict, tidy records)``."""
+    import jax
+    import numpy as np
+
+    from probgrasp.inference.studies.calibration import sbc_result
+
+    engine, model, sc, grasps, how, simulator, opts = _sbc_parts(options, engine_name, scenario_toml,
+                                                                seed)
+    by = {}
+    for r in rows:
+        site = r["site"] if isinstance(r["site"], str) else None
+        by.setdefault((r["metric"], site), {})[int(r["episode"])] = r["value"]
+    from probgrasp.models.grasp_model import latent_sites
+
+    sites = latent_sites(model, sc)
+    order = sorted(by[("collapsed", None)])
+    ranks = np.stack([[by[("rank", s)][i] for s in sites] for i in order]).astype(int)
+    chains = sorted((k[1] for k in by if k[0] == "chain_mass"), key=lambda c: int(c[5:]))
+    chain_mass = np.asarray([[by[("chain_mass", c)][i] for c in chains] for i in order], float)
+    out = (ranks, np.asarray([by[("collapsed", None)][i] for i in order], bool),
+           np.asarray([by[("ess", None)][i] for i in order], float), chain_mass)
+    rng_key = jax.random.key(sc.seed)
+    res = sbc_result(engine_name, engine, model, sc, grasps, out, num_draws=opts["draws"],
+                     simulator=simulator, how=how, seed=int(jax.random.randint(rng_key, (), 0, 2**31 - 1)),
+                     wall=wall_s)
+    recs = []
     for s in res.sites:
-        rec(seed=seed, attempt=0, metric="p_value", value=res.p_values[s], site=s)
-        rec(seed=seed, attempt=0, metric="p_adjusted", value=res.p_adjusted[s], site=s)
-        rec(seed=seed, attempt=0, metric="chi2_p", value=res.chi2_p[s], site=s)
-        rec(seed=seed, attempt=0, metric="miscalibrated", value=float(res.verdicts[s] == "MISCALIBRATED"),
-            site=s)
-    rec(seed=seed, attempt=0, metric="power", value=res.power)
-    rec(seed=seed, attempt=0, metric="mean_ess", value=res.mean_ess)
-    rec(seed=seed, attempt=0, metric="collapsed", value=float(res.collapsed))
+        recs += [{"metric": "p_value", "site": s, "value": res.p_values[s]},
+                 {"metric": "p_adjusted", "site": s, "value": res.p_adjusted[s]},
+                 {"metric": "chi2_p", "site": s, "value": res.chi2_p[s]},
+                 {"metric": "miscalibrated", "site": s, "value": float(res.verdicts[s] == "MISCALIBRATED")}]
+    recs += [{"metric": "power", "site": None, "value": res.power},
+             {"metric": "mean_ess", "site": None, "value": res.mean_ess},
+             {"metric": "collapsed", "site": None, "value": float(res.collapsed)}]
     if res.mode_disagreement_share is not None:
-        rec(seed=seed, attempt=0, metric="mode_disagreement_share", value=res.mode_disagreement_share)
-    return {"seed": seed, "verdict": res.verdict, "verdicts": res.verdicts, "sbc": res.to_dict()}
+        recs.append({"metric": "mode_disagreement_share", "site": None, "value": res.mode_disagreement_share})
+    return {"seed": seed, "verdict": res.verdict, "verdicts": res.verdicts, "sbc": res.to_dict()}, recs
 
 
 def run_unit(unit: Unit) -> dict:
@@ -595,7 +656,7 @@ def run_unit(unit: Unit) -> dict:
         elif unit.task == "closed-loop":
             _closed_loop(unit, seed, rec)
         elif unit.task == "calibrate":
-            extra.append(_calibrate(unit, seed, rec))
+            _calibrate(unit, seed, rec)
         else:  # pragma: no cover - parse_sweep refuses it
             raise SweepError(f"task: {unit.task!r}")
     wall = time.perf_counter() - t0
