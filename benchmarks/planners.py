@@ -1,18 +1,18 @@
 """Planners and stop rules in the closed loop: ``.venv/bin/python -m benchmarks.planners``.
 
 For each engine, true-pose setting (the paper's pose, poses drawn from the prior) and planner
-(``planner.kind``) it runs the closed loop twice with the same episode keys and true poses:
+(``planner.kind``) it runs the closed loop once, with **full trajectories**: the decision stop
+with ``cost_fail = 1e9`` never lifts, so every attempt slot is made and each records ``P(S)`` of
+its grasp and ``p_next`` (the decision stop's expected best ``P(S)`` after one more touch).  The
+loop's attempt keys are ``fold_in(key, t)``, so attempt ``t`` is the same whatever the stop rule:
+the threshold rule at any ``tau`` (first ``t`` with ``P(S)_t > tau``, else the cap) and the
+decision rule at any costs are read off these trajectories exactly, which gives the paper
+planner's threshold frontier at no extra cost.  Ground truth is the loop's, judged with the
+paper's tolerance (``threshold = 0.5``) whatever ``tau`` is, so a stricter stop does not also
+move the goalposts.
 
-* **full trajectories**: ``stability.threshold = 0.99`` (never reached: ``P(S)`` is capped near
-  0.86 by the unobservable ``x0``), every attempt slot made.  The loop's attempt keys are
-  ``fold_in(key, t)``, so attempt ``t`` is the same whatever the stop rule: the threshold rule at
-  any ``tau`` is read off these trajectories exactly (first ``t`` with ``P(S)_t > tau``, else the
-  cap), which gives the paper planner's threshold frontier at no extra cost.  Ground truth is
-  always judged with the paper's tolerance (``threshold = 0.5``), recomputed from the grasps, so
-  a stricter stop does not also move the goalposts;
-* **decision stop**: ``stability.stop = "decision"`` at ``threshold = 0.5``, run directly.
-
-``--check`` also runs the threshold-0.5 loop directly and asserts it equals the read-off.
+``--check`` also runs the threshold-0.5 and the default decision loops directly and asserts that
+they equal the read-off.
 Writes ``benchmarks/planners.json`` (resumable: finished cells are skipped) and
 ``benchmarks/planners.md``; ``--figure`` writes ``docs/planning.png``.
 """
@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 from probgrasp import sim  # noqa: E402
 from probgrasp.inference.engines import make_engine  # noqa: E402
 from probgrasp.inference.loop import run_episodes  # noqa: E402
-from probgrasp.inference.planning import plan_grasp  # noqa: E402
+from probgrasp.inference.planning import decision_stop, expected_next_stability, plan_grasp  # noqa: E402
 from probgrasp.inference.studies.scale_study import _true_poses  # noqa: E402
 from probgrasp.models import load_scenario  # noqa: E402
 from probgrasp.models.registry import get_model  # noqa: E402
@@ -47,49 +47,60 @@ OUT_JSON = HERE / "planners.json"
 OUT_MD = HERE / "planners.md"
 FIGURE = HERE.parent / "docs" / "planning.png"
 THRESHOLDS = (0.5, 0.6, 0.7, 0.8)
-NEVER = 0.99
+COST_ATTEMPT = (0.02, 0.05, 0.1)  # decision stop, reward = cost_fail = 1
+NEVER = {"stability.stop": "decision", "stability.cost_fail": 1e9}
 
 
 def _se(p, n):
     return math.sqrt(max(p * (1 - p), 0.0) / max(n, 1))
 
 
-def _row(n_att, declared, truly):
+def _row(n_att, declared, truly, x_only=None):
     e = n_att.size
     fs = float(np.mean(declared & ~truly))
     ts = float(np.mean(truly))
-    return {"episodes": int(e), "mean_attempts": float(np.mean(n_att)),
+    extra = {}
+    if x_only is not None:  # false successes that a known x0 would have saved
+        xs = x_only[np.arange(e), n_att - 1] & declared & ~truly
+        extra = {"share_false_success_x0_only": float(np.mean(xs))}
+    return {**extra, "episodes": int(e), "mean_attempts": float(np.mean(n_att)),
             "se_attempts": float(np.std(n_att, ddof=1) / math.sqrt(e)) if e > 1 else float("nan"),
             "share_truly_stable": ts, "se_truly_stable": _se(ts, e),
             "share_false_success": fs, "se_false_success": _se(fs, e),
             "share_declared": float(np.mean(declared))}
 
 
-def read_off(p_stable, truth, tau, cap):
-    """The threshold rule at ``tau`` on full trajectories: ``(n_attempts, declared, truly)``."""
-    hit = p_stable > tau
+def read_off(hit, truth, cap):
+    """A stop rule's first firing ``hit (E, A)`` on full trajectories: ``(n, declared, truly)``."""
     declared = hit.any(-1)
     n = np.where(declared, hit.argmax(-1) + 1, cap)
     truly = truth[np.arange(n.size), n - 1]
     return n, declared, truly
 
 
-def _truth(sc, grasps, poses):
-    tol = sim.stability_tolerance(sc.stability.widths, 0.5)
-    return np.asarray(jax.vmap(lambda g, p: sim.grasp_outcome(sc.shape, sc.gripper_model, g, p, tol))(
-        jnp.asarray(grasps), jnp.asarray(poses)[:, None, :]))
+def _x0_only(sc, grasps, poses):
+    """``(E, A)``: the grasp fails the paper's tolerance ellipsoid, but would pass it with its
+    x offset (along the object's long side, which long-side touches cannot observe) zeroed."""
+    from probgrasp.sim.geometry import relative_pose
+
+    tol = np.asarray(sim.stability_tolerance(sc.stability.widths, 0.5))
+    rel = np.asarray(relative_pose(jnp.asarray(grasps), jnp.asarray(poses)[:, None, :])) / tol
+    full = np.sum(rel ** 2, -1) > 1
+    return full & (rel[..., 1] ** 2 + rel[..., 2] ** 2 <= 1)
 
 
 def _episodes(engine_name, sc, keys, poses, chunk):
     model = get_model(sc.model)
     engine = make_engine(engine_name, model, sc)
-    out = {"n": [], "stable": [], "truly": [], "p": [], "grasp": []}
+    out = {"n": [], "stable": [], "truly": [], "p": [], "p_next": [], "truth": [], "grasp": []}
     for s in range(0, keys.shape[0], chunk):
         ep = run_episodes(keys[s:s + chunk], engine, model, sc, poses[s:s + chunk])
         out["n"].append(np.asarray(ep.n_attempts))
         out["stable"].append(np.asarray(ep.stable))
         out["truly"].append(np.asarray(ep.truly_stable))
         out["p"].append(np.asarray(ep.p_stable))
+        out["p_next"].append(np.asarray(ep.p_next))
+        out["truth"].append(np.asarray(ep.true_outcome))
         out["grasp"].append(np.asarray(ep.grasp))
     return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -101,32 +112,36 @@ def run_cell(engine_name, base, planner, pose, episodes, seed, chunk, check=Fals
     poses = _true_poses(k_pose, model, sc, episodes, pose)
     keys = jax.random.split(k_ep, episodes)
     t0 = time.perf_counter()
-    full = _episodes(engine_name, sc.replace(**{"stability.threshold": NEVER}), keys, poses, chunk)
+    full = _episodes(engine_name, sc.replace(**NEVER), keys, poses, chunk)
     t_full = time.perf_counter() - t0
-    truth = _truth(sc, full["grasp"], poses)
-    cap = sc.loop.max_attempts
+    truth, cap = full["truth"], sc.loop.max_attempts
+    x_only = _x0_only(sc, full["grasp"], poses)
     rows = {}
     for tau in THRESHOLDS:
-        rows[f"threshold {tau}"] = _row(*read_off(full["p"], truth, tau, cap))
-    t0 = time.perf_counter()
-    dec = _episodes(engine_name, sc.replace(**{"stability.stop": "decision"}), keys, poses, chunk)
-    t_dec = time.perf_counter() - t0
-    rows["decision"] = _row(dec["n"], dec["stable"], dec["truly"])
+        rows[f"threshold {tau}"] = _row(*read_off(full["p"] > tau, truth, cap), x_only)
+    for ca in COST_ATTEMPT:
+        dec = sc.replace(**{"stability.cost_attempt": ca})
+        hit = decision_stop(dec, full["p"], full["p_next"])
+        rows[f"decision c={ca}"] = _row(*read_off(hit, truth, cap), x_only)
     out = {"engine": engine_name, "planner": planner, "pose": pose, "episodes": episodes,
-           "seed": seed, "rows": rows, "wall_full_s": t_full, "wall_decision_s": t_dec,
-           "cost_attempt": sc.stability.cost_attempt}
+           "seed": seed, "rows": rows, "wall_s": t_full, "attempts_run": int(episodes * cap)}
     if check:
-        direct = _episodes(engine_name, sc, keys, poses, chunk)
-        n, d, tr = read_off(full["p"], truth, 0.5, cap)
-        assert np.array_equal(direct["n"], n) and np.array_equal(direct["stable"], d), "read-off"
-        assert np.array_equal(direct["truly"], tr), "truth"
+        for name, changes, hit in [
+            ("threshold", {}, full["p"] > 0.5),
+            ("decision", {"stability.stop": "decision"}, decision_stop(sc, full["p"], full["p_next"])),
+        ]:
+            direct = _episodes(engine_name, sc.replace(**changes), keys, poses, chunk)
+            n, d, tr = read_off(hit, truth, cap)
+            assert np.array_equal(direct["n"], n), (name, direct["n"], n)
+            assert np.array_equal(direct["stable"], d) and np.array_equal(direct["truly"], tr), name
         out["checked"] = True
     return out
 
 
-def planning_cost(base, engine_name="pf-paper", reps=20):
+def planning_cost(base, engine_name="pf-paper", reps=60):
     """Wall time of one planner call (jitted, compiled) on the belief after the paper's first
-    grasp at the paper's true pose, per planner; ratios to the paper planner."""
+    grasp at the paper's true pose, per planner and for the decision stop's ``p_next``; calls
+    interleaved with the same keys; ratios of the means to the paper planner's."""
     model = get_model(base.model)
     engine = make_engine(engine_name, model, base)
     from probgrasp.inference.belief import flat_particles
@@ -140,28 +155,43 @@ def planning_cost(base, engine_name="pf-paper", reps=20):
     obs = Observations.empty(base.loop.max_attempts).append(g, d, t, check=False)
     state, _ = engine.update(key, state, obs)
     parts, lw = flat_particles(engine.belief(state))
-    out = {}
+    fns = {}
     for kind in ("paper", "info-gain", "lookahead"):
         sc = base.replace(**{"planner.kind": kind})
-        f = jax.jit(lambda k, p, w, sc=sc: plan_grasp(k, model, sc, p, w))
+        fns[kind] = jax.jit(lambda k, p, w, sc=sc: plan_grasp(k, model, sc, p, w))
+    sc = base.replace(**{"stability.stop": "decision"})
+    fns["decision stop (p_next)"] = jax.jit(
+        lambda k, p, w: expected_next_stability(k, model, sc, p, w, g))
+    for f in fns.values():
         jax.block_until_ready(f(key, parts, lw))
-        ts = []
-        for i in range(reps):
+    ts = {k: [] for k in fns}
+    for i in range(reps):  # interleaved, same keys: every planner sees the same machine load
+        for k, f in fns.items():
             t0 = time.perf_counter()
             jax.block_until_ready(f(jax.random.PRNGKey(i), parts, lw))
-            ts.append(time.perf_counter() - t0)
-        out[kind] = float(np.median(ts))
-    return {k: {"median_s": v, "ratio_to_paper": v / out["paper"]} for k, v in out.items()}
+            ts[k].append(time.perf_counter() - t0)
+    ref = float(np.mean(ts["paper"]))
+    return {k: {"mean_s": float(np.mean(v)), "median_s": float(np.median(v)),
+                "ratio_to_paper": float(np.mean(v)) / ref, "calls": reps} for k, v in ts.items()}
+
+
+def _cells(results: dict) -> list[dict]:
+    """One cell per (engine, pose, planner): the one with the most episodes."""
+    best = {}
+    for k, r in results.items():
+        if k == "planning_cost":
+            continue
+        c = (r["engine"], r["pose"], r["planner"])
+        if c not in best or r["episodes"] > best[c]["episodes"]:
+            best[c] = r
+    return [best[c] for c in sorted(best)]
 
 
 def table(results: dict) -> str:
     head = ["engine", "true pose", "planner", "stop", "episodes", "mean attempts",
             "truly stable", "declared stable but not"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for key in sorted(results):
-        if key == "planning_cost":
-            continue
-        r = results[key]
+    for r in _cells(results):
         for stop, v in r["rows"].items():
             lines.append("| " + " | ".join([
                 r["engine"], r["pose"], r["planner"], stop, str(v["episodes"]),
@@ -170,8 +200,9 @@ def table(results: dict) -> str:
                 f"{v['share_false_success']:.1%} ± {v['se_false_success']:.1%}"]) + " |")
     pc = results.get("planning_cost")
     if pc:
-        lines += ["", "| planner | planning s per call (median) | ratio to paper |", "|---|---|---|"]
-        lines += [f"| {k} | {v['median_s'] * 1e3:.1f} ms | {v['ratio_to_paper']:.2f} |"
+        lines += ["", "| planner | ms per call (mean) | median | ratio to paper (mean) |",
+                  "|---|---|---|---|"]
+        lines += [f"| {k} | {v['mean_s'] * 1e3:.1f} | {v['median_s'] * 1e3:.1f} | {v['ratio_to_paper']:.2f} |"
                   for k, v in pc.items()]
     return "\n".join(lines)
 
@@ -182,7 +213,7 @@ def figure(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells = [r for k, r in results.items() if k != "planning_cost"]
+    cells = _cells(results)
     combos = sorted({(r["engine"], r["pose"]) for r in cells})
     fig, axes = plt.subplots(1, len(combos), figsize=(4.2 * len(combos), 3.4), squeeze=False)
     marks = {"paper": "o", "info-gain": "s", "lookahead": "^"}
@@ -195,11 +226,17 @@ def figure(results: dict, path: Path) -> None:
             for t, v in zip(THRESHOLDS, th, strict=True):
                 ax.annotate(f"{t}", (v["mean_attempts"], v["share_false_success"]), fontsize=6,
                             xytext=(2, 2), textcoords="offset points")
-            d = r["rows"]["decision"]
-            ax.errorbar([d["mean_attempts"]], [d["share_false_success"]], yerr=[d["se_false_success"]],
-                        marker=marks[r["planner"]], mfc="none", ls="none", capsize=2,
-                        label=f"{r['planner']}, decision")
-        ax.set_title(f"{eng}, {pose} pose", fontsize=9)
+            d = [r["rows"][f"decision c={c}"] for c in COST_ATTEMPT]
+            ax.errorbar([v["mean_attempts"] for v in d], [v["share_false_success"] for v in d],
+                        yerr=[v["se_false_success"] for v in d], marker=marks[r["planner"]],
+                        mfc="none", ls=":", capsize=2, lw=1, label=f"{r['planner']}, decision")
+        ref = [r for r in cells if (r["engine"], r["pose"], r["planner"]) == (eng, pose, "paper")]
+        if ref:  # the must-show target: half the paper planner's share at threshold 0.5
+            v = ref[0]["rows"]["threshold 0.5"]
+            ax.axhline(v["share_false_success"] / 2, color="grey", ls="--", lw=0.8)
+            ax.axvline(v["mean_attempts"], color="grey", ls="--", lw=0.8)
+        n = sorted({r["episodes"] for r in cells if (r["engine"], r["pose"]) == (eng, pose)})
+        ax.set_title(f"{eng}, {pose} pose ({'/'.join(map(str, n))} episodes a point)", fontsize=9)
         ax.set_xlabel("mean attempts")
         ax.set_ylabel("declared stable but not")
         ax.grid(alpha=0.3)
@@ -238,7 +275,7 @@ def main(argv=None) -> int:
                 results[key] = r
                 OUT_JSON.write_text(json.dumps(results, indent=1))
                 OUT_MD.write_text(table(results) + "\n")
-                print(f"{key}: {r['wall_full_s']:.0f} + {r['wall_decision_s']:.0f} s", flush=True)
+                print(f"{key}: {r['wall_s']:.0f} s", flush=True)
     OUT_MD.write_text(table(results) + "\n")
     if a.figure:
         figure(results, FIGURE)

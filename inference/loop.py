@@ -30,7 +30,7 @@ import numpy as np
 from probgrasp import sim
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
 from probgrasp.inference.planner import PlanResult, expected_stability
-from probgrasp.inference.planning import STOP_KEY, believed_stable, plan_grasp
+from probgrasp.inference.planning import STOP_KEY, decision_stop, expected_next_stability, plan_grasp
 from probgrasp.models import latent_sites
 from probgrasp.models.observations import Observations
 
@@ -71,6 +71,7 @@ class Episode(NamedTuple):
     beliefs: Belief | None
     plans: PlanResult  # stacked over A
     info: object = None  # EngineInfo stacked over A
+    p_next: jax.Array = None  # (A,) decision stop: expected best P(S) after one more touch (else NaN)
 
 
 class _Carry(NamedTuple):
@@ -136,11 +137,14 @@ def attempt_step(rng_key, carry: _Carry, t, *, engine, model, scenario, true_pos
     rec = assess(model, scenario, new_belief, plan.grasp, true_pose)
     if scenario.stability.stop == "threshold":  # the paper's test, traced as before
         done = rec["p_stable"] > scenario.stability.threshold
-    else:
+        p_next = jnp.full_like(rec["p_stable"], jnp.nan)
+    else:  # the decision stop (inference/planning.py)
         new_parts, new_lw = flat_particles(new_belief)
-        done = believed_stable(jax.random.fold_in(k_upd, STOP_KEY), model, scenario, new_parts,
-                               new_lw, rec["p_stable"])
-    rec = dict(rec, stop=done, grasp=plan.grasp, planned_p=plan.p_stable, distance=distance, touched=touched,
+        p_next = expected_next_stability(jax.random.fold_in(k_upd, STOP_KEY), model, scenario,
+                                         new_parts, new_lw, plan.grasp)
+        done = decision_stop(scenario, rec["p_stable"], p_next)
+    rec = dict(rec, stop=done, p_next=p_next, grasp=plan.grasp, planned_p=plan.p_stable,
+               distance=distance, touched=touched,
                plan=plan, made=jnp.ones((), bool), belief=_belief_fields(new_belief),
                info=_info_record(info, keep_extra))
     return _Carry(state, obs, done), rec
@@ -204,6 +208,7 @@ def _finish(recs, carry, belief0, model, scenario, true_pose, keep_beliefs):
         stable=recs["stop"][last] & (n > 0),  # the stop rule fired (stability.stop)
         truly_stable=recs["true_outcome"][last] & (n > 0),
         final_pose_error=err, obs=carry.obs, beliefs=beliefs, plans=recs["plan"], info=recs["info"],
+        p_next=recs["p_next"],
     )
 
 

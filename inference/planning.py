@@ -62,6 +62,8 @@ __all__ = [
     "expected_best_stability",
     "lookahead_value",
     "decision_values",
+    "decision_stop",
+    "expected_next_stability",
     "believed_stable",
 ]
 
@@ -210,15 +212,27 @@ def plan_grasp(rng_key, model, scenario, particles: dict, log_weights) -> PlanRe
     return _DISPATCH[scenario.planner.kind](rng_key, model, scenario, particles, log_weights)
 
 
-def decision_values(rng_key, model, scenario, particles: dict, log_weights, p_stable):
+def expected_next_stability(rng_key, model, scenario, particles: dict, log_weights, grasp):
+    """``p_next``: the expected best ``P(S)`` after one more touch (the decision stop's input).
+
+    The candidates are ``grasp`` (the grasp just made) and ``planner.n_candidates - 1`` draws from
+    the G1 proposal; the touch is simulated at the most stable of them (what a P(S) planner would
+    try next) and the best ``P(S)`` over the candidates taken under each re-weighted belief.
+    No Alg. 2 search: this runs after every attempt.
+    """
+    k_cand, k_sub, k_val = jax.random.split(rng_key, 3)
+    cands = candidate_grasps(k_cand, scenario, particles, log_weights, grasp)
+    parts = planning_particles(k_sub, scenario, particles, log_weights)
+    best = cands[jnp.argmax(stability_prob_matrix(model, scenario, parts, cands).mean(-1))]
+    after, now = expected_best_stability(k_val, model, scenario, particles, log_weights,
+                                         best[None], cands)
+    return jnp.maximum(after[0], now[0])
+
+
+def decision_values(rng_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
     """``(EV of lifting now, EV of one more attempt, p_next)`` of the decision stop."""
     st = scenario.stability
-    k_plan, k_cand, k_val = jax.random.split(rng_key, 3)
-    plan = plan_relative_motion(k_plan, model, scenario, particles, log_weights)
-    cands = candidate_grasps(k_cand, scenario, particles, log_weights, plan.grasp)
-    p_next, _ = expected_best_stability(k_val, model, scenario, particles, log_weights,
-                                        plan.grasp[None], cands)
-    p_next = jnp.maximum(p_next[0], plan.p_stable)
+    p_next = expected_next_stability(rng_key, model, scenario, particles, log_weights, grasp)
 
     def ev(p):
         return st.reward * p - st.cost_fail * (1.0 - p)
@@ -226,11 +240,22 @@ def decision_values(rng_key, model, scenario, particles: dict, log_weights, p_st
     return ev(p_stable), ev(p_next) - st.cost_attempt, p_next
 
 
-def believed_stable(rng_key, model, scenario, particles: dict, log_weights, p_stable):
-    """The stop test after an attempt whose grasp has ``P(S) = p_stable`` under the updated
+def decision_stop(scenario, p_stable, p_next):
+    """The decision rule on ``P(S)`` now and ``p_next`` (arrays broadcast; costs from the scenario)."""
+    st = scenario.stability
+
+    def ev(p):
+        return st.reward * p - st.cost_fail * (1.0 - p)
+
+    now = ev(p_stable)
+    return (now > 0) & (now >= ev(p_next) - st.cost_attempt)
+
+
+def believed_stable(rng_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
+    """The stop test after an attempt at ``grasp`` with ``P(S) = p_stable`` under the updated
     belief: ``stability.stop = "threshold"``: ``p_stable > threshold`` (Alg. 1 line 14);
     ``"decision"``: lifting now is worth more than nothing and than one more attempt."""
     if scenario.stability.stop == "threshold":
         return p_stable > scenario.stability.threshold
-    now, again, _ = decision_values(rng_key, model, scenario, particles, log_weights, p_stable)
-    return (now > 0) & (now >= again)
+    p_next = expected_next_stability(rng_key, model, scenario, particles, log_weights, grasp)
+    return decision_stop(scenario, p_stable, p_next)

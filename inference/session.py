@@ -129,7 +129,8 @@ def _believed_stable(session, last) -> bool:
     parts, lw = flat_particles(b)
     k = jax.random.fold_in(attempt_keys(session._k_loop, session.n_attempts - 1)[1], STOP_KEY)
     stop = jax.jit(believed_stable, static_argnums=(1, 2))
-    return bool(stop(k, session.model, sc, parts, lw, jnp.asarray(last["p_stable"])))
+    return bool(stop(k, session.model, sc, parts, lw, jnp.asarray(last["p_stable"], jnp.float32),
+                     jnp.asarray(last["grasp"], jnp.float32)))
 
 
 @functools.lru_cache(maxsize=16)

@@ -82,7 +82,8 @@ def test_decision_stop_is_monotone_in_its_costs():
 
     def stops(**costs):
         sc = SC.replace(**{"stability.stop": "decision", **{f"stability.{k}": v for k, v in costs.items()}})
-        f = jax.jit(jax.vmap(lambda p: planning.believed_stable(key, MODEL, sc, parts, lw, p)))
+        g = jnp.asarray([0.0, 0.0, 15.0])
+        f = jax.jit(jax.vmap(lambda p: planning.believed_stable(key, MODEL, sc, parts, lw, p, g)))
         return np.asarray(f(jnp.asarray(ps, jnp.float32)))
 
     base = stops()
