@@ -98,13 +98,17 @@ def test_scenarios_lists_plugin_model_and_engine(outside):
     assert_ok(proc)
     models = next(line for line in proc.stdout.splitlines() if line.startswith("models: "))
     engines = next(line for line in proc.stdout.splitlines() if line.startswith("engines: "))
-    assert "finger-bias" in models and "paper" in models
-    assert "prior-is" in engines and "pf-bayes" in engines
-    # without the plugin neither is there
+    def names(line):
+        return set(line.split(": ", 1)[1].split(", "))
+
+    assert {"finger-bias", "paper"} <= names(models)
+    assert {"prior-is", "pf-bayes"} <= names(engines)
+    # without the plugin neither is there (the shipped per-finger-bias is another model)
     plain = run_cli(outside, "scenarios")
     assert_ok(plain)
-    assert "finger-bias" not in plain.stdout and "prior-is" not in plain.stdout
-    assert "engines: " in plain.stdout
+    lines = plain.stdout.splitlines()
+    assert "finger-bias" not in names(next(ln for ln in lines if ln.startswith("models: ")))
+    assert "prior-is" not in names(next(ln for ln in lines if ln.startswith("engines: ")))
 
 
 def test_demo_with_plugin_model_then_report_then_plugin_gone(outside):
