@@ -83,7 +83,7 @@ def test_clean_paper_data_paper_within_one_nat(sc):
     assert res.compare_table is not None and len(res.compare_table) == 3
 
 
-@pytest.mark.parametrize("scenario", ["paper", "precise-sensor"])
+@pytest.mark.parametrize("scenario", ["paper", pytest.param("precise-sensor", marks=pytest.mark.slow)])
 def test_smc_evidence_agrees_with_grid(scenario):
     s = _scenario(scenario)
     obs = _obs("paper", 0, s)
