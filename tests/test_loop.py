@@ -75,7 +75,9 @@ def test_episode_bookkeeping(batch, engine):
     # NaN only where the contract says "not recorded" (engine.records), never a numerical failure
     recorded = ep.info._replace(**{f: None for f in ep.info._fields
                                    if f != "extra" and f not in engine.records})
-    for leaf in jax.tree.leaves(ep._replace(info=recorded)):
+    # p_next is the decision stop's input: NaN ("not computed") under the threshold rule
+    assert np.all(np.isnan(ep.p_next[made]))
+    for leaf in jax.tree.leaves(ep._replace(info=recorded, p_next=None)):
         assert not np.any(np.isnan(np.asarray(leaf, np.float64)[made] if np.shape(leaf)[:2] == made.shape
                                    else np.asarray(leaf, np.float64)))
     # paper mode can lose the true theta0 mode to repeated weighing; the next reading then
