@@ -217,19 +217,21 @@ def figure(results: dict, path: Path) -> None:
     combos = sorted({(r["engine"], r["pose"]) for r in cells})
     fig, axes = plt.subplots(1, len(combos), figsize=(4.2 * len(combos), 3.4), squeeze=False)
     marks = {"paper": "o", "info-gain": "s", "lookahead": "^"}
+    colours = {"paper": "C0", "info-gain": "C2", "lookahead": "C3"}
     for ax, (eng, pose) in zip(axes[0], combos, strict=True):
         for r in (r for r in cells if (r["engine"], r["pose"]) == (eng, pose)):
             th = [r["rows"][f"threshold {t}"] for t in THRESHOLDS]
             ax.errorbar([v["mean_attempts"] for v in th], [v["share_false_success"] for v in th],
                         yerr=[v["se_false_success"] for v in th], marker=marks[r["planner"]],
-                        label=f"{r['planner']}, threshold", capsize=2, lw=1)
+                        color=colours[r["planner"]], label=f"{r['planner']}, threshold", capsize=2, lw=1)
             for t, v in zip(THRESHOLDS, th, strict=True):
                 ax.annotate(f"{t}", (v["mean_attempts"], v["share_false_success"]), fontsize=6,
                             xytext=(2, 2), textcoords="offset points")
             d = [r["rows"][f"decision c={c}"] for c in COST_ATTEMPT]
             ax.errorbar([v["mean_attempts"] for v in d], [v["share_false_success"] for v in d],
                         yerr=[v["se_false_success"] for v in d], marker=marks[r["planner"]],
-                        mfc="none", ls=":", capsize=2, lw=1, label=f"{r['planner']}, decision")
+                        color=colours[r["planner"]], mfc="none", ls=":", capsize=2, lw=1,
+                        label=f"{r['planner']}, decision")
         ref = [r for r in cells if (r["engine"], r["pose"], r["planner"]) == (eng, pose, "paper")]
         if ref:  # the must-show target: half the paper planner's share at threshold 0.5
             v = ref[0]["rows"]["threshold 0.5"]
@@ -242,7 +244,7 @@ def figure(results: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    fig.savefig(path, dpi=64)
 
 
 def main(argv=None) -> int:
