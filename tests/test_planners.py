@@ -129,3 +129,29 @@ def test_demo_rejects_an_unknown_planner(tmp_path, capsys):
     assert rc != 0
     err = capsys.readouterr().err
     assert "--planner" in err and "greedy" in err
+
+
+def test_a_session_plans_and_stops_with_the_scenarios_planner():
+    from probgrasp import sim
+    from probgrasp.inference.session import GraspSession
+
+    sc = SC.replace(**{"planner.kind": "lookahead", "stability.stop": "decision",
+                       "filter.n_particles": 500, "planner.n_particles": 200})
+    s = GraspSession(sc, "pf-paper", seed=2)
+    reasons = []
+    for t in range(sc.loop.max_attempts):
+        p = s.plan()
+        if p["stop"]:
+            break
+        d, touched = sim.sense(jax.random.PRNGKey(100 + t), sc.shape, sc.gripper_model,
+                               jnp.asarray(p["grasp"], jnp.float32), jnp.asarray(sc.object.true_pose),
+                               sc.sensor.noise_sd, sc.sensor.contact_error)
+        s.observe(float(d[0]), float(d[1]), touched1=bool(touched[0]), touched2=bool(touched[1]))
+        reasons.append(s.status()["reason"])
+    # the decision stop fires only on a grasp it believes stable (P(S) > cost_fail / (reward +
+    # cost_fail) = 0.5), or the cap is reached
+    last = s.history[-1]
+    assert reasons[-1] in ("believed-stable", "attempt-cap")
+    if reasons[-1] == "believed-stable":
+        assert last["p_stable"] > 0.5
+    assert all(r is None for r in reasons[:-1])
