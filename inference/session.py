@@ -128,9 +128,11 @@ def _believed_stable(session, last) -> bool:
                jnp.zeros(b.log_weights.shape[:1], bool))
     parts, lw = flat_particles(b)
     k = jax.random.fold_in(attempt_keys(session._k_loop, session.n_attempts - 1)[1], STOP_KEY)
-    stop = jax.jit(believed_stable, static_argnums=(1, 2))
-    return bool(stop(k, session.model, sc, parts, lw, jnp.asarray(last["p_stable"], jnp.float32),
-                     jnp.asarray(last["grasp"], jnp.float32)))
+    return bool(_stop_rule(k, session.model, sc, parts, lw, jnp.asarray(last["p_stable"], jnp.float32),
+                           jnp.asarray(last["grasp"], jnp.float32)))
+
+
+_stop_rule = jax.jit(believed_stable, static_argnums=(1, 2))
 
 
 @functools.lru_cache(maxsize=16)
@@ -239,7 +241,9 @@ def recorded_summary(engine, model, scenario, seed, attempts, *, source, version
     sites = latent_sites(model, scenario)
     n = len(attempts)
     last = attempts[-1] if attempts else None
-    stable = bool(last is not None and last["p_stable"] > scenario.stability.threshold)
+    fired = None if last is None else last.get("believed_stable")  # a session's stop rule verdict
+    stable = bool(last is not None and (fired if fired is not None else
+                                        last["p_stable"] > scenario.stability.threshold))
     out = {
         "mode": "recorded",
         "source": source,
@@ -451,7 +455,8 @@ class GraspSession:
             last = self.history[-1]
             if last.get("stable") == 1:
                 return {"stop": True, "reason": "observed-stable"}
-            if _believed_stable(self, last):
+            fired = last.get("believed_stable")
+            if fired if fired is not None else _believed_stable(self, last):
                 return {"stop": True, "reason": "believed-stable"}
         if self.n_attempts >= self.scenario.loop.max_attempts:
             return {"stop": True, "reason": "attempt-cap"}
@@ -516,6 +521,8 @@ class GraspSession:
         self._state, self._obs = state, obs
         self._states[t + 1:] = [(state, info)]
         self.history.append(row)
+        # the stop rule's verdict, once, with the update's key (status() reads it back)
+        row["believed_stable"] = _believed_stable(self, row)
         self.pending_plan = None
         if self.directory is not None:
             self._write_step(t + 1)
