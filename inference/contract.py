@@ -69,6 +69,7 @@ __all__ = [
     "Engine",
     "KINDS",
     "INFO_FIELDS",
+    "info_to_json",
     "blank_info",
     "collapse_threshold",
     "degenerate",
@@ -105,6 +106,21 @@ class EngineInfo(NamedTuple):
 
 
 INFO_FIELDS = tuple(f for f in EngineInfo._fields if f != "extra")
+_FLAG_FIELDS = ("collapsed", "converged", "unexplained")
+
+
+def info_to_json(info, index=None) -> dict:
+    """The contract's fields of one update as plain JSON values: NaN ("not recorded") becomes
+    ``None``, the flags become bools.  ``index`` picks one update from stacked infos
+    (``Episode.info``)."""
+    import numpy as np
+
+    out = {}
+    for f in INFO_FIELDS:
+        v = np.asarray(getattr(info, f))
+        v = float(v if index is None else v[index])
+        out[f] = None if np.isnan(v) else (bool(v) if f in _FLAG_FIELDS else v)
+    return out
 
 
 @runtime_checkable

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from probgrasp.inference.belief import belief_summary, flat_particles
-from probgrasp.inference.contract import INFO_FIELDS
+from probgrasp.inference.contract import info_to_json
 from probgrasp.inference.planner import expected_stability
 from probgrasp.inference.planning import STOP_KEY, believed_stable, plan_grasp
 from probgrasp.models import latent_sites
@@ -104,14 +104,9 @@ def _updater(engine):
 
 @functools.lru_cache(maxsize=16)
 def _assessor(model, scenario):
-    def assess(particles, log_weights, grasp):
-        from probgrasp.inference.belief import Belief
-
-        b = Belief({k: v for k, v in particles.items()}, log_weights, jnp.zeros(log_weights.shape[:1]),
-                   jnp.zeros(log_weights.shape[:1], bool))
-        parts, lw = flat_particles(b)
-        summ = belief_summary(b)
-        return expected_stability(model, scenario, parts, lw, grasp), summ
+    def assess(belief, grasp):
+        parts, lw = flat_particles(belief)
+        return expected_stability(model, scenario, parts, lw, grasp), belief_summary(belief)
 
     return jax.jit(assess)
 
@@ -121,12 +116,7 @@ def _believed_stable(session, last) -> bool:
     sc = session.scenario
     if sc.stability.stop == "threshold":
         return bool(last["p_stable"] > sc.stability.threshold)
-    from probgrasp.inference.belief import Belief
-
-    b = session.belief
-    b = Belief(b.particles, b.log_weights, jnp.zeros(b.log_weights.shape[:1]),
-               jnp.zeros(b.log_weights.shape[:1], bool))
-    parts, lw = flat_particles(b)
+    parts, lw = flat_particles(session.belief)
     k = jax.random.fold_in(attempt_keys(session._k_loop, session.n_attempts - 1)[1], STOP_KEY)
     return bool(_stop_rule(k, session.model, sc, parts, lw, jnp.asarray(last["p_stable"], jnp.float32),
                            jnp.asarray(last["grasp"], jnp.float32)))
@@ -137,32 +127,17 @@ _stop_rule = jax.jit(believed_stable, static_argnums=(1, 2))
 
 @functools.lru_cache(maxsize=16)
 def _planner(model, scenario):
-    def plan(key, particles, log_weights):
-        from probgrasp.inference.belief import Belief
-
-        b = Belief(particles, log_weights, jnp.zeros(log_weights.shape[:1]),
-                   jnp.zeros(log_weights.shape[:1], bool))
-        parts, lw = flat_particles(b)
+    def plan(key, belief):
+        parts, lw = flat_particles(belief)
         return plan_grasp(key, model, scenario, parts, lw)  # planner.kind (inference/planning.py)
 
     return jax.jit(plan)
 
 
-def _json_info(info) -> dict:
-    """The engine contract's diagnostics of one update (JSON; not recorded -> None)."""
-    out = {}
-    for f in INFO_FIELDS:
-        v = float(np.asarray(getattr(info, f)))
-        out[f] = None if np.isnan(v) else (bool(v) if f in ("collapsed", "converged", "unexplained")
-                                            else v)
-    return out
-
-
 def _belief_record(engine, model, scenario, belief, grasp) -> dict:
     """Belief summary after an update and ``P(S|G, belief)`` of ``grasp`` (plain Python)."""
     sites = latent_sites(model, scenario)
-    p, summ = _assessor(model, scenario)(belief.particles, belief.log_weights,
-                                         jnp.asarray(grasp, jnp.zeros(()).dtype))
+    p, summ = _assessor(model, scenario)(belief, jnp.asarray(grasp, jnp.zeros(()).dtype))
     summ = jax.device_get(summ)
     rec = {
         "belief_mean": {s: float(summ["mean"][s]) for s in sites},
@@ -184,7 +159,7 @@ def _assimilate(engine, model, scenario, state, obs: Observations, t: int, k_upd
     if bool(np.any(np.asarray(belief.collapsed))) and not np.all(np.isfinite(np.asarray(belief.log_weights))):
         raise SessionError(f"attempt {t + 1}: the belief has no finite weights after the update")
     rec = _belief_record(engine, model, scenario, belief, np.asarray(obs.grasp[t]))
-    rec.update(_json_info(info))
+    rec.update(info_to_json(info))
     rec["collapsed"] = bool(np.any(np.asarray(belief.collapsed)))
     return state, info, belief, rec
 
@@ -481,7 +456,7 @@ class GraspSession:
         k_plan, _ = attempt_keys(self._k_loop, t)
         k_planner = jax.random.split(k_plan)[0]  # the loop's split: (planner, sensing)
         b = self.belief
-        res = _planner(self.model, self.scenario)(k_planner, b.particles, b.log_weights)
+        res = _planner(self.model, self.scenario)(k_planner, b)
         res = jax.device_get(res)
         out = {"attempt": t + 1, "grasp": [float(v) for v in res.grasp], "p_stable": float(res.p_stable),
                "stop": False, "reason": None, "iterations": int(res.iterations)}

@@ -8,24 +8,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from probgrasp.inference.contract import info_to_json
 from probgrasp.inference.engines import make_engine
 from probgrasp.inference.loop import find_stable_grasp
 from probgrasp.models import get_model, latent_sites
 from probgrasp.rundir import write_json
 
 __all__ = ["run_demo", "episode_summary"]
-
-
-def _diagnostics(info, t) -> dict:
-    """The engine contract's diagnostics of attempt ``t`` (JSON: not recorded -> None)."""
-    from probgrasp.inference.contract import INFO_FIELDS
-
-    out = {}
-    for f in INFO_FIELDS:
-        v = float(np.asarray(getattr(info, f))[t])
-        out[f] = None if np.isnan(v) else (bool(v) if f in ("collapsed", "converged", "unexplained")
-                                            else v)
-    return out
 
 
 def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> dict:
@@ -47,7 +36,7 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> di
                 "p_stable": float(ep.p_stable[t]),
                 "true_outcome": bool(ep.true_outcome[t]),
                 "ess": float(ep.ess[t]),
-                **_diagnostics(ep.info, t),
+                **info_to_json(ep.info, t),
                 "collapsed": bool(ep.collapsed[t]),
             }
         )
