@@ -176,3 +176,31 @@ def test_grid_pass_cap_summarises_the_evaluated_lattice(monkeypatch):
     small = grid_posterior(model, sc, obs, max_points=2**16)
     assert small.pass_cap_reached and small.resolution_limited
     assert small.n_points < grid_module.COARSE_POINTS**3
+
+
+def test_grid_density_by_attempt_equals_the_log_joint():
+    """The grid sums the log-joint one recorded slot at a time (empty slots skipped); it must be
+    the model's ``log_joint`` over the whole buffer, with gaps and an observed outcome too."""
+    from probgrasp.inference.grid import log_joint_by_attempt_fn
+    from probgrasp.models import log_joint
+
+    sc = Scenario()
+    model = get_model("paper")
+    fn = jax.jit(jax.vmap(log_joint_by_attempt_fn(model, sc), in_axes=(0, None)))
+    ref = jax.jit(jax.vmap(lambda p, o: log_joint(model, sc, p, o), in_axes=(0, None)))
+    rng = np.random.default_rng(3)
+    params = {s: jnp.asarray(rng.normal(0.0, sd, 64), jnp.float32)
+              for s, sd in zip(("x0", "y0", "theta0"), (0.3, 0.3, 10.0), strict=True)}
+    full = paper_first_grasp(sc).append(jnp.asarray([0.05, -0.25, -12.0]), jnp.asarray([0.9, 1.1]),
+                                        jnp.asarray([True, True]))
+    full = full.append(jnp.asarray([0.0, -0.3, -15.0]), jnp.asarray([1.0, 0.0]), jnp.asarray([True, False]))
+    with_outcome = full._replace(outcome=jnp.zeros(full.capacity, bool).at[1].set(True),
+                                 outcome_mask=jnp.zeros(full.capacity, bool).at[1].set(True))
+    gap = full._replace(mask=full.mask.at[1].set(False))  # a slot left out in the middle
+    for obs in (Observations.empty(sc.loop.max_attempts), full.upto(1), full, with_outcome, gap):
+        a, b = np.asarray(fn(params, obs)), np.asarray(ref(params, obs))
+        assert np.all(np.isfinite(a))
+        # float32 sums in another order: a few ulps of |log p| (tens of nats)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-3)
+    # and the terms are not trivially zero: the recorded attempts change the density
+    assert np.max(np.abs(np.asarray(fn(params, full)) - np.asarray(fn(params, full.upto(0))))) > 1.0
