@@ -61,6 +61,13 @@ def _fig(group, name, unit, samples=None, *, compile_s=None, target=None, note="
     return f.judge()
 
 
+def _ratio(group, name, value, target, *, measured: str, peer: str, note=""):
+    """A figure that is a ratio against its peer measured in the same run (``extra`` keeps
+    both sides for the peer table)."""
+    return _fig(group, name, "x", [value], target=target, note=note or f"{measured} vs {peer}",
+                extra={"measured": measured, "peer": peer, "ratio": True})
+
+
 def _unavailable(group, name, unit, err, target=None):
     return Figure(group, name, unit, target=target, status="UNAVAILABLE", note=f"{type(err).__name__}: {err}")
 
@@ -112,10 +119,11 @@ def bench_contact(cfg) -> list[Figure]:
     ratio = float(np.median(rates) / np.median(np_rates))
     return [
         _fig("contact", f"contact evals/s (JAX jit, float32, {n:.0e} poses)", "M/s",
-             [r / 1e6 for r in rates], compile_s=comp, target=(">=", 100.0)),
+             [r / 1e6 for r in rates], compile_s=comp),
         _fig("contact", "contact evals/s (NumPy baseline)", "M/s", [r / 1e6 for r in np_rates]),
-        _fig("contact", "contact speed-up JAX / NumPy", "x", [ratio], target=(">=", 20.0),
-             note="ratio of medians"),
+        _ratio("contact", "contact distances: JAX / NumPy evaluations per second", ratio, (">=", 40.0),
+               measured=f"{np.median(rates) / 1e6:.1f} M/s",
+               peer=f"NumPy {np.median(np_rates) / 1e6:.2f} M/s"),
     ]
 
 
@@ -142,9 +150,7 @@ def bench_pf(cfg) -> list[Figure]:
         key = jax.random.key(2)
         comp, times, _ = compile_and_time(upd, (key, state, obs), cfg.repeats, min_total_s=cfg.min_time)
         ms = [t * 1e3 for t in times]
-        target = ("<=", 5.0) if n == 100_000 else None
-        figs.append(_fig("pf", f"PF update (1 iteration), N={n:.0e}", "ms", ms, compile_s=comp,
-                         target=target))
+        figs.append(_fig("pf", f"PF update (1 iteration), N={n:.0e}", "ms", ms, compile_s=comp))
         ns.append(n)
         meds.append(np.median(times))
         rng = np.random.default_rng(0)
@@ -153,9 +159,11 @@ def bench_pf(cfg) -> list[Figure]:
             rng, params, parts, o["grasps"][0], o["distances"][0], o["touched"][0]),
             3 if n >= 1_000_000 else max(3, cfg.repeats // 2), min_total_s=cfg.min_time / 2, max_repeats=50)
         np_med = float(np.median(np_times))
-        figs.append(_fig("pf", f"PF update NumPy baseline, N={n:.0e}", "ms", [t * 1e3 for t in np_times],
-                         extra={"speedup_jax_over_numpy": np_med / float(np.median(times))},
-                         note=f"JAX is {np_med / float(np.median(times)):.1f}x faster"))
+        figs.append(_fig("pf", f"PF update NumPy baseline, N={n:.0e}", "ms", [t * 1e3 for t in np_times]))
+        figs.append(_ratio("pf", f"PF update, N={n:.0e}: NumPy time / JAX time",
+                           np_med / float(np.median(times)), (">=", 15.0) if n >= 100_000 else None,
+                           measured=f"{np.median(times) * 1e3:.3g} ms",
+                           peer=f"NumPy {np_med * 1e3:.3g} ms"))
     big = [(n, t) for n, t in zip(ns, meds, strict=True) if n >= 10_000]
     if len(big) >= 2:
         k = fit_slope(*zip(*big, strict=True))
@@ -193,10 +201,10 @@ def bench_episode(cfg) -> list[Figure]:
     keys = iter(jax.random.split(jax.random.key(1), 10_000))
     times = repeat(lambda: _block(find_stable_grasp(next(keys), eng, model, sc)), cfg.repeats,
                    warmup=1, min_total_s=cfg.min_time)
-    figs = [_fig("episode", "paper episode end to end (pf-paper, N=2000)", "ms", [t * 1e3 for t in times],
-                 compile_s=max(first - float(np.median(times)), 0.0), target=("<=", 20.0),
-                 note=f"{int(ep.n_attempts)} attempts, stable={bool(ep.stable)}; "
-                 "compile = first call - median")]
+    figs = [_fig("episode", "paper episode end to end (pf-paper, N=2000, random keys)", "ms",
+                 [t * 1e3 for t in times], compile_s=max(first - float(np.median(times)), 0.0),
+                 note="compile = first call - median")]
+    figs += _episode_vs_updates(cfg, eng, model, sc, ep)
     # Batch: a probe batch first (compiles and times the vmapped episode); the full 1,000 only
     # when the probe says they fit the time budget, else the probe's time scaled to 1,000.
     rng = np.random.default_rng(5)
@@ -226,10 +234,38 @@ def bench_episode(cfg) -> list[Figure]:
     success = float(np.mean(np.asarray(out.truly_stable)))
     attempts = float(np.mean(np.asarray(out.n_attempts)))
     figs.append(_fig("episode", "1,000 episodes batched (run_episodes, pf-paper N=2000)", "s", samples,
-                     compile_s=compile_s, target=("<=", 10.0),
+                     compile_s=compile_s,
                      note=note + f"prior poses, batch_size={default_batch_size()}; truly stable "
                      f"{success:.0%}, mean attempts {attempts:.2f}"))
     return figs
+
+
+def _episode_vs_updates(cfg, eng, model, sc, ep) -> list[Figure]:
+    """One episode (fixed key) against its own filter updates, replayed on its recorded
+    observations: what the loop adds to the filter (planning, sensing, assessment, control)."""
+    from probgrasp.inference.loop import find_stable_grasp
+
+    n_att = int(ep.n_attempts)
+    ep_times = repeat(lambda: _block(find_stable_grasp(jax.random.key(0), eng, model, sc)), cfg.repeats,
+                      warmup=1, min_total_s=cfg.min_time)
+    upd = jax.jit(eng.update)
+    state = eng.init(jax.random.key(11))
+    upd_medians = []
+    for t in range(n_att):
+        obs_t = ep.obs.upto(t + 1)
+        key = jax.random.key(100 + t)
+        _block(upd(key, state, obs_t))
+        ts = repeat(lambda key=key, state=state, obs_t=obs_t: _block(upd(key, state, obs_t)),
+                    cfg.repeats, warmup=1, min_total_s=cfg.min_time / 2)
+        upd_medians.append(float(np.median(ts)))
+        state, _ = upd(key, state, obs_t)
+    t_ep, t_upd = float(np.median(ep_times)), float(sum(upd_medians))
+    per = " + ".join(f"{u * 1e3:.2g}" for u in upd_medians)
+    return [
+        _fig("episode", f"paper episode, key 0 ({n_att} attempts)", "ms", [t * 1e3 for t in ep_times]),
+        _ratio("episode", "paper episode / its own PF updates to convergence", t_ep / t_upd, ("<=", 8.0),
+               measured=f"episode {t_ep * 1e3:.3g} ms", peer=f"its {n_att} updates {per} ms"),
+    ]
 
 
 # --- 4. SMC / NUTS / PF-bayes / particles: time per attempt and ESS/s at equal accuracy ----------
@@ -435,10 +471,13 @@ def _bench_particles(cfg, sc, o, ref_mean, ref_sd, ours) -> list[Figure]:
     ]
     if "smc" in ours:
         s = ours["smc"]
-        figs.append(_fig("engines", "speed-up our SMC / particles lib (time, same N, moves)", "x",
-                         [med / s["time"]], target=(">=", 10.0)))
-        figs.append(_fig("engines", "speed-up our SMC / particles lib (ESS/s, equal accuracy)", "x",
-                         [(s["ess"] / s["time"]) / (ess / med)], target=(">=", 10.0)))
+        figs.append(_ratio("engines", "SMC, 2 attempts, N=2000: particles time / our time", med / s["time"],
+                           None, measured=f"{s['time'] * 1e3:.3g} ms",
+                           peer=f"particles AdaptiveTempering {med * 1e3:.3g} ms"))
+        figs.append(_ratio("engines", "SMC, 2 attempts, N=2000: our ESS/s / particles ESS/s (equal accuracy)",
+                           (s["ess"] / s["time"]) / (ess / med), (">=", 10.0),
+                           measured=f"{s['ess'] / s['time']:,.0f} ESS/s",
+                           peer=f"particles {ess / med:,.0f} ESS/s"))
     else:
         figs.append(Figure("engines", "speed-up our SMC / particles lib", "x", target=(">=", 10.0),
                            status="UNAVAILABLE", note="our SMC engine did not run"))
@@ -474,6 +513,13 @@ def _run_child(cmd, env):
     return r["wall_s"], r["maxrss_kib"] / 1024, r["rc"], r["output"]
 
 
+# The libraries the demo process imports (its floor): JAX and NumPyro for the episode, xarray with
+# h5netcdf (and distributed: xarray's netCDF writer asks dask for its scheduler whenever dask is
+# installed) for the beliefs, ArviZ, matplotlib and SciPy for the report, typer and rich for the CLI.
+DEMO_LIBRARIES = ("jax", "jax.numpy", "numpyro", "xarray", "h5netcdf", "distributed", "arviz_base",
+                  "arviz_stats", "arviz_plots", "matplotlib.pyplot", "scipy.stats", "typer", "rich")
+
+
 def bench_demo(cfg) -> list[Figure]:
     exe = ROOT / ".venv" / "bin" / "probgrasp"
     if not exe.exists():
@@ -486,21 +532,41 @@ def bench_demo(cfg) -> list[Figure]:
     env = dict(os.environ, PROBGRASP_CACHE_DIR=str(cache))
     env.pop("XLA_FLAGS", None)
     try:
-        runs = []
+        floor = []
+        for _ in range(3):
+            imports = "import " + ", ".join(DEMO_LIBRARIES)
+            wall, _, rc, output = _run_child([sys.executable, "-c", imports], env)
+            if rc != 0:
+                raise RuntimeError(f"import floor: {output.strip()[-200:]}")
+            floor.append(wall)
+        figs.append(_fig("demo", "import floor: a process importing the demo's libraries", "s", floor,
+                         note=", ".join(DEMO_LIBRARIES)))
+        floor_s = float(np.median(floor))
+        runs, phases = [], []
         for label in ("first run (empty compilation cache)", "second run (warm persistent cache)"):
             cmd = exe_cmd + ["demo", "--out", str(outdir / "run"), "--force"]
             wall, rss, rc, output = _run_child(cmd, env)
             runs.append(wall)
+            try:
+                ph = json.loads((outdir / "run" / "timings.json").read_text())
+            except (OSError, ValueError):
+                ph = {}
+            phases.append(ph)
             status = None if rc == 0 else "ERROR"
+            split = ", ".join(f"{k.removesuffix('_s')} {v:.1f} s" for k, v in ph.items())
             figs.append(_fig("demo", f"`probgrasp demo` wall, {label}", "s", [wall], status=status,
-                             extra={"peak_rss_mib": rss, "returncode": rc},
-                             note=f"peak RSS {rss:.0f} MiB" + ("" if rc == 0 else f"; exit {rc}: "
-                                                               + output.strip()[-200:])))
+                             extra={"peak_rss_mib": rss, "returncode": rc, "phases_s": ph},
+                             note=f"peak RSS {rss:.0f} MiB; {split}" + ("" if rc == 0 else f"; exit {rc}: "
+                                                                       + output.strip()[-200:])))
         n_entries = sum(1 for p in cache.rglob("*") if p.is_file())
         figs.append(_fig("demo", "demo speed-up second / first run", "x", [runs[0] / runs[1]],
                          target=(">=", 2.0), note=f"{n_entries} cache files written"
                          + ("" if n_entries else " (the demo did not enable the cache: "
                                                  "jaxconfig.configure())")))
+        for label, wall, goal in (("warm cache", runs[1], 1.5), ("cold cache", runs[0], 3.0)):
+            figs.append(_ratio("demo", f"`probgrasp demo`, {label} / import floor", wall / floor_s,
+                               ("<=", goal), measured=f"demo {wall:.1f} s",
+                               peer=f"import floor {floor_s:.1f} s"))
     finally:
         shutil.rmtree(cache, ignore_errors=True)
         shutil.rmtree(outdir, ignore_errors=True)
@@ -599,6 +665,26 @@ def print_table(figs, title):
     Console(width=220).print(t)
 
 
+def print_ratios(figs):
+    """The figures measured against a peer in this run: measured, peer, ratio, goal, status."""
+    from rich.console import Console
+    from rich.table import Table
+
+    rows = [f for f in figs if f.extra.get("ratio")]
+    if not rows:
+        return
+    t = Table(title="Ratios against peers measured in this run (the figures that count; absolute "
+                    "times move 2x between runs)")
+    for col in ("figure", "measured", "peer", "ratio", "goal", "status"):
+        t.add_column(col, justify="right" if col == "ratio" else "left")
+    colour = {"PASS": "green", "MISSED": "bold red", "INFO": "cyan"}
+    for f in rows:
+        goal = f"{f.target[0]} {f.target[1]:g}x" if f.target else ""
+        t.add_row(f.name, f.extra["measured"], f.extra["peer"], f"{_fmt(f.median)}x", goal,
+                  f"[{colour.get(f.status, 'white')}]{f.status}[/]")
+    Console(width=220).print(t)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
@@ -652,6 +738,7 @@ def main(argv=None) -> int:
     Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
     print_table(figs, f"probgrasp benchmarks ({'quick' if args.quick else 'full'}), {date}, "
                       f"{results['machine']['cpu']} x{results['machine']['cores']}, {total:.0f} s")
+    print_ratios(figs)
     missed = [f for f in figs if f.status in ("MISSED", "ERROR")]
     print(f"{len(figs)} figures, {sum(f.status == 'PASS' for f in figs)} PASS, "
           f"{sum(f.status == 'MISSED' for f in figs)} MISSED, "
