@@ -74,22 +74,31 @@ def profile_episode():
     upd = jax.jit(eng.update)
     plan = jax.jit(lambda k, p, lw: plan_relative_motion(k, model, sc, p, lw))
     obj = jax.jit(lambda p, w, g: _objective(model, sc, p, w, g))
-    state = eng.init(jax.random.key(11))
+    # the episode's own keys (inference.loop), so its plans and updates are replayed exactly
+    k_init, k_loop = jax.random.split(jax.random.key(0))
+    state = eng.init(k_init)
     plans = updates = 0.0
     for t in range(n):
+        k_plan, k_upd = jax.random.split(jax.random.fold_in(k_loop, t))
+        k_plan = jax.random.split(k_plan)[0]
         parts, lw = flat_particles(eng.belief(state))
-        r = plan(jax.random.key(50 + t), parts, lw)
-        p_ms = _ms(plan, jax.random.key(50 + t), parts, lw)
+        r = plan(k_plan, parts, lw)
+        p_ms = _ms(plan, k_plan, parts, lw)
         w = jnp.exp(lw - jax.scipy.special.logsumexp(lw))
         g = jnp.broadcast_to(r.grasp, (sc.planner.n_particles, 3))
         o_ms = _ms(obj, parts, w, g)
         _row(f"plan {t + 1} (Alg. 2, {int(r.iterations)} iterations of {o_ms:.2f} ms objective)", p_ms, whole)
         obs_t = ep.obs.upto(t + 1)
-        u_ms = _ms(upd, jax.random.key(100 + t), state, obs_t)
-        _row(f"PF update {t + 1} to convergence", u_ms, whole)
-        state, _ = upd(jax.random.key(100 + t), state, obs_t)
+        u_ms = _ms(upd, k_upd, state, obs_t)
+        state, info = upd(k_upd, state, obs_t)
+        _row(f"PF update {t + 1} to convergence ({int(info.steps)} Alg. 1 iterations)", u_ms, whole)
         plans, updates = plans + p_ms, updates + u_ms
-    _row("rest (sensing, assessment, belief summaries, scan control)", whole - plans - updates, whole)
+    rest = whole - plans - updates
+    if rest >= 0:
+        _row("rest (sensing, assessment, belief summaries, scan control)", rest, whole)
+    else:  # inside the episode's one compiled scan the parts overlap and share dispatch
+        print(f"  (the parts timed alone add up to {plans + updates:.1f} ms, more than the whole: each "
+              "standalone call pays its own dispatch and memory traffic)")
 
 
 def profile_pf(n=100_000):

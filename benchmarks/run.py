@@ -249,22 +249,28 @@ def _episode_vs_updates(cfg, eng, model, sc, ep) -> list[Figure]:
     ep_times = repeat(lambda: _block(find_stable_grasp(jax.random.key(0), eng, model, sc)), cfg.repeats,
                       warmup=1, min_total_s=cfg.min_time)
     upd = jax.jit(eng.update)
-    state = eng.init(jax.random.key(11))
-    upd_medians = []
+    # the episode's own keys (inference.loop: init from k_init, attempt t updates with the second
+    # half of split(fold_in(k_loop, t))), so the replay repeats its updates exactly
+    k_init, k_loop = jax.random.split(jax.random.key(0))
+    state = eng.init(k_init)
+    upd_medians, steps = [], []
     for t in range(n_att):
         obs_t = ep.obs.upto(t + 1)
-        key = jax.random.key(100 + t)
+        key = jax.random.split(jax.random.fold_in(k_loop, t))[1]
         _block(upd(key, state, obs_t))
         ts = repeat(lambda key=key, state=state, obs_t=obs_t: _block(upd(key, state, obs_t)),
                     cfg.repeats, warmup=1, min_total_s=cfg.min_time / 2)
         upd_medians.append(float(np.median(ts)))
-        state, _ = upd(key, state, obs_t)
+        state, info = upd(key, state, obs_t)
+        steps.append(int(info.steps))
     t_ep, t_upd = float(np.median(ep_times)), float(sum(upd_medians))
-    per = " + ".join(f"{u * 1e3:.2g}" for u in upd_medians)
+    same = steps == [int(s) for s in np.asarray(ep.info.steps)[:n_att]]
+    per = (" + ".join(f"{u * 1e3:.2g}" for u in upd_medians) + " ms (Alg. 1 iterations "
+           + "/".join(map(str, steps)) + ("" if same else ", differ from the episode's") + ")")
     return [
         _fig("episode", f"paper episode, key 0 ({n_att} attempts)", "ms", [t * 1e3 for t in ep_times]),
         _ratio("episode", "paper episode / its own PF updates to convergence", t_ep / t_upd, ("<=", 8.0),
-               measured=f"episode {t_ep * 1e3:.3g} ms", peer=f"its {n_att} updates {per} ms"),
+               measured=f"episode {t_ep * 1e3:.3g} ms", peer=f"its {n_att} updates {per}"),
     ]
 
 
