@@ -229,26 +229,26 @@ def expected_next_stability(rng_key, model, scenario, particles: dict, log_weigh
     return jnp.maximum(after[0], now[0])
 
 
-def decision_values(rng_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
-    """``(EV of lifting now, EV of one more attempt, p_next)`` of the decision stop."""
+def _decision_values(scenario, p_stable, p_next):
+    """``(EV of lifting now, EV of one more attempt)`` for ``P(S)`` now and ``p_next``."""
     st = scenario.stability
-    p_next = expected_next_stability(rng_key, model, scenario, particles, log_weights, grasp)
 
     def ev(p):
         return st.reward * p - st.cost_fail * (1.0 - p)
 
-    return ev(p_stable), ev(p_next) - st.cost_attempt, p_next
+    return ev(p_stable), ev(p_next) - st.cost_attempt
+
+
+def decision_values(rng_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
+    """``(EV of lifting now, EV of one more attempt, p_next)`` of the decision stop."""
+    p_next = expected_next_stability(rng_key, model, scenario, particles, log_weights, grasp)
+    return (*_decision_values(scenario, p_stable, p_next), p_next)
 
 
 def decision_stop(scenario, p_stable, p_next):
     """The decision rule on ``P(S)`` now and ``p_next`` (arrays broadcast; costs from the scenario)."""
-    st = scenario.stability
-
-    def ev(p):
-        return st.reward * p - st.cost_fail * (1.0 - p)
-
-    now = ev(p_stable)
-    return (now > 0) & (now >= ev(p_next) - st.cost_attempt)
+    now, again = _decision_values(scenario, p_stable, p_next)
+    return (now > 0) & (now >= again)
 
 
 def believed_stable(rng_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
