@@ -151,7 +151,7 @@ def profile_smc():
         _row(f"N={n}: update, {steps} tempering steps x {sc.smc.mcmc_steps} moves = {moves} moves; "
              f"{1e6 * ms / moves / n:.0f} ns per particle-move", ms)
         if n == 2000:
-            whole, per_move, eng2000 = ms, ms / moves, eng
+            per_move, eng2000 = ms / moves, eng
     z = eng2000.unconstrain(eng2000.init(jax.random.key(0)).particles)
     obs_t = attempt_slice(obs, 0)
 
@@ -183,7 +183,6 @@ def profile_smc():
     _row("random numbers of one move (threefry: normals, uniform, scale index)", r_ms, per_move)
     _row("rest (MH step, resampling, tempering solve, BlackJAX kernel, loop control)",
          per_move - d_ms - r_ms, per_move)
-    del whole
 
 
 def profile_demo():

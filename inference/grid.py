@@ -47,6 +47,7 @@ import numpy as np
 
 from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import blank_info
+from probgrasp.inference.sequential import attempt_slice, prior_log_density_fn
 from probgrasp.models.grasp_model import GraspModel, latent_sites, log_likelihood_fn
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
@@ -132,8 +133,6 @@ def log_joint_by_attempt_fn(model: GraspModel, scenario: Scenario):
     masked or not: in a closed loop that is 6 contact evaluations per cell where the history
     holds 1 to 3 attempts.  ``tests/test_grid.py`` checks it against ``log_joint``.
     """
-    from probgrasp.inference.sequential import attempt_slice, prior_log_density_fn
-
     log_prior = prior_log_density_fn(model, scenario)
     log_lik = log_likelihood_fn(model, scenario)
 
