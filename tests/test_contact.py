@@ -25,6 +25,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -135,7 +136,9 @@ def check_against_oracle(shape, gripper, grasp, pose):
     sure_invalid = has & (lower > opening + TOL_T)
     sure_valid = upper < opening - TOL_T
     assert not c.valid[sure_invalid].any()
-    assert c.valid[sure_valid | ~m].all()
+    # valid where the finger surely stops inside the stroke or the strip surely misses; a strip
+    # that only grazes the object (|margin| <= DS) may read either way
+    assert c.valid[sure_valid | np.broadcast_to(misses[:, None], lower.shape)].all()
     assert (c.distance >= 0).all() and (c.distance <= opening).all()
     return {"miss": int(misses.sum()), "touch": int(sure_touch.sum()), "finger_miss": int(sure_miss.sum()),
             "invalid": int(sure_invalid.sum())}
@@ -154,7 +157,7 @@ def random_configs(rng, n, spread=3.5):
 @pytest.mark.parametrize("name", list(SHAPES))
 def test_brute_force_random_poses(name):
     """Arbitrary poses: corners, short sides, misses and invalid grasps all occur (counted)."""
-    rng = np.random.default_rng(hash(name) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))  # hash() is salted per process
     grasp, pose = random_configs(rng, 1500)
     seen = check_against_oracle(SHAPES[name], GRIP, grasp, pose)
     assert min(seen["miss"], seen["touch"], seen["finger_miss"]) > 20, seen
