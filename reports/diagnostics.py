@@ -5,7 +5,8 @@ equal-tailed interval, R-hat, bulk / tail ESS, MCSE) and a list of :class:`Flag`
 
 ``r_hat``            rank-normalised split R-hat > ``RHAT_MAX`` = 1.01 (Vehtari et al. 2021), only
                      where chains exist (:func:`chain_structure`: MCMC chains or independent
-                     replicates; one weighted particle set has none).
+                     replicates; one weighted particle set has none); an undefined R-hat (a
+                     chain whose draws do not vary: stuck or collapsed) is flagged too.
 ``ess``              bulk or tail ESS < ``ESS_MIN`` = 400 (100 per chain for 4 chains, the same
                      paper's advice) where chains exist; for weighted particles the ESS before
                      resampling, or the number of distinct ancestors, below it.
@@ -21,6 +22,7 @@ equal-tailed interval, R-hat, bulk / tail ESS, MCSE) and a list of :class:`Flag`
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -133,8 +135,12 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
         raise ValueError("datatree: no 'posterior' group")
     sites = _sites(dt)
     chains, why_not = chain_structure(dt)
-    table = azs.summary(dt, var_names=sites, ci_prob=ci_prob, ci_kind=ci_kind, round_to="none",
-                        kind="all" if chains else "stats")
+    # a chain whose draws do not vary makes arviz-stats divide by zero; the NaN it returns is
+    # turned into a flag below, so NumPy's warning would only repeat it without the site
+    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        table = azs.summary(dt, var_names=sites, ci_prob=ci_prob, ci_kind=ci_kind, round_to="none",
+                            kind="all" if chains else "stats")
     table = pd.DataFrame(table)
     flags: list[Flag] = []
     stats: dict = {"n_chains": int(dt["posterior"].sizes["chain"]),
@@ -146,7 +152,10 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
 
     if chains:
         for site, row in table.iterrows():
-            if np.isfinite(row["r_hat"]) and row["r_hat"] > RHAT_MAX:
+            if not np.isfinite(row["r_hat"]):
+                flags.append(Flag("r_hat", f"{site}: R-hat undefined (a chain's draws do not vary: "
+                                  "stuck or collapsed)", site))
+            elif row["r_hat"] > RHAT_MAX:
                 flags.append(Flag("r_hat", f"{site}: R-hat {row['r_hat']:.3f} > {RHAT_MAX}", site))
             low = min(row["ess_bulk"], row["ess_tail"])
             if not np.isfinite(low) or low < ESS_MIN:

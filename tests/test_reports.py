@@ -10,6 +10,7 @@ import os
 import re
 import shutil
 import subprocess
+import warnings
 from pathlib import Path
 
 import arviz_stats as azs
@@ -215,8 +216,12 @@ def test_weight_collapse_and_smc_acceptance_flags(obs):
     parts = {s: jnp.asarray(rng.normal(size=(C, D))) for s in SITES}
     lw = jnp.full((C, D), -1e4).at[:, 0].set(0.0)  # all the mass on one particle per chain
     collapsed = Belief(parts, lw, jnp.zeros(C), jnp.zeros(C, bool))
-    res = diag.diagnose(_dt0(collapsed, engine="pf-bayes"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # the NaN R-hat is a flag, not a NumPy warning
+        res = diag.diagnose(_dt0(collapsed, engine="pf-bayes"))
     assert "weight_collapse" in res.codes() and res.stats["min_kish_ess"] == pytest.approx(1.0, abs=1e-3)
+    # every replicate's draws are one particle's copies: R-hat is undefined and says so
+    assert {f.site for f in res.flags if f.code == "r_hat"} == set(SITES), res.flags
 
     good = Belief(parts, jnp.zeros((C, D)) - 0.1 * jnp.asarray(rng.random((C, D))), jnp.zeros(C),
                   jnp.zeros(C, bool))
