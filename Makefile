@@ -27,10 +27,10 @@ demo: .venv/.synced
 	.venv/bin/probgrasp demo --out $(OUT) --force
 
 test: .venv/.synced
-	.venv/bin/python -m pytest -n $(JOBS) -m "not slow"
+	.venv/bin/python -m pytest -n $(JOBS) -m "not slow" --durations=10
 
 test-slow: .venv/.synced
-	.venv/bin/python -m pytest -n $(JOBS) -m slow || [ $$? -eq 5 ]  # 5: none collected
+	.venv/bin/python -m pytest -n $(JOBS) -m slow --durations=10 || [ $$? -eq 5 ]  # 5: none collected
 
 test-all: .venv/.synced
 	.venv/bin/python -m pytest -n $(JOBS)
