@@ -22,7 +22,6 @@ equal-tailed interval, R-hat, bulk / tail ESS, MCSE) and a list of :class:`Flag`
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -137,8 +136,7 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
     chains, why_not = chain_structure(dt)
     # a chain whose draws do not vary makes arviz-stats divide by zero; the NaN it returns is
     # turned into a flag below, so NumPy's warning would only repeat it without the site
-    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+    with np.errstate(divide="ignore", invalid="ignore"):
         table = azs.summary(dt, var_names=sites, ci_prob=ci_prob, ci_kind=ci_kind, round_to="none",
                             kind="all" if chains else "stats")
     table = pd.DataFrame(table)
