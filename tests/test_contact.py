@@ -138,7 +138,7 @@ def check_against_oracle(shape, gripper, grasp, pose):
     assert not c.valid[sure_invalid].any()
     # valid where the finger surely stops inside the stroke or the strip surely misses; a strip
     # that only grazes the object (|margin| <= DS) may read either way
-    assert c.valid[sure_valid | np.broadcast_to(misses[:, None], lower.shape)].all()
+    assert c.valid[sure_valid | misses[:, None]].all()
     assert (c.distance >= 0).all() and (c.distance <= opening).all()
     return {"miss": int(misses.sum()), "touch": int(sure_touch.sum()), "finger_miss": int(sure_miss.sum()),
             "invalid": int(sure_invalid.sum())}
