@@ -169,7 +169,8 @@ class NUTSEngine:
         rhat = [float(split_gelman_rubin(v)) for v in x.values()] if self.chains > 1 else []
         div = np.asarray(extra["diverging"]).sum(-1)
         finite_rhat = [r for r in rhat if np.isfinite(r)]
-        converged = bool(div.sum() == 0 and all(r < RHAT_MAX for r in finite_rhat))
+        # an undefined R-hat (a chain whose draws do not vary: stuck) is not convergence
+        converged = bool(div.sum() == 0 and all(np.isfinite(r) and r < RHAT_MAX for r in rhat))
         more = {
             "divergences": div.astype(np.int64),  # (chains,)
             "step_size": np.asarray(extra["adapt_state.step_size"])[:, -1],

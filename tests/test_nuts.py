@@ -49,6 +49,20 @@ def test_nuts_linear_gaussian_and_no_recompilation(linear_engine):
     assert ss["diverging"][1].shape == (2, 300) and ss["step_size_draw"][1].shape == (2, 300)
 
 
+def test_a_stuck_chain_is_not_converged(linear_engine):
+    """Draws that never move give an undefined split R-hat: the verdict is not converged."""
+    _, _, eng = linear_engine
+    c, d = eng.chains, 50
+    rng = np.random.default_rng(0)
+    extra = {"diverging": np.zeros((c, d), bool), "adapt_state.step_size": np.full((c, d), 0.1),
+             "energy": np.zeros((c, d)), "num_steps": np.ones((c, d)), "accept_prob": np.ones((c, d))}
+    moving = {s: rng.normal(size=(c, d)) for s in SITES}
+    assert bool(eng.diagnostics(moving, extra).converged)
+    stuck = dict(moving, x0=np.zeros((c, d)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        assert not bool(eng.diagnostics(stuck, extra).converged)
+
+
 def test_nuts_engine_arguments():
     with pytest.raises(ValueError, match="driver"):
         NUTSEngine(get_model("paper"), Scenario(), driver="nope")
