@@ -186,7 +186,8 @@ def profile_smc():
 
 
 def profile_demo():
-    import probgrasp.reports.figures as figures
+    import probgrasp.reports.figures.run as run_figures
+    from probgrasp.reports.io import load_beliefs
 
     env = dict(os.environ)
     cache = tempfile.mkdtemp(prefix="probgrasp-profile-cache-")
@@ -209,7 +210,7 @@ def profile_demo():
     times: dict = {}
 
     def timed(name):
-        fn = getattr(figures, name)
+        fn = getattr(run_figures, name)
 
         @functools.wraps(fn)
         def wrapper(*a, **k):
@@ -219,17 +220,19 @@ def profile_demo():
             finally:
                 times[name] = times.get(name, 0.0) + time.perf_counter() - t
 
-        setattr(figures, name, wrapper)
+        setattr(run_figures, name, wrapper)
 
     for name in ("fig3_likelihoods", "fig4_particle_clouds", "fig4d_planner", "stability_landscape",
                  "grid_references", "marginals_overlay", "ess_tempering", "arviz_trace", "arviz_rank",
-                 "arviz_pair", "arviz_energy", "save_figure", "load_datatree"):
-        if hasattr(figures, name):
-            timed(name)
-    figures.generate_run_figures(out, force=True)  # warm-up: compiles, fills font caches
+                 "arviz_pair", "arviz_energy", "save_figure"):
+        timed(name)
+    # warm-up: compiles, fills font caches
+    run_figures.generate_run_figures(out, load_beliefs(out), force=True)
     times.clear()
     t = time.perf_counter()
-    figures.generate_run_figures(out, force=True)
+    beliefs = load_beliefs(out)
+    times["load_beliefs"] = time.perf_counter() - t
+    run_figures.generate_run_figures(out, beliefs, force=True)
     total = time.perf_counter() - t
     print("  figures in-process (second call):")
     _row("all figures", total * 1e3, total * 1e3)

@@ -267,6 +267,7 @@ def demo(
     from probgrasp.demo import run_demo
     from probgrasp.reports.figures import generate_run_figures
     from probgrasp.reports.html import build_report
+    from probgrasp.reports.io import load_beliefs
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
@@ -276,7 +277,7 @@ def demo(
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        generate_run_figures(stage, engine=name)
+        generate_run_figures(stage, load_beliefs(stage), engine=name)
         timings["figures_s"] = time.perf_counter() - t0
         write_json(stage / "timings.json", timings)  # the report shows the phases before it
         bar.update(task, advance=1, description="report")

@@ -93,7 +93,7 @@ def infer(
     from probgrasp.models import get_model, write_observations
     from probgrasp.reports.figures import generate_run_figures
     from probgrasp.reports.html import build_report
-    from probgrasp.reports.io import save_datatree
+    from probgrasp.reports.io import load_beliefs, save_datatree
 
     model = get_model(sc.model)
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
@@ -117,7 +117,7 @@ def infer(
         timings["save_s"] = time.perf_counter() - t0
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        generate_run_figures(stage, engine=name)
+        generate_run_figures(stage, load_beliefs(stage), engine=name)
         timings["figures_s"] = time.perf_counter() - t0
         write_json(stage / "timings.json", timings)
         bar.update(task, advance=1, description="report")

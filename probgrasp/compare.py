@@ -220,10 +220,10 @@ def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicate
         write_json(path, recs)
         records += recs
     write_json(out / "comparison.json", records)
-    from probgrasp.reports.io import atomic_write_text
+    from probgrasp.reports.io import atomic_write_text, load_beliefs
 
     atomic_write_text(out / "comparison.md", comparison_markdown(records))
     write_json(out / "summary.json", _summary(scenario, model, records, versions or {}))
-    generate_run_figures(out, force=True)
+    generate_run_figures(out, load_beliefs(out), force=True)
     build_report(out)
     return comparison_table(records, title=f"{scenario.name}: engines vs the grid posterior")

@@ -6,9 +6,13 @@ module         what it holds
 ``datatree``   ``belief_to_datatree`` / ``episode_to_datatrees``: a belief as an ArviZ 1.x ``DataTree``
                (``posterior``, ``particles``, ``sample_stats`` from the engine contract,
                ``observed_data``, ``log_likelihood``, ``prior``, predictive groups, ``planner``)
-``io``         ``save_datatree`` / ``load_datatree`` (netCDF, atomic), ``atomic_write_text``
+``io``         ``save_datatree`` / ``load_datatree`` (netCDF, atomic), ``atomic_write_text``,
+               ``load_beliefs`` (a run directory's belief DataTrees per engine)
 ``diagnostics``  ``diagnose``: ``arviz_stats.summary`` plus flags (R-hat, ESS, collapse, acceptance)
-``figures``    the paper's Fig. 3/4 panels, engine overlays, ArviZ trace/rank/pair/energy plots, SBC
+``belief_trees``  reading a belief DataTree: scenario, true pose, draws, weighted particles, observations
+``references``  the dense-grid reference posterior of each belief's saved observations
+``figures``    package, one module per kind of figure: the paper's Fig. 3/4 panels, the stability
+               landscape, engine overlays, ESS/tempering, ArviZ trace/rank/pair/energy plots, SBC
 ``html``       ``build_report``: ``report.html`` and ``report.md`` from a run directory alone
 ``synthetic``  a small synthetic run directory for tests of the report layer
 =============  ======================================================================================

@@ -22,7 +22,7 @@ import jinja2
 
 from probgrasp.models import Scenario, ScenarioError
 from probgrasp.reports import diagnostics as diag
-from probgrasp.reports.io import atomic_write_text
+from probgrasp.reports.io import atomic_write_text, load_beliefs
 
 __all__ = ["RunDirError", "build_report", "build_sbc_report", "load_run", "comparison_tables",
            "format_value", "SUMMARY_KEYS", "SBC_KEYS"]
@@ -583,7 +583,7 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     diagnostics = _diagnostics(run_dir)
     failures: list = []
     try:
-        figures = generate_run_figures(run_dir, force=force_figures, failures=failures)
+        figures = generate_run_figures(run_dir, load_beliefs(run_dir), force=force_figures, failures=failures)
     except (ValueError, FileNotFoundError, KeyError) as e:
         raise RunDirError(f"{run_dir}: cannot make the figures ({e})") from None
     embedded = []

@@ -13,7 +13,7 @@ from pathlib import Path
 import xarray as xr
 
 __all__ = ["atomic_write_text", "atomic_write_bytes", "save_datatree", "load_datatree",
-           "atomic_path"]
+           "load_beliefs", "atomic_path"]
 
 NETCDF_ENGINE = "h5netcdf"
 
@@ -87,3 +87,14 @@ def load_datatree(path) -> xr.DataTree:
             _LOADED.pop(next(iter(_LOADED)))
         _LOADED[key] = loaded
     return _LOADED[key].copy(deep=True)
+
+
+def load_beliefs(run_dir) -> dict[str, list[xr.DataTree]]:
+    """``engine -> belief DataTrees`` of a run directory's ``beliefs/<engine>/attempt-<t>.nc``:
+    engines by name, each engine's trees in attempt order; an engine without files is left out."""
+    out = {}
+    for d in sorted(p for p in (Path(run_dir) / "beliefs").glob("*") if p.is_dir()):
+        files = sorted(d.glob("attempt-*.nc"), key=lambda p: int(p.stem.split("-", 1)[1]))
+        if files:
+            out[d.name] = [load_datatree(p) for p in files]
+    return out

@@ -21,7 +21,7 @@ from numpyro.infer import MCMC, NUTS, Predictive
 from probgrasp.inference.belief import Belief, belief_summary, normalise_log_weights
 from probgrasp.models import Observations, Scenario, get_model, joint_model, log_joint_fn
 from probgrasp.reports.datatree import belief_to_datatree, package_versions
-from probgrasp.reports.figures import _expected_stability_fn
+from probgrasp.reports.figures.landscape import expected_stability_fn
 from probgrasp.reports.io import atomic_write_text, save_datatree
 from probgrasp.sim import grasp_outcome, sense, stability_tolerance
 
@@ -83,7 +83,7 @@ def make_synthetic_run(run_dir, scenario: Scenario | None = None, *, engines=("p
     key = jax.random.PRNGKey(seed)
     true_pose = jnp.asarray(scenario.object.true_pose)
     obs = Observations.empty(scenario.loop.max_attempts)
-    p_fn = _expected_stability_fn(model, scenario)
+    p_fn = expected_stability_fn(model, scenario)
     tol = stability_tolerance(jnp.asarray(scenario.stability.widths), scenario.stability.threshold)
     mcmc = None
     attempts, engine0 = [], engines[0]

@@ -303,7 +303,9 @@ def test_marginals_draw_the_grid_reference_and_true_pose_for_every_attempt(run_d
     import matplotlib.pyplot as plt
 
     from probgrasp.inference.grid import grid_posterior
-    from probgrasp.reports.figures import grid_references, marginals_overlay, observations_of
+    from probgrasp.reports.belief_trees import observations_of
+    from probgrasp.reports.figures import marginals_overlay
+    from probgrasp.reports.references import grid_references
 
     runs = {e: _belief_trees(run_dir, e) for e in ("pf-bayes", "smc-like")}
     refs = grid_references(runs["pf-bayes"], SC, MODEL)
@@ -328,7 +330,8 @@ def test_marginals_draw_the_grid_reference_and_true_pose_for_every_attempt(run_d
 
 def test_grid_reference_only_for_pose_only_models():
     from probgrasp.models import load_scenario
-    from probgrasp.reports.figures import CAPTIONS, reference_available
+    from probgrasp.reports.figures import CAPTIONS
+    from probgrasp.reports.references import reference_available
 
     assert reference_available(SC)
     assert not reference_available(load_scenario("unknown-size"))  # x0, y0, theta0, length, width
@@ -369,6 +372,7 @@ def test_run_figures_skip_the_ess_figure_for_an_exact_engine_without_warnings(ru
     import warnings
 
     from probgrasp.reports.figures import generate_run_figures
+    from probgrasp.reports.io import load_beliefs
 
     copy = tmp_path / "run"
     shutil.copytree(run_dir, copy)
@@ -378,7 +382,7 @@ def test_run_figures_skip_the_ess_figure_for_an_exact_engine_without_warnings(ru
         save_datatree(_with_attrs(load_datatree(p), kind="exact"), p)  # a grid-like engine
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        figs = generate_run_figures(copy)
+        figs = generate_run_figures(copy, load_beliefs(copy))
     # e.g. matplotlib's "No artists with labels found to put in legend" for an empty ESS panel
     assert [str(w.message) for w in caught if issubclass(w.category, UserWarning)] == []
     names = {f.name for f in figs}
