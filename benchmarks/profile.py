@@ -36,7 +36,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.run import _observations  # noqa: E402
+from benchmarks.suite.inputs import paper_observations  # noqa: E402
 
 PARTS = ("episode", "pf", "smc", "demo")
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,7 +110,7 @@ def profile_pf(n=100_000):
 
     sc = Scenario().replace(**{"filter.max_iterations": 1})
     model = get_model("paper")
-    obs, _ = _observations(sc, 1)
+    obs, _ = paper_observations(sc, 1)
     eng = ParticleFilterEngine(model, sc, mode="paper", n_particles=n)
     st = eng.init(jax.random.key(1))
     whole = _ms(jax.jit(eng.update), jax.random.key(2), st, obs)
@@ -138,7 +138,7 @@ def profile_smc():
     from probgrasp.models import Scenario, get_model
 
     sc, model = Scenario(), get_model("paper")
-    obs, _ = _observations(sc, 2)
+    obs, _ = paper_observations(sc, 2)
     print("smc: attempt 1 of the paper's two, RMH moves")
     for n in (500, 2000, 8000, 32000):
         eng = make_engine("smc", model, sc.replace(**{"smc.n_particles": n}))

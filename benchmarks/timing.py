@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Figure", "stats", "repeat", "compile_and_time", "fit_slope", "git_commit"]
+__all__ = ["Figure", "figure", "ratio", "unavailable", "stats", "repeat", "compile_and_time",
+           "fit_slope", "git_commit"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -69,6 +70,32 @@ class Figure:
         d = asdict(self)
         d["target"] = None if self.target is None else {"op": self.target[0], "value": self.target[1]}
         return d
+
+
+def figure(group, name, unit, samples=None, *, compile_s=None, target=None, note="", extra=None,
+           status=None) -> Figure:
+    """A judged :class:`Figure` of ``samples`` (median and spread); ``status`` set overrides the
+    judgement."""
+    f = Figure(group, name, unit, compile_s=compile_s, target=target, note=note, extra=extra or {})
+    if samples is not None:
+        for k, v in stats(samples).items():
+            setattr(f, k, v)
+    if status:
+        f.status = status
+        return f
+    return f.judge()
+
+
+def ratio(group, name, value, target, *, measured: str, peer: str, note="") -> Figure:
+    """A figure that is a ratio against its peer measured in the same run (``extra`` keeps
+    both sides for the peer table)."""
+    return figure(group, name, "x", [value], target=target, note=note or f"{measured} vs {peer}",
+                  extra={"measured": measured, "peer": peer, "ratio": True})
+
+
+def unavailable(group, name, unit, err, target=None) -> Figure:
+    """A figure that could not be measured: status UNAVAILABLE, the error as its note."""
+    return Figure(group, name, unit, target=target, status="UNAVAILABLE", note=f"{type(err).__name__}: {err}")
 
 
 def stats(samples) -> dict:

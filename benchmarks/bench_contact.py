@@ -1,9 +1,11 @@
-"""Throughput of :func:`sim.contact` (issue #6): ``python -m probgrasp.sim.bench_contact [--n 4000000]``.
+"""Throughput of :func:`sim.contact` (issue #6): ``python -m benchmarks.bench_contact [--n 4000000]``.
 
-A developer tool, not part of the package API (the benchmark suite is ``benchmarks/``).  Times
-``jit(contact)`` over ``n`` object poses with one grasp, float32, ``block_until_ready``, and
-reports the median over repeats in wall time and per CPU-second of this process (the latter is
-steadier on a shared machine), against the vectorised NumPy baseline of ``benchmarks``.
+A developer tool beside the suite (whose ``contact`` group, ``benchmarks.suite.contact``,
+times the scenario's shape at 1e6 poses).  Times ``jit(contact)`` over ``n`` object poses with
+one grasp, float32, ``block_until_ready``, for the rectangle and the same rectangle as a convex
+polygon, and reports the median over repeats in wall time and per CPU-second of this process
+(the latter is steadier on a shared machine), against the vectorised NumPy baseline
+(``benchmarks.numpy_baseline``).
 """
 
 from __future__ import annotations
@@ -11,7 +13,14 @@ from __future__ import annotations
 import argparse
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from benchmarks import numpy_baseline as nb
+from probgrasp.models import Scenario
+from probgrasp.sim.contact import contact
+from probgrasp.sim.shapes import ConvexPolygon, ParallelJawGripper, Rectangle
 
 
 def _time(fn, repeats):
@@ -29,13 +38,6 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=4_000_000)
     ap.add_argument("--repeats", type=int, default=9)
     args = ap.parse_args(argv)
-
-    import jax
-    import jax.numpy as jnp
-
-    from probgrasp.sim.contact import contact
-    from probgrasp.sim.shapes import ConvexPolygon, ParallelJawGripper, Rectangle
-
     n = args.n
     rng = np.random.default_rng(0)
     poses_np = np.stack([rng.normal(0, 0.3, n), rng.normal(0, 0.3, n), rng.normal(0, 6, n)], -1)
@@ -50,26 +52,16 @@ def main(argv=None):
         jax.block_until_ready(f(grasp, poses))
         wall, cpu, best = _time(lambda f=f: jax.block_until_ready(f(grasp, poses)), args.repeats)
         rows.append((name, wall, cpu, best))
-    try:
-        from benchmarks import numpy_baseline as nb
-        from probgrasp.models import Scenario
-
-        params = nb.params_from_scenario(Scenario())
-        m = min(n, 1_000_000)
-        np_wall, np_cpu, _ = _time(lambda: nb.contact(params, np.zeros(3, np.float32), poses_np[:m]), 3)
-        np_wall, np_cpu = np_wall * n / m, np_cpu * n / m
-    except ImportError:
-        np_wall = np_cpu = None
+    params = nb.params_from_scenario(Scenario())
+    m = min(n, 1_000_000)
+    np_wall, np_cpu, _ = _time(lambda: nb.contact(params, np.zeros(3, np.float32), poses_np[:m]), 3)
+    np_wall, np_cpu = np_wall * n / m, np_cpu * n / m
     print(f"contact throughput, n = {n:,} poses, one grasp, float32, median of {args.repeats}")
     for name, wall, cpu, best in rows:
-        line = (f"  {name:22s} {n / wall / 1e6:8.1f} M/s wall (best {n / best / 1e6:6.1f})"
-                f"  {n / cpu / 1e6:8.1f} M/cpu-s")
-        if np_wall:
-            line += f"   x{np_wall / wall:5.1f} NumPy"
-        print(line)
-    if np_wall:
-        print(f"  {'numpy baseline':22s} {n / np_wall / 1e6:8.2f} M/s wall"
-              f"{'':14s}  {n / np_cpu / 1e6:8.2f} M/cpu-s")
+        print(f"  {name:22s} {n / wall / 1e6:8.1f} M/s wall (best {n / best / 1e6:6.1f})"
+              f"  {n / cpu / 1e6:8.1f} M/cpu-s   x{np_wall / wall:5.1f} NumPy")
+    print(f"  {'numpy baseline':22s} {n / np_wall / 1e6:8.2f} M/s wall"
+          f"{'':14s}  {n / np_cpu / 1e6:8.2f} M/cpu-s")
 
 
 if __name__ == "__main__":

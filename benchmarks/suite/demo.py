@@ -1,0 +1,104 @@
+"""Group ``demo``: ``probgrasp demo`` as a whole process, cold and warm compilation cache,
+against the floor of importing its libraries."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.timing import Figure, figure, ratio
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+# A small launcher process: a child forked straight from this (large) benchmark process would
+# inherit its resident-set high-water mark (Linux keeps it across exec), so the demo is started
+# from a fresh interpreter and its own peak RSS read with wait4.
+_LAUNCHER = """
+import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+p = subprocess.Popen(sys.argv[2:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+out = p.stdout.read()
+_, status, ru = os.wait4(p.pid, 0)
+p.returncode = os.waitstatus_to_exitcode(status)
+wall = time.perf_counter() - t0
+json.dump({"wall_s": wall, "maxrss_kib": ru.ru_maxrss, "rc": os.waitstatus_to_exitcode(status),
+           "output": out.decode(errors="replace")[-4000:]}, open(sys.argv[1], "w"))
+"""
+
+
+def _run_child(cmd, env):
+    """``(wall_s, peak_rss_mib, returncode, output)`` of ``cmd`` run as a separate process."""
+    with tempfile.TemporaryDirectory() as tmp:
+        res = Path(tmp) / "rusage.json"
+        subprocess.run([sys.executable, "-I", "-c", _LAUNCHER, str(res), *cmd], env=env, cwd=ROOT,
+                       check=True)
+        r = json.loads(res.read_text())
+    return r["wall_s"], r["maxrss_kib"] / 1024, r["rc"], r["output"]
+
+
+# The libraries the demo process imports (its floor): JAX and NumPyro for the episode, xarray with
+# h5netcdf (and distributed: xarray's netCDF writer asks dask for its scheduler whenever dask is
+# installed) for the beliefs, ArviZ, matplotlib and SciPy for the report, typer and rich for the CLI.
+DEMO_LIBRARIES = ("jax", "jax.numpy", "numpyro", "xarray", "h5netcdf", "distributed", "arviz_base",
+                  "arviz_stats", "arviz_plots", "matplotlib.pyplot", "scipy.stats", "typer", "rich")
+
+
+def bench_demo(cfg) -> list[Figure]:
+    exe = ROOT / ".venv" / "bin" / "probgrasp"
+    if not exe.exists():
+        exe_cmd = [sys.executable, "-m", "probgrasp.cli"]
+    else:
+        exe_cmd = [str(exe)]
+    figs = []
+    cache = Path(tempfile.mkdtemp(prefix="probgrasp-bench-cache-"))
+    outdir = Path(tempfile.mkdtemp(prefix="probgrasp-bench-demo-"))
+    env = dict(os.environ, PROBGRASP_CACHE_DIR=str(cache))
+    env.pop("XLA_FLAGS", None)
+    try:
+        floor = []
+        for _ in range(3):
+            imports = "import " + ", ".join(DEMO_LIBRARIES)
+            wall, _, rc, output = _run_child([sys.executable, "-c", imports], env)
+            if rc != 0:
+                raise RuntimeError(f"import floor: {output.strip()[-200:]}")
+            floor.append(wall)
+        figs.append(figure("demo", "import floor: a process importing the demo's libraries", "s", floor,
+                           note=", ".join(DEMO_LIBRARIES)))
+        floor_s = float(np.median(floor))
+        runs, phases = [], []
+        for label in ("first run (empty compilation cache)", "second run (warm persistent cache)"):
+            cmd = exe_cmd + ["demo", "--out", str(outdir / "run"), "--force"]
+            wall, rss, rc, output = _run_child(cmd, env)
+            runs.append(wall)
+            try:
+                ph = json.loads((outdir / "run" / "timings.json").read_text())
+            except (OSError, ValueError):
+                ph = {}
+            phases.append(ph)
+            status = None if rc == 0 else "ERROR"
+            split = ", ".join(f"{k.removesuffix('_s')} {v:.1f} s" for k, v in ph.items())
+            figs.append(figure("demo", f"`probgrasp demo` wall, {label}", "s", [wall], status=status,
+                               extra={"peak_rss_mib": rss, "returncode": rc, "phases_s": ph},
+                               note=f"peak RSS {rss:.0f} MiB; {split}" + ("" if rc == 0 else f"; exit {rc}: "
+                                                                       + output.strip()[-200:])))
+        n_entries = sum(1 for p in cache.rglob("*") if p.is_file())
+        figs.append(figure("demo", "demo speed-up second / first run", "x", [runs[0] / runs[1]],
+                           target=(">=", 2.0), note=f"{n_entries} cache files written"
+                           + ("" if n_entries else " (the demo did not enable the cache: "
+                                                 "jaxconfig.configure())")))
+        for label, wall, goal in (("warm cache", runs[1], 1.5), ("cold cache", runs[0], 3.0)):
+            figs.append(ratio("demo", f"`probgrasp demo`, {label} / import floor", wall / floor_s,
+                              ("<=", goal), measured=f"demo {wall:.1f} s",
+                              peer=f"import floor {floor_s:.1f} s"))
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+        shutil.rmtree(outdir, ignore_errors=True)
+    return figs

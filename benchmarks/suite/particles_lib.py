@@ -1,0 +1,65 @@
+"""The ``particles`` (N. Chopin) adaptive-tempering SMC on the same observation, run in its
+own environment (``benchmarks.particles_env``, ``benchmarks.particles_worker``), against our SMC."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import numpy_baseline as nb
+from benchmarks import particles_env
+from benchmarks.suite.inputs import accuracy
+from benchmarks.timing import Figure, figure, ratio
+
+WORKER = Path(__file__).resolve().parents[1] / "particles_worker.py"
+
+
+def bench_particles(cfg, sc, o, ref_mean, ref_sd, ours) -> list[Figure]:
+    label = "particles lib AdaptiveTempering, attempts 1-2 (ms)"
+    try:
+        t0 = time.perf_counter()
+        python = particles_env.ensure_env()
+        env_s = time.perf_counter() - t0
+    except Exception as e:  # noqa: BLE001
+        return [Figure("engines", label, "ms", status="UNAVAILABLE", note=f"environment: {e}"[:300])]
+    n = sc.smc.n_particles
+    with tempfile.TemporaryDirectory() as tmp:
+        inp, out = Path(tmp) / "in.json", Path(tmp) / "out.json"
+        inp.write_text(json.dumps({"params": nb.params_from_scenario(sc).to_json(), **o, "n_particles": n,
+                                   "mcmc_steps": sc.smc.mcmc_steps, "target_ess": sc.smc.target_ess,
+                                   "replicates": cfg.replicates, "seed": 0}))
+        subprocess.run([str(python), str(WORKER), str(inp), str(out)],
+                       check=True, timeout=900)
+        res = json.loads(out.read_text())
+    reps = res["replicates"]
+    times = [r["wall_s"] for r in reps]
+    ess, err, sd_err = accuracy([r["mean"] for r in reps], [r["sd"] for r in reps], ref_mean, ref_sd)
+    med = float(np.median(times))
+    figs = [
+        figure("engines", label, "ms", [t * 1e3 for t in times],
+               note=f"particles {res['particles_version']}, NumPy {res['numpy_version']}, N={n}, "
+               f"{sc.smc.mcmc_steps} RW moves/step, "
+               f"{np.median([r['steps'] for r in reps]):.0f} tempering steps; "
+               f"env ready in {env_s:.0f} s",
+               extra={"err_sd": err.tolist(), "sd_rel_err": sd_err.tolist()}),
+        figure("engines", "particles lib effective samples/s vs grid", "1/s", [ess / med],
+               note=f"ESS_acc = {ess:.0f} over {len(reps)} replicates"),
+    ]
+    if "smc" in ours:
+        s = ours["smc"]
+        figs.append(ratio("engines", "SMC, 2 attempts, N=2000: particles time / our time", med / s["time"],
+                          None, measured=f"{s['time'] * 1e3:.3g} ms",
+                          peer=f"particles AdaptiveTempering {med * 1e3:.3g} ms"))
+        figs.append(ratio("engines", "SMC, 2 attempts, N=2000: our ESS/s / particles ESS/s (equal accuracy)",
+                          (s["ess"] / s["time"]) / (ess / med), (">=", 10.0),
+                          measured=f"{s['ess'] / s['time']:,.0f} ESS/s",
+                          peer=f"particles {ess / med:,.0f} ESS/s"))
+    else:
+        figs.append(Figure("engines", "speed-up our SMC / particles lib", "x", target=(">=", 10.0),
+                           status="UNAVAILABLE", note="our SMC engine did not run"))
+    return figs
