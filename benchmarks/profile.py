@@ -36,7 +36,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.run import _observations  # noqa: E402
+from benchmarks.suite.inputs import paper_observations  # noqa: E402
 
 PARTS = ("episode", "pf", "smc", "demo")
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,7 +110,7 @@ def profile_pf(n=100_000):
 
     sc = Scenario().replace(**{"filter.max_iterations": 1})
     model = get_model("paper")
-    obs, _ = _observations(sc, 1)
+    obs, _ = paper_observations(sc, 1)
     eng = ParticleFilterEngine(model, sc, mode="paper", n_particles=n)
     st = eng.init(jax.random.key(1))
     whole = _ms(jax.jit(eng.update), jax.random.key(2), st, obs)
@@ -138,7 +138,7 @@ def profile_smc():
     from probgrasp.models import Scenario, get_model
 
     sc, model = Scenario(), get_model("paper")
-    obs, _ = _observations(sc, 2)
+    obs, _ = paper_observations(sc, 2)
     print("smc: attempt 1 of the paper's two, RMH moves")
     for n in (500, 2000, 8000, 32000):
         eng = make_engine("smc", model, sc.replace(**{"smc.n_particles": n}))
@@ -186,7 +186,8 @@ def profile_smc():
 
 
 def profile_demo():
-    import probgrasp.reports.figures as figures
+    import probgrasp.reports.figures.run as run_figures
+    from probgrasp.reports.io import load_beliefs
 
     env = dict(os.environ)
     cache = tempfile.mkdtemp(prefix="probgrasp-profile-cache-")
@@ -209,7 +210,7 @@ def profile_demo():
     times: dict = {}
 
     def timed(name):
-        fn = getattr(figures, name)
+        fn = getattr(run_figures, name)
 
         @functools.wraps(fn)
         def wrapper(*a, **k):
@@ -219,17 +220,19 @@ def profile_demo():
             finally:
                 times[name] = times.get(name, 0.0) + time.perf_counter() - t
 
-        setattr(figures, name, wrapper)
+        setattr(run_figures, name, wrapper)
 
     for name in ("fig3_likelihoods", "fig4_particle_clouds", "fig4d_planner", "stability_landscape",
                  "grid_references", "marginals_overlay", "ess_tempering", "arviz_trace", "arviz_rank",
-                 "arviz_pair", "arviz_energy", "save_figure", "load_datatree"):
-        if hasattr(figures, name):
-            timed(name)
-    figures.generate_run_figures(out, force=True)  # warm-up: compiles, fills font caches
+                 "arviz_pair", "arviz_energy", "save_figure"):
+        timed(name)
+    # warm-up: compiles, fills font caches
+    run_figures.generate_run_figures(out, load_beliefs(out), force=True)
     times.clear()
     t = time.perf_counter()
-    figures.generate_run_figures(out, force=True)
+    beliefs = load_beliefs(out)
+    times["load_beliefs"] = time.perf_counter() - t
+    run_figures.generate_run_figures(out, beliefs, force=True)
     total = time.perf_counter() - t
     print("  figures in-process (second call):")
     _row("all figures", total * 1e3, total * 1e3)
