@@ -193,7 +193,7 @@ def profile_demo():
     env["PROBGRASP_CACHE_DIR"] = cache
     env.pop("XLA_FLAGS", None)
     out = Path(tempfile.mkdtemp(prefix="probgrasp-profile-demo-")) / "run"
-    exe = [sys.executable, "-m", "probgrasp.cli", "demo", "--out", str(out), "--force"]
+    exe = [sys.executable, "-m", "probgrasp", "demo", "--out", str(out), "--force"]
     subprocess.run(exe, env=env, check=True, capture_output=True)  # fills the cache
     t0 = time.perf_counter()
     subprocess.run(exe, env=env, check=True, capture_output=True)

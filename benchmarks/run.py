@@ -529,7 +529,7 @@ DEMO_LIBRARIES = ("jax", "jax.numpy", "numpyro", "xarray", "h5netcdf", "distribu
 def bench_demo(cfg) -> list[Figure]:
     exe = ROOT / ".venv" / "bin" / "probgrasp"
     if not exe.exists():
-        exe_cmd = [sys.executable, "-m", "probgrasp.cli"]
+        exe_cmd = [sys.executable, "-m", "probgrasp"]
     else:
         exe_cmd = [str(exe)]
     figs = []

@@ -36,7 +36,7 @@ def test_real_process_prints_no_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(Scenario().to_toml().replace("noise_sd = 0.05", "noise_sd = -1.0"))
     proc = subprocess.run(
-        [sys.executable, "-m", "probgrasp.cli", "demo", "--scenario", str(bad), "--out", str(tmp_path / "r")],
+        [sys.executable, "-m", "probgrasp", "demo", "--scenario", str(bad), "--out", str(tmp_path / "r")],
         capture_output=True, text=True, timeout=300,
     )
     assert_one_line_error(proc, "sensor.noise_sd")
@@ -219,10 +219,10 @@ def test_os_error_while_writing_is_one_line_error(tmp_path, monkeypatch):
 def test_particle_count_beyond_memory_is_refused_before_allocating(tmp_path, command, monkeypatch):
     import time
 
-    import probgrasp.cli
+    import probgrasp.cli.common
 
     _no_work(monkeypatch)
-    monkeypatch.setattr(probgrasp.cli, "available_memory_bytes", lambda: 16 * 2**30)
+    monkeypatch.setattr(probgrasp.cli.common, "available_memory_bytes", lambda: 16 * 2**30)
     extra = {"demo": [], "compare": ["--engines", "pf-paper,smc", "--seeds", "0"],
              "calibrate": ["--engine", "pf-paper"]}[command]
     t0 = time.perf_counter()
@@ -233,7 +233,7 @@ def test_particle_count_beyond_memory_is_refused_before_allocating(tmp_path, com
 
 
 def test_memory_estimate_formula():
-    from probgrasp.cli import estimate_memory_bytes
+    from probgrasp.memory import estimate_memory_bytes
 
     sc = Scenario()
     # paper: S = 3 sites, A = 6 attempts (7 beliefs kept), M = 500 planner particles
@@ -244,12 +244,12 @@ def test_memory_estimate_formula():
                                  beliefs=1) == 1000 * 200 * (4 * (4 * 99 + 2 * 6 + 8 * 3 + 8) + 56 * 5)
     # the population is the engine's belief size, read from its shape (NUTS: chains x samples
     # draws whatever the particle count)
-    from probgrasp.cli import _belief_size
     from probgrasp.inference.engines import make_engine
+    from probgrasp.memory import belief_size
 
     big = sc.replace(**{"filter.n_particles": 10**8, "smc.n_particles": 10**8})
-    assert _belief_size(make_engine("nuts", get_model("paper"), big)) == sc.nuts.chains * sc.nuts.samples
-    assert _belief_size(make_engine("pf-bayes", get_model("paper"), big)) == 10**8
+    assert belief_size(make_engine("nuts", get_model("paper"), big)) == sc.nuts.chains * sc.nuts.samples
+    assert belief_size(make_engine("pf-bayes", get_model("paper"), big)) == 10**8
 
 
 def test_resume_without_an_interrupted_run(tmp_path):
@@ -299,6 +299,41 @@ def test_top_level_help_shows_each_command_description_in_full():
             helps[tuple(group)] = " ".join(proc.stdout.split())
         first = inspect.cleandoc(cmd.callback.__doc__).split("\n\n")[0]
         assert " ".join(first.split()) in helps[tuple(group)], (name, helps[tuple(group)])
+    from probgrasp.cli import session  # a group's description too (Click would cut it)
+
+    assert " ".join(session.app.info.help.split()) in helps[()], helps[()]
+
+
+def test_cli_modules_never_import_the_package_back():
+    """The package ``__init__`` imports the command modules and registers them; a command module
+    importing ``probgrasp.cli`` itself would be a circle (and the help would depend on the order)."""
+    import ast
+
+    import probgrasp.cli
+
+    for path in Path(probgrasp.cli.__file__).parent.glob("*.py"):
+        if path.name == "__init__.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([node.module] if isinstance(node, ast.ImportFrom) else
+                     [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            assert "probgrasp.cli" not in names, (path.name, node.lineno)
+
+
+def test_workflows_know_no_typer_or_rich():
+    """The commands are thin shells: the workflow modules under probgrasp/ import neither."""
+    import ast
+
+    import probgrasp
+
+    for path in Path(probgrasp.__file__).parent.glob("*.py"):
+        if path.name == "compare.py":  # comparison_table still builds the CLI's Rich table
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([node.module] if isinstance(node, ast.ImportFrom) else
+                     [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            assert not any(n and n.split(".")[0] in ("typer", "rich") for n in names), \
+                (path.name, node.lineno)
 
 
 def test_readme_synopsis_lists_every_option():
@@ -323,7 +358,7 @@ def test_readme_synopsis_lists_every_option():
 
 
 def test_demo_table_labels_p_stable_after_the_update(capsys):
-    from probgrasp.cli import _print_attempts
+    from probgrasp.cli.demo import _print_attempts
 
     summary = {
         "scenario_name": "paper", "engine": "pf-paper", "seed": 0, "sites": ["x0"], "stable": True,

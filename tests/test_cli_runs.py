@@ -20,7 +20,7 @@ SMALL = ["--particles", "300"]
 
 
 def _cli(*args, timeout=900):
-    return subprocess.run([sys.executable, "-m", "probgrasp.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "probgrasp", *map(str, args)],
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -108,7 +108,7 @@ def test_compare_small_configuration(tmp_path):
 @pytest.mark.slow
 def test_compare_resume_after_kill_recomputes_nothing_finished(tmp_path):
     out = tmp_path / "cmp"
-    args = [sys.executable, "-m", "probgrasp.cli", "compare", "--engines", "pf-bayes,smc,grid",
+    args = [sys.executable, "-m", "probgrasp", "compare", "--engines", "pf-bayes,smc,grid",
             "--seeds", "0", "--replicates", "2", "--out", str(out), *SMALL]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)

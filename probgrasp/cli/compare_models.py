@@ -1,27 +1,20 @@
-"""Command-line commands of probgrasp (registered on :data:`probgrasp.cli.app`).
-
-``compare-models``: which model explains the touches?  Every model is fitted to the same
-attempts with one evidence engine and ranked by evidence (Bayes factors, posterior model
-probabilities) and by PSIS-LOO (:mod:`probgrasp.inference.studies.model_comparison`).
-"""
+"""``probgrasp compare-models``: which model explains the touches (:mod:`probgrasp.compare_models`)."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import typer
 
-from probgrasp.cli import (
+from probgrasp.cli.common import (
     CLIError,
-    _engine_names,
-    _load,
-    _plugin_option,
-    _plugins,
-    _progress,
-    _setup_jax,
-    _versions,
-    app,
+    engine_names,
+    import_plugins,
+    plugin_option,
+    progress,
+    scenario_from,
+    setup_jax,
+    versions,
 )
 
 
@@ -39,7 +32,6 @@ def _model_names(text: str) -> list:
     return [get_model(n) for n in names]
 
 
-@app.command("compare-models")
 def compare_models_cmd(
     models: str = typer.Option(..., "--models", help="comma-separated models to compare, e.g. "
                                "paper,student-t,per-finger-bias,unknown-size (or a plugin's)"),
@@ -61,16 +53,16 @@ def compare_models_cmd(
     draws: int = typer.Option(1000, help="posterior draws per replicate for PSIS-LOO"),
     out: Path = typer.Option("runs/compare-models", help="run directory to write"),  # noqa: B008
     force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
-    plugin: list[str] = _plugin_option(),  # noqa: B008
+    plugin: list[str] = plugin_option(),  # noqa: B008
 ):
     """Which model explains the touches? Fit every model to the same attempts and rank them by
     evidence (log Bayes factors, posterior model probabilities) and PSIS-LOO."""
-    _setup_jax()
+    setup_jax()
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination, check_writable, staged_run_dir, write_json
+    from probgrasp.rundir import check_destination, check_writable, staged_run_dir
 
-    plugins = _plugins(plugin)
-    sc = _load(scenario, particles=particles)
+    plugins = import_plugins(plugin)
+    sc = scenario_from(scenario, particles=particles)
     model_objs = _model_names(models)
     if observations is not None and simulate_from is not None:
         raise CLIError("--simulate-from: not with --observations (the readings come from the file)")
@@ -78,10 +70,10 @@ def compare_models_cmd(
         raise CLIError(f"--replicates: must be >= 1, got {replicates}")
     if draws < 10:
         raise CLIError(f"--draws: must be >= 10, got {draws}")
-    (name,) = _engine_names(engine, "--engine", single=True)
+    (name,) = engine_names(engine, "--engine", single=True)
     from probgrasp.inference.engines import make_engine
     from probgrasp.inference.studies.model_comparison import check_engine
-    from probgrasp.models import get_model, read_observations
+    from probgrasp.models import read_observations
 
     for m in model_objs:  # every refusal is one line before any work
         try:
@@ -96,64 +88,20 @@ def compare_models_cmd(
             raise CLIError(f"--simulate-from: unknown model {simulate_from!r}; choose from "
                            f"{', '.join(available_models())}")
     seed = sc.seed if seed is None else seed
+    recording = None
     if observations is not None:
         recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
     check_destination(out, force=force)
     check_writable(out)
+    from probgrasp.compare_models import run_compare_models
 
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from probgrasp.inference.studies.comparison import DEFAULT_OFFLINE_GRASPS
-    from probgrasp.inference.studies.model_comparison import compare_models, simulate_observations
-    from probgrasp.models import write_observations
-    from probgrasp.reports.model_comparison import (
-        build_model_comparison_report,
-        comparison_json,
-        plot_model_compare,
-        plot_model_evidence,
-    )
-
-    if observations is not None:
-        obs = recording.observations()
-        source = {"kind": "file", "path": str(observations), "attempts": len(recording),
-                  "description": f"the recording {observations}"}
-        stable = recording.stable
-    else:
-        gen = simulate_from or sc.model
-        grasps = jnp.asarray(sc.offline_grasps or DEFAULT_OFFLINE_GRASPS)
-        obs, latents = simulate_observations(get_model(gen), sc, grasps, jax.random.key(seed),
-                                             pose=jnp.asarray(sc.object.true_pose))
-        source = {"kind": "simulated", "model": gen, "seed": seed, "true_pose": list(sc.object.true_pose),
-                  "latents": {k: float(v) for k, v in latents.items()}, "attempts": int(obs.count),
-                  "description": f"readings simulated from {gen} (seed {seed}) at the true pose of "
-                                 f"{sc.name}"}
-        stable = None
-    n_att = int(obs.count)
-    with _progress() as bar, staged_run_dir(out, force=force) as stage:
+    with progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: {len(model_objs)} models with {name}", total=len(model_objs) + 1)
-
-        def progress(what, done, total):
-            bar.update(task, description=what, completed=done, total=total + 1)
-
         write_plugins_json(stage, plugins)
-        (stage / "scenario.toml").write_text(sc.to_toml())
-        write_observations(stage / "observations.csv", np.asarray(obs.grasp)[:n_att],
-                           np.asarray(obs.distance)[:n_att], np.asarray(obs.touched)[:n_att], stable)
-        t0 = time.perf_counter()
-        result = compare_models(model_objs, sc, obs, name, replicates=replicates, seed=seed,
-                                draws=draws, progress=progress)
-        doc = comparison_json(result, scenario=sc, source=source, versions=_versions(),
-                              wall_s=time.perf_counter() - t0)
-        write_json(stage / "model_comparison.json", doc)
-        bar.update(task, description="figures and report")
-        (stage / "figures").mkdir()
-        plot_model_evidence(doc, stage / "figures" / "model_evidence.png")
-        if result.compare_table is not None:
-            plot_model_compare(result.compare_table, stage / "figures" / "model_compare.png")
-        build_model_comparison_report(stage)
-        bar.update(task, completed=len(model_objs) + 1)
+        doc = run_compare_models(model_objs, sc, name, stage, observations=observations,
+                                 recording=recording, simulate_from=simulate_from, seed=seed,
+                                 replicates=replicates, draws=draws, versions=versions(),
+                                 progress=lambda **kw: bar.update(task, **kw))
     _print_table(doc)
     typer.echo(f"run directory: {out}  (model_comparison.json, report: {out / 'report.html'})")
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from probgrasp.cli import CLIError, _plugin_option, _plugins, _progress, app
+from probgrasp.cli.common import CLIError, import_plugins, plugin_option, progress, setup_jax
 
 
 def _worker_specs(records) -> list[str]:
@@ -14,7 +14,6 @@ def _worker_specs(records) -> list[str]:
     return [r["path"] or r["spec"] for r in records]
 
 
-@app.command()
 def sweep(
     file: Path = typer.Argument(help="the sweep file (TOML): base scenario, axes, engines, seeds, task",  # noqa: B008
                                 metavar="FILE"),
@@ -26,7 +25,7 @@ def sweep(
     resume: bool = typer.Option(False, "--resume", help="continue a sweep in --out: finished units "
                                 "are not recomputed"),
     force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
-    plugin: list[str] = _plugin_option(),  # noqa: B008
+    plugin: list[str] = plugin_option(),  # noqa: B008
 ):
     """Run a sweep file's units on Dask (a local cluster or --scheduler) into a run directory.
 
@@ -35,16 +34,14 @@ def sweep(
     Writes results.parquet (one column per axis, then engine, seed, attempt, metric, site,
     value), sweep.json (units, workers, compile and run time per unit) and report.html.
     """
-    from probgrasp.cli import _setup_jax
-
     if workers is not None and workers < 1:
         raise CLIError(f"--workers: must be >= 1, got {workers}")
     if force and resume:
         raise CLIError("--force and --resume: choose one")
     if not file.is_file():
         raise CLIError(f"FILE: {file}: no such file")
-    _setup_jax()
-    records = _plugins(plugin)
+    setup_jax()
+    records = import_plugins(plugin)
     from probgrasp.inference.studies.sweep import SweepError, load_sweep
     from probgrasp.rundir import check_destination, check_writable, output_errors
     from probgrasp.sweep import MANIFEST, SweepRunError, run_sweep
@@ -62,15 +59,15 @@ def sweep(
     n_units = len(sweep_units(spec))
     from probgrasp.plugins import write_plugins_json
 
-    with _progress() as bar, output_errors(out):
+    with progress() as bar, output_errors(out):
         task = bar.add_task(f"sweep {file.name}: {n_units} units", total=n_units)
 
-        def progress(done, total, label):
+        def on_progress(done, total, label):
             bar.update(task, completed=done, total=total, description=f"sweep: {label}")
 
         try:
             summary = run_sweep(spec, out, scheduler=scheduler, workers=workers, resume=resume,
-                                force=force, plugins=_worker_specs(records), progress=progress)
+                                force=force, plugins=_worker_specs(records), progress=on_progress)
         except SweepRunError as e:
             raise CLIError(str(e)) from None
         write_plugins_json(out, records)

@@ -1,0 +1,100 @@
+"""``probgrasp demo``: the paper's demonstration (:mod:`probgrasp.demo`) into a run directory."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+from probgrasp.cli.common import (
+    check_engines_fit,
+    check_memory,
+    engine_names,
+    import_plugins,
+    plugin_option,
+    progress,
+    scenario_from,
+    setup_jax,
+    versions,
+)
+
+
+def demo(
+    scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
+    engine: str = typer.Option("pf-paper", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid, "
+                               "or a plugin's"),
+    seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
+    particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
+    out: Path = typer.Option("runs/demo", help="run directory to write"),  # noqa: B008
+    force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
+    plugin: list[str] = plugin_option(),  # noqa: B008
+    planner: str = typer.Option(None, help="grasp planner: paper (Alg. 2), info-gain, lookahead "
+                                "(default: the scenario's planner.kind); docs/planning.md"),
+    stop: str = typer.Option(None, help="stop rule: threshold (paper) or decision (default: the "
+                             "scenario's stability.stop)"),
+):
+    """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
+    setup_jax()
+    from probgrasp.plugins import write_plugins_json
+    from probgrasp.rundir import check_destination, check_writable, staged_run_dir, write_json
+
+    plugins = import_plugins(plugin)
+    sc = scenario_from(scenario, seed=seed, particles=particles, planner=planner, stop=stop)
+    check_destination(out, force=force)
+    (name,) = engine_names(engine, "--engine", single=True)
+    fitted = check_engines_fit([name], sc, "--engine")
+    check_writable(out)
+    check_memory(sc, [(name, fitted[name], {})])
+    from probgrasp.demo import run_demo
+    from probgrasp.reports.figures import generate_run_figures
+    from probgrasp.reports.html import build_report
+
+    with progress() as bar, staged_run_dir(out, force=force) as stage:
+        task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
+        write_plugins_json(stage, plugins)
+        t0 = time.perf_counter()
+        result = run_demo(sc, name, sc.seed, stage, versions=versions())
+        timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
+        bar.update(task, advance=1, description="figures")
+        t0 = time.perf_counter()
+        generate_run_figures(stage, engine=name)
+        timings["figures_s"] = time.perf_counter() - t0
+        write_json(stage / "timings.json", timings)  # the report shows the phases before it
+        bar.update(task, advance=1, description="report")
+        t0 = time.perf_counter()
+        build_report(stage)
+        timings["report_s"] = time.perf_counter() - t0
+        write_json(stage / "timings.json", timings)
+        bar.update(task, advance=1)
+    _print_attempts(result["summary"])
+    typer.echo(f"run directory: {out}  (report: {out / 'report.html'})")
+
+
+def _print_attempts(summary: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    sites = summary["sites"]
+    t = Table(title=f"{summary['scenario_name']} / {summary['engine']} / seed {summary['seed']}")
+    # p_stable is P(S|G_t) of the grasp just made under the belief after attempt t's update
+    # (the stop test); planned_p_stable is the planner's value for it, under the belief before
+    for col in ("attempt", "grasp (x, y, θ)", "d1, d2", "belief mean", "belief sd", "P(θ0>0)",
+                "planned P(S)", "P(S) after update", "truly stable"):
+        t.add_column(col)
+    for a in summary["attempts"]:
+        t.add_row(
+            str(a["attempt"]),
+            ", ".join(f"{v:.2f}" for v in a["grasp"]),
+            ", ".join(f"{d:.3f}" if h else "miss" for d, h in zip(a["distance"], a["touched"], strict=True)),
+            ", ".join(f"{a['belief_mean'][s]:.2f}" for s in sites),
+            ", ".join(f"{a['belief_sd'][s]:.2f}" for s in sites),
+            f"{a['mass_theta0_positive']:.2f}",
+            f"{a['planned_p_stable']:.3f}" if a.get("planned_p_stable") is not None else "—",
+            f"{a['p_stable']:.3f}",
+            "yes" if a["true_outcome"] else "no",
+        )
+    Console(width=160).print(t)
+    verdict = "stable" if summary["stable"] else "NOT stable within the attempt cap"
+    typer.echo(f"{verdict} after {summary['n_attempts']} attempt(s); truly stable at the true pose: "
+               f"{'yes' if summary['truly_stable'] else 'no'}")

@@ -1,0 +1,21 @@
+"""``probgrasp scenarios``: what is there to run (scenarios, models, engines)."""
+
+from __future__ import annotations
+
+import typer
+
+from probgrasp.cli.common import import_plugins, plugin_option, setup_jax
+
+
+def scenarios(plugin: list[str] = plugin_option()):  # noqa: B008
+    """List the shipped scenarios, the registered grasp models and the registered engines."""
+    setup_jax()  # before a plugin imports jax
+    import_plugins(plugin)
+    from probgrasp.inference.engines import available_engines
+    from probgrasp.models import available_models, load_scenario
+    from probgrasp.models.scenario import builtin_scenarios
+
+    for name in builtin_scenarios():
+        typer.echo(f"{name:18s} {load_scenario(name).description}")
+    typer.echo("models: " + ", ".join(available_models()))
+    typer.echo("engines: " + ", ".join(available_engines()))

@@ -1,0 +1,165 @@
+"""``probgrasp session ...``: a robot program drives the grasp loop, one step a process.
+
+The measurements come from outside the package, so nothing a session writes claims to know the
+true pose or the true stability.  See :mod:`probgrasp.inference.session` for the session
+directory and its crash and concurrency guarantees.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import typer
+
+from probgrasp.cli.common import (
+    CLIError,
+    add_command,
+    check_engines_fit,
+    engine_names,
+    import_plugins,
+    plugin_option,
+    scenario_from,
+    setup_jax,
+)
+
+app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
+                  help="Drive the grasp loop from a robot program, one step at a time: "
+                       "new, plan, observe, show (each step may be a separate process).")
+
+
+def _load_session_plugins(directory: Path) -> None:
+    from probgrasp.plugins import load_recorded_plugins
+
+    load_recorded_plugins(directory, warn=lambda msg: typer.echo(f"warning: {msg}", err=True))
+
+
+def _flag(text, option: str):
+    from probgrasp.models.recorded import parse_flag
+
+    if text is None:
+        return None
+    try:
+        return parse_flag(text, option)
+    except ValueError as e:
+        raise CLIError(f"{option}: {e}") from None
+
+
+def _distance(value: float, option: str) -> float:
+    if not math.isfinite(value):
+        raise CLIError(f"{option}: must be finite, got {value}")
+    if value < 0:
+        raise CLIError(f"{option}: a distance must be >= 0, got {value:g}")
+    return value
+
+
+def _grasp(text):
+    if text is None:
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3:
+        raise CLIError(f"--grasp: expected x,y,theta (three comma-separated numbers), got {text!r}")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise CLIError(f"--grasp: expected numbers x,y,theta, got {text!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise CLIError(f"--grasp: must be finite, got {text!r}")
+    return vals
+
+
+def _existing_session(directory: Path) -> None:
+    from probgrasp.inference.session import read_session
+
+    read_session(directory)  # SessionError: one line naming what is wrong
+
+
+def _echo_json(data, *, indent=None) -> None:
+    typer.echo(json.dumps(data, indent=indent, allow_nan=False))
+
+
+def session_new(
+    directory: Path = typer.Argument(help="session directory to create", metavar="DIR"),  # noqa: B008
+    scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
+    engine: str = typer.Option("smc", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid, or a "
+                               "plugin's"),
+    seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
+    particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
+    force: bool = typer.Option(False, "--force", help="replace an existing session"),
+    plugin: list[str] = plugin_option(),  # noqa: B008
+):
+    """Create a grasp session in DIRECTORY: the prior belief, saved, ready for `session plan`."""
+    setup_jax()
+    plugins = import_plugins(plugin)
+    sc = scenario_from(scenario, seed=seed, particles=particles)
+    (name,) = engine_names(engine, "--engine", single=True)
+    fitted = check_engines_fit([name], sc, "--engine")
+    from probgrasp.rundir import check_writable
+
+    check_writable(directory)
+    from probgrasp.inference.session import GraspSession
+
+    s = GraspSession.create(directory, sc, fitted[name], seed=sc.seed, plugins=plugins, force=force)
+    _echo_json({"session": str(directory), "scenario": sc.name, "model": sc.model, "engine": name,
+                "seed": s.seed, "max_attempts": sc.loop.max_attempts})
+
+
+def session_plan(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
+    """Print the next grasp as one JSON line {"attempt", "grasp", "p_stable", "stop", "reason"}
+    (Alg. 2 on the current belief; stop: the last grasp is believed stable, was observed stable,
+    or the attempt cap is reached -- then grasp is the one to lift at)."""
+    setup_jax()
+    _existing_session(directory)
+    from probgrasp.inference.session import GraspSession, session_lock
+
+    with session_lock(directory):
+        _load_session_plugins(directory)
+        plan = GraspSession.load(directory).plan()
+    _echo_json({k: plan[k] for k in ("attempt", "grasp", "p_stable", "stop", "reason")})
+
+
+def session_observe(
+    directory: Path = typer.Argument(help="a session directory", metavar="DIR"),  # noqa: B008
+    d1: float = typer.Option(..., "--d1", help="contact distance of finger 1 (>= 0)"),
+    d2: float = typer.Option(..., "--d2", help="contact distance of finger 2 (>= 0)"),
+    touched1: str = typer.Option("1", "--touched1", help="finger 1 reported a contact: 0 or 1"),
+    touched2: str = typer.Option("1", "--touched2", help="finger 2 reported a contact: 0 or 1"),
+    stable: str = typer.Option(None, "--stable", help="observed outcome of lifting at this grasp: 0 or 1 "
+                               "(omit when the robot did not lift)"),
+    grasp: str = typer.Option(None, "--grasp", help="x,y,theta the robot executed, when not the planned "
+                              "grasp (theta in degrees)"),
+):
+    """Record the readings of the planned grasp (or of --grasp) and update the belief; prints the
+    attempt as one JSON line."""
+    setup_jax()
+    d1, d2 = _distance(d1, "--d1"), _distance(d2, "--d2")
+    t1, t2 = _flag(touched1, "--touched1"), _flag(touched2, "--touched2")
+    s_obs = _flag(stable, "--stable")
+    g = _grasp(grasp)
+    _existing_session(directory)
+    from probgrasp.inference.session import GraspSession, session_lock
+
+    with session_lock(directory):
+        _load_session_plugins(directory)
+        s = GraspSession.load(directory)
+        row = s.observe(d1, d2, touched1=t1, touched2=t2, stable=None if s_obs is None else int(s_obs),
+                        grasp=g)
+        status = s.status()
+    _echo_json({"attempt": row["attempt"], "grasp": row["grasp"], "belief_mean": row["belief_mean"],
+                "belief_sd": row["belief_sd"], "p_stable": row["p_stable"], **status})
+
+
+def session_show(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
+    """Print the session's history, current belief and status as JSON."""
+    setup_jax()
+    _existing_session(directory)
+    from probgrasp.inference.session import GraspSession
+
+    _load_session_plugins(directory)
+    _echo_json(GraspSession.load(directory).show(), indent=1)
+
+
+for _fn, _name in ((session_new, "new"), (session_plan, "plan"), (session_observe, "observe"),
+                   (session_show, "show")):
+    add_command(app, _fn, _name)
