@@ -24,9 +24,10 @@ def run_calibrate(sc, name: str, stage: Path, *, replications: int, draws: int, 
     from probgrasp.models import get_model
     from probgrasp.reports.figures import plot_sbc
 
+    update = progress or (lambda **_: None)
+
     def on_progress(done, total=None, *_):
-        if progress is not None:
-            progress(completed=done, total=total or replications)
+        update(completed=done, total=total or replications)
 
     result = run_sbc(name, get_model(sc.model), sc, replications=replications, num_draws=draws,
                      grasps=DEFAULT_GRASPS["one" if attempts == 1 else "two"],
