@@ -60,12 +60,12 @@ def _row(name, ms, whole=None):
 def profile_episode():
     from probgrasp.inference.belief import flat_particles
     from probgrasp.inference.loop import find_stable_grasp
-    from probgrasp.inference.particle_filter import ParticleFilterEngine
+    from probgrasp.inference.particle_filter import PaperFilterEngine
     from probgrasp.inference.planner import _objective, plan_relative_motion
     from probgrasp.models import Scenario, get_model
 
     sc, model = Scenario(), get_model("paper")
-    eng = ParticleFilterEngine(model, sc, mode="paper", n_particles=2000)
+    eng = PaperFilterEngine(model, sc, n_particles=2000)
     ep = find_stable_grasp(jax.random.key(0), eng, model, sc)
     n = int(ep.n_attempts)
     whole = _ms(lambda k: find_stable_grasp(k, eng, model, sc).p_stable, jax.random.key(0))
@@ -102,27 +102,28 @@ def profile_episode():
 
 
 def profile_pf(n=100_000):
-    from probgrasp.inference.belief import ess_from_log_weights, normalise_log_weights
-    from probgrasp.inference.particle_filter import ParticleFilterEngine, _jitter
+    from probgrasp.inference.belief import ess_from_log_weights, normalise_log_weights, weighted_moments
+    from probgrasp.inference.particle_filter import PaperFilterEngine
     from probgrasp.inference.resampling import systematic
-    from probgrasp.inference.sequential import weighted_moments
+    from probgrasp.inference.steps.jitter import jitter
+    from probgrasp.inference.steps.weigh import log_potentials
     from probgrasp.models import Scenario, get_model
 
     sc = Scenario().replace(**{"filter.max_iterations": 1})
     model = get_model("paper")
     obs, _ = _observations(sc, 1)
-    eng = ParticleFilterEngine(model, sc, mode="paper", n_particles=n)
+    eng = PaperFilterEngine(model, sc, n_particles=n)
     st = eng.init(jax.random.key(1))
     whole = _ms(jax.jit(eng.update), jax.random.key(2), st, obs)
     print(f"pf: one Alg. 1 iteration, N={n:.0e}")
     _row("whole update (max_iterations = 1)", whole, whole)
     _row("likelihood of the new attempt (NumPyro model, vmapped)",
-         _ms(jax.jit(lambda p, o: eng.attempt_log_likelihood(p, o, 0)), st.particles, obs), whole)
+         _ms(jax.jit(lambda p, o: log_potentials(eng.fk, p, o, 0)), st.particles, obs), whole)
     w = jnp.full((n,), 1.0 / n)
     _row("systematic resampling (indices)",
          _ms(jax.jit(lambda k, w: systematic(k, w, n)), jax.random.key(0), w), whole)
     _row("jitter: 3 threefry normals per particle",
-         _ms(jax.jit(lambda k, p: _jitter(k, p, eng.scales, eng.sites)), jax.random.key(0), st.particles),
+         _ms(jax.jit(lambda k, p: jitter(k, p, eng.scales, eng.sites)), jax.random.key(0), st.particles),
          whole)
     x = jnp.stack([st.particles[s] for s in eng.sites], -1)
     lw = jnp.full((n,), -math.log(n))
@@ -134,8 +135,7 @@ def profile_pf(n=100_000):
 
 def profile_smc():
     from probgrasp.inference.engines import make_engine
-    from probgrasp.inference.sequential import attempt_slice
-    from probgrasp.models import Scenario, get_model
+    from probgrasp.models import Scenario, attempt_slice, get_model
 
     sc, model = Scenario(), get_model("paper")
     obs, _ = _observations(sc, 2)
@@ -157,7 +157,7 @@ def profile_smc():
 
     def dens(z):
         p, lj = eng2000.constrain(z)
-        return eng2000._log_prior(p) + lj + eng2000._log_lik(p, obs_t)
+        return eng2000.fk.log_prior(p) + lj + eng2000.fk.log_lik(p, obs_t)
 
     moves = 35
     vdens = jax.vmap(dens)

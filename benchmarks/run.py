@@ -132,7 +132,7 @@ def bench_contact(cfg) -> list[Figure]:
 
 def bench_pf(cfg) -> list[Figure]:
     try:
-        from probgrasp.inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import PaperFilterEngine
         from probgrasp.models import get_model
     except ImportError as e:
         return [_unavailable("pf", "PF update", "ms", e)]
@@ -144,7 +144,7 @@ def bench_pf(cfg) -> list[Figure]:
     sc1 = sc.replace(**{"filter.max_iterations": 1})
     figs, ns, meds = [], [], []
     for n in cfg.pf_ns:
-        eng = ParticleFilterEngine(model, sc1, mode="paper", n_particles=int(n))
+        eng = PaperFilterEngine(model, sc1, n_particles=int(n))
         state = eng.init(jax.random.key(1))
         upd = jax.jit(eng.update)
         key = jax.random.key(2)
@@ -171,7 +171,7 @@ def bench_pf(cfg) -> list[Figure]:
                          note="linear within noise: k <= 1.15"))
     # The paper-mode update as the loop runs it: iterate until converged (<= 20 iterations).
     n = sc.filter.n_particles
-    eng = ParticleFilterEngine(model, sc, mode="paper", n_particles=n)
+    eng = PaperFilterEngine(model, sc, n_particles=n)
     state = eng.init(jax.random.key(1))
     upd = jax.jit(eng.update)
     comp, times, compiled = compile_and_time(upd, (jax.random.key(3), state, obs), cfg.repeats,
@@ -188,13 +188,13 @@ def bench_pf(cfg) -> list[Figure]:
 def bench_episode(cfg) -> list[Figure]:
     try:
         from probgrasp.inference.loop import default_batch_size, find_stable_grasp, run_episodes
-        from probgrasp.inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import PaperFilterEngine
         from probgrasp.models import get_model
     except ImportError as e:
         return [_unavailable("episode", "paper episode", "ms", e, target=("<=", 20.0))]
     sc = _scenario()
     model = get_model("paper")
-    eng = ParticleFilterEngine(model, sc, mode="paper", n_particles=2000)
+    eng = PaperFilterEngine(model, sc, n_particles=2000)
     t0 = time.perf_counter()
     ep = _block(find_stable_grasp(jax.random.key(0), eng, model, sc))
     first = time.perf_counter() - t0
@@ -295,9 +295,9 @@ def _make_engine(name, model, sc):
     except ImportError:
         pass
     if name.startswith("pf-"):
-        from probgrasp.inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import BayesFilterEngine, PaperFilterEngine
 
-        return ParticleFilterEngine(model, sc, mode=name[3:])
+        return (PaperFilterEngine if name == "pf-paper" else BayesFilterEngine)(model, sc)
     if name == "smc":
         from probgrasp.inference.smc import SMCEngine
 

@@ -11,13 +11,16 @@ module                     what it holds
 ``contract``               ``EngineInfo``, the ``Engine`` protocol, the collapse rule
 ``engines``                ``register_engine``, ``make_engine``, ``available_engines``
 ``sequential``             the sequential Monte Carlo skeleton shared by pf-paper, pf-bayes, SMC
-``particle_filter``        the hand-written filter: paper Alg. 1 (``pf-paper``), resample-move
+``steps``                  the steps those engines are assembled from, one idea per module
+``particle_filter``        the hand-written filters: paper Alg. 1 (``pf-paper``), resample-move
+                           (``pf-bayes``)
 ``smc``                    BlackJAX adaptive tempered SMC within each attempt (``smc``)
 ``nuts``                   NumPyro NUTS on the whole history (``nuts``)
 ``grid``                   the dense-grid reference posterior (``grid``, pose-only models)
 ``resampling``             systematic, stratified, multinomial, residual (BlackJAX signature)
 ``belief``                 ``Belief`` and weighted statistics
 ``planner``                paper Alg. 2: ``plan_relative_motion``, ``expected_stability`` (eq. 4)
+``planning``               the other planners (``info-gain``, ``lookahead``) and the stop rule
 ``loop``                   the closed loop of Fig. 2: ``find_stable_grasp``, ``run_episodes``
 ``studies``                comparison, simulation-based calibration, the closed loop at scale
 =========================  ===================================================================

@@ -7,9 +7,9 @@ A :class:`Belief` is a set of particles of the object attributes ``O`` with a le
   replicate, ``log_weights`` normalised within each row;
 * MCMC (NUTS): one row per chain, uniform ``log_weights``.
 
-Engines meet the contract of :mod:`probgrasp.inference.contract` (re-exported here as
-:class:`Engine`); whether a belief's ``log_evidence`` is an estimate is a static property of
-the engine (``engine.has_evidence``), not of the belief.
+Engines meet the contract of :mod:`probgrasp.inference.contract`; whether a belief's
+``log_evidence`` is an estimate is a static property of the engine (``engine.has_evidence``),
+not of the belief.
 """
 
 from __future__ import annotations
@@ -20,19 +20,13 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
-from probgrasp.inference.contract import Engine
-
 __all__ = [
     "Belief",
-    "Engine",
-    "weighted_mean",
-    "weighted_sd",
+    "weighted_moments",
     "belief_summary",
     "flat_particles",
     "normalise_log_weights",
     "ess_from_log_weights",
-    "stack_params",
-    "unstack_params",
 ]
 
 
@@ -105,33 +99,23 @@ def flat_particles(belief: Belief):
     return parts, jnp.reshape(belief.log_weights, (c * d,)) - jnp.log(c)
 
 
-def stack_params(params: dict, sites) -> jax.Array:
-    """Site dict -> array ``(..., len(sites))``."""
-    return jnp.stack([params[s] for s in sites], -1)
-
-
-def unstack_params(x, sites) -> dict:
-    """Array ``(..., len(sites))`` -> site dict."""
-    return {s: x[..., i] for i, s in enumerate(sites)}
-
-
-def weighted_mean(x, log_weights):
+def weighted_moments(x, log_weights):
+    """Weighted mean and sd of ``x`` over its particle axis 0 (``(N,)`` or ``(N, D)``) under
+    ``log_weights`` ``(N,)``; the one weighted-moments function of the engines and summaries."""
     w = jnp.exp(normalise_log_weights(log_weights))
-    return jnp.sum(w * x, -1)
-
-
-def weighted_sd(x, log_weights):
-    w = jnp.exp(normalise_log_weights(log_weights))
-    m = jnp.sum(w * x, -1, keepdims=True)
-    return jnp.sqrt(jnp.maximum(jnp.sum(w * jnp.square(x - m), -1), 0.0))
+    w = jnp.reshape(w, w.shape + (1,) * (jnp.ndim(x) - 1))
+    mean = jnp.sum(w * x, 0)
+    var = jnp.sum(w * jnp.square(x - mean), 0)
+    return mean, jnp.sqrt(jnp.maximum(var, 0.0))
 
 
 def belief_summary(belief: Belief) -> dict:
     """Pooled weighted mean and sd per site, mass of ``theta0 > 0``, ESS, evidence."""
     parts, lw = flat_particles(belief)
+    moments = {k: weighted_moments(v, lw) for k, v in parts.items()}
     out = {
-        "mean": {k: weighted_mean(v, lw) for k, v in parts.items()},
-        "sd": {k: weighted_sd(v, lw) for k, v in parts.items()},
+        "mean": {k: m for k, (m, _) in moments.items()},
+        "sd": {k: sd for k, (_, sd) in moments.items()},
         "ess": ess_from_log_weights(lw),
         "log_evidence": jnp.mean(belief.log_evidence),
         "collapsed": jnp.any(belief.collapsed),

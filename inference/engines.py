@@ -101,16 +101,16 @@ def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
 
 def _pf_paper(model, scenario, **kw):
     """Hand-written particle filter, the paper's Alg. 1 (re-weigh, resample, jitter to convergence)."""
-    from probgrasp.inference.particle_filter import ParticleFilterEngine
+    from probgrasp.inference.particle_filter import PaperFilterEngine
 
-    return ParticleFilterEngine(model, scenario, mode="paper", **kw)
+    return PaperFilterEngine(model, scenario, **kw)
 
 
 def _pf_bayes(model, scenario, **kw):
     """Hand-written resample-move particle filter (Bayes-correct; random-walk rejuvenation)."""
-    from probgrasp.inference.particle_filter import ParticleFilterEngine
+    from probgrasp.inference.particle_filter import BayesFilterEngine
 
-    return ParticleFilterEngine(model, scenario, mode="bayes", **kw)
+    return BayesFilterEngine(model, scenario, **kw)
 
 
 def _smc(model, scenario, **kw):

@@ -1,9 +1,10 @@
 """Dense-grid reference posterior ``P(O | G_1:t, T_1:t)`` over the pose ``(x0, y0, theta0)``.
 
 The grid evaluates the *same* joint NumPyro model every engine uses (``models.log_joint``, summed
-one recorded attempt at a time by :func:`log_joint_by_attempt_fn` so that empty slots of the
-history cost nothing; vmapped, chunked with ``lax.map`` so memory stays bounded) on a cell-centred lattice and
-normalises with ``logsumexp``.  It is the reference the other engines are compared with.
+one recorded attempt at a time by the model's :meth:`models.FeynmanKac.log_joint` so that empty
+slots of the history cost nothing; vmapped, chunked with ``lax.map`` so memory stays bounded)
+on a cell-centred lattice and normalises with ``logsumexp``.  It is the reference the other
+engines are compared with.
 
 Choice of bounds and resolution (documented rule, all automatic):
 
@@ -47,14 +48,14 @@ import numpy as np
 
 from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import blank_info
-from probgrasp.inference.sequential import attempt_slice, prior_log_density_fn
-from probgrasp.models.grasp_model import GraspModel, latent_sites, log_likelihood_fn
+from probgrasp.models.feynman_kac import feynman_kac
+from probgrasp.models.grasp_model import POSE_SITES, GraspModel, latent_sites
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
 
 __all__ = ["GridPosterior", "grid_posterior", "GridEngine", "GRID_SITES"]
 
-GRID_SITES = ("x0", "y0", "theta0")
+GRID_SITES = POSE_SITES  # the grid is pose-only
 COARSE_POINTS = 48  # per axis in the first pass (110k cells)
 RESOLUTION = 3.0  # cells per conditional posterior sd in the final lattice (see the module doc)
 MASS_LOG_CUT = 40.0  # nats below the largest cell that still count as mass
@@ -122,32 +123,6 @@ def _check_model(model: GraspModel, scenario: Scenario):
         )
 
 
-def log_joint_by_attempt_fn(model: GraspModel, scenario: Scenario):
-    """``fn(params, obs) -> log p(O = params, T_obs)``: :func:`models.log_joint` summed one
-    attempt slot at a time.
-
-    The attempts are conditionally independent given ``O``, so the log-joint is the prior plus
-    one likelihood term per recorded slot (``models.log_likelihood`` of a one-slot history); a
-    slot without data is skipped by a ``lax.cond`` on the (unbatched) mask.  A trace of the
-    fixed-capacity buffer evaluates the contact model in all ``loop.max_attempts`` slots,
-    masked or not: in a closed loop that is 6 contact evaluations per cell where the history
-    holds 1 to 3 attempts.  ``tests/test_grid.py`` checks it against ``log_joint``.
-    """
-    log_prior = prior_log_density_fn(model, scenario)
-    log_lik = log_likelihood_fn(model, scenario)
-
-    def fn(params, obs: Observations):
-        def slot(s, acc):
-            present = obs.mask[s] | obs.outcome_mask[s]
-            term = jax.lax.cond(present, lambda: log_lik(params, attempt_slice(obs, s)),
-                                lambda: jnp.zeros((), acc.dtype))
-            return acc + term
-
-        return jax.lax.fori_loop(0, obs.capacity, slot, jnp.asarray(log_prior(params), jnp.float32))
-
-    return fn
-
-
 @functools.lru_cache(maxsize=16)
 def _block_fn(model: GraspModel, scenario: Scenario):
     """Jitted ``(lo, h, dims, start, obs) -> (BLOCK*CHUNK,)`` log-joint values of lattice cells.
@@ -155,7 +130,7 @@ def _block_fn(model: GraspModel, scenario: Scenario):
     Lattice origin, spacing and shape are *values*, so every pass and every measurement reuses
     one compiled function.
     """
-    f = jax.vmap(log_joint_by_attempt_fn(model, scenario), in_axes=(0, None))
+    f = jax.vmap(feynman_kac(model, scenario).log_joint, in_axes=(0, None))
 
     @jax.jit
     def block(lo, h, dims, start, obs):
@@ -347,6 +322,8 @@ class GridEngine:
         self.grid_kwargs = grid_kwargs
 
     def init(self, rng_key) -> GridState:
+        # N(prior.mean, prior.sigma_init) drawn directly, not with M0's ``Predictive``: the keys
+        # reach different draws, and this draw is every grid episode's first plan
         mu = jnp.asarray(self.scenario.prior.mean)
         sd = jnp.asarray(self.scenario.prior.sigma_init)
         x = mu + sd * jax.random.normal(rng_key, (self.n_samples, 3))

@@ -30,8 +30,8 @@ import numpy as np
 from probgrasp import sim
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
 from probgrasp.inference.planner import PlanResult, expected_stability
-from probgrasp.inference.planning import STOP_KEY, decision_stop, expected_next_stability, plan_grasp
-from probgrasp.models import latent_sites
+from probgrasp.inference.planning import plan_grasp, stop_rule
+from probgrasp.models import POSE_SITES, latent_sites
 from probgrasp.models.observations import Observations
 
 __all__ = [
@@ -135,14 +135,8 @@ def attempt_step(rng_key, carry: _Carry, t, *, engine, model, scenario, true_pos
     state, info = engine.update(k_upd, carry.state, obs)
     new_belief = engine.belief(state)
     rec = assess(model, scenario, new_belief, plan.grasp, true_pose)
-    if scenario.stability.stop == "threshold":  # the paper's test, traced as before
-        done = rec["p_stable"] > scenario.stability.threshold
-        p_next = jnp.full_like(rec["p_stable"], jnp.nan)
-    else:  # the decision stop (inference/planning.py)
-        new_parts, new_lw = flat_particles(new_belief)
-        p_next = expected_next_stability(jax.random.fold_in(k_upd, STOP_KEY), model, scenario,
-                                         new_parts, new_lw, plan.grasp)
-        done = decision_stop(scenario, rec["p_stable"], p_next)
+    new_parts, new_lw = flat_particles(new_belief)
+    done, p_next = stop_rule(k_upd, model, scenario, new_parts, new_lw, rec["p_stable"], plan.grasp)
     rec = dict(rec, stop=done, p_next=p_next, grasp=plan.grasp, planned_p=plan.p_stable,
                distance=distance, touched=touched,
                plan=plan, made=jnp.ones((), bool), belief=_belief_fields(new_belief),
@@ -186,7 +180,7 @@ def _finish(recs, carry, belief0, model, scenario, true_pose, keep_beliefs):
     n = jnp.sum(made)
     last = jnp.maximum(n - 1, 0)
     sites = latent_sites(model, scenario)
-    pose_idx = [sites.index(s) for s in ("x0", "y0", "theta0")]
+    pose_idx = [sites.index(s) for s in POSE_SITES]
     final_mean = recs["mean"][last][jnp.asarray(pose_idx)]
     err = final_mean - jnp.asarray(true_pose)
     err = err.at[2].set(sim.wrap_deg(err[2]))

@@ -1,4 +1,4 @@
-"""NumPyro NUTS over the joint model, as an :class:`inference.belief.Engine` (eager).
+"""NumPyro NUTS over the joint model, as an :class:`inference.contract.Engine` (eager).
 
 Each update runs ``scenario.nuts.chains`` chains of NUTS (warm-up + kept draws) on the joint
 NumPyro model given the whole history ``obs``, which is the model's only (traced) argument.
@@ -39,12 +39,13 @@ import numpy as np
 from numpyro import handlers
 from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
 from numpyro.distributions.transforms import biject_to
-from numpyro.infer import MCMC, NUTS, Predictive, init_to_sample
+from numpyro.infer import MCMC, NUTS, init_to_sample
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import initialize_model
 
 from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import blank_info
+from probgrasp.models.feynman_kac import feynman_kac
 from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
@@ -146,8 +147,7 @@ class NUTSEngine:
 
     def init(self, rng_key) -> NUTSState:
         """Prior draws in the ``(chains, samples)`` layout (the belief before any attempt)."""
-        draws = Predictive(self.model.object_prior, num_samples=self.chains * self.samples)(
-            rng_key, self.scenario)
+        draws = feynman_kac(self.model, self.scenario).prior_draw(rng_key, self.chains * self.samples)
         return NUTSState({s: draws[s].reshape(self.chains, self.samples) for s in self.sites}, None)
 
     def update(self, rng_key, state: NUTSState, obs: Observations):

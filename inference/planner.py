@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from probgrasp.inference.belief import normalise_log_weights
 from probgrasp.inference.resampling import get_resampler
-from probgrasp.models import stability_prob_matrix
+from probgrasp.models import POSE_SITES, stability_prob_matrix
 
 __all__ = [
     "PlanResult",
@@ -33,10 +33,8 @@ __all__ = [
     "plan_relative_motion",
     "plan_deterministic",
     "search_box",
-    "POSE_SITES",
 ]
 
-POSE_SITES = ("x0", "y0", "theta0")
 BOX_HALF_WIDTH_SD = 3.0  # the box is mean +- 3 sd of the G1 proposal (sqrt(spread) * sigma_O)
 
 
@@ -64,6 +62,8 @@ def expected_stability(model, scenario, particles: dict, log_weights, grasp):
 
 
 def _pose_moments(particles, log_weights):
+    # the matrix-vector form, not belief.weighted_moments' elementwise sum: the two round
+    # differently in float32, and every planned grasp of every recorded run depends on these
     w = jnp.exp(normalise_log_weights(log_weights))
     x = jnp.stack([particles[s] for s in POSE_SITES], -1)
     mean = w @ x

@@ -24,7 +24,8 @@ predictive computations use ``planner.belief_particles`` equally weighted partic
 from the belief (systematic), so their cost does not grow with the engine's population; every
 candidate x touch x particle term is one batched array expression (no Python loops).
 
-Stop rules (``stability.stop``): ``threshold`` is the paper's ``P(S) > stability.threshold``.
+Stop rules (``stability.stop``), :func:`stop_rule` (the one implementation the loop and the
+sessions call): ``threshold`` is the paper's ``P(S) > stability.threshold``.
 ``decision`` lifts when the expected value of lifting now, ``EV(p) = reward p - cost_fail (1-p)``,
 is positive and at least that of one more attempt, ``EV(p_next) - cost_attempt``, where
 ``p_next = E_T[max_G' P(S|G', O | T)]`` is the expected best stability after one more touch at
@@ -49,8 +50,6 @@ from probgrasp.models.grasp_model import joint_model, log_likelihood_fn
 from probgrasp.models.observations import Observations
 
 __all__ = [
-    "PLANNERS",
-    "STOP_RULES",
     "plan_grasp",
     "plan_info_gain",
     "plan_lookahead",
@@ -61,14 +60,12 @@ __all__ = [
     "expected_information_gain",
     "expected_best_stability",
     "lookahead_value",
-    "decision_values",
     "decision_stop",
     "expected_next_stability",
-    "believed_stable",
+    "stop_rule",
+    "STOP_KEY",
 ]
 
-PLANNERS = ("paper", "info-gain", "lookahead")
-STOP_RULES = ("threshold", "decision")
 STOP_KEY = 7  # fold_in of the update key: the decision stop's touches (threshold runs unchanged)
 
 
@@ -204,6 +201,7 @@ def plan_lookahead(rng_key, model, scenario, particles: dict, log_weights) -> Pl
     return _choose(plan, model, scenario, particles, log_weights, cands, value)
 
 
+# one planner per name of models.scenario.PLANNER_KINDS (the scenario validates the name)
 _DISPATCH = {"paper": plan_relative_motion, "info-gain": plan_info_gain, "lookahead": plan_lookahead}
 
 
@@ -239,23 +237,23 @@ def _decision_values(scenario, p_stable, p_next):
     return ev(p_stable), ev(p_next) - st.cost_attempt
 
 
-def decision_values(rng_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
-    """``(EV of lifting now, EV of one more attempt, p_next)`` of the decision stop."""
-    p_next = expected_next_stability(rng_key, model, scenario, particles, log_weights, grasp)
-    return (*_decision_values(scenario, p_stable, p_next), p_next)
-
-
 def decision_stop(scenario, p_stable, p_next):
     """The decision rule on ``P(S)`` now and ``p_next`` (arrays broadcast; costs from the scenario)."""
     now, again = _decision_values(scenario, p_stable, p_next)
     return (now > 0) & (now >= again)
 
 
-def believed_stable(rng_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
+def stop_rule(update_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
     """The stop test after an attempt at ``grasp`` with ``P(S) = p_stable`` under the updated
-    belief: ``stability.stop = "threshold"``: ``p_stable > threshold`` (Alg. 1 line 14);
-    ``"decision"``: lifting now is worth more than nothing and than one more attempt."""
+    belief; returns ``(stop, p_next)``.
+
+    ``stability.stop = "threshold"``: ``p_stable > threshold`` (Alg. 1 line 14), ``p_next``
+    NaN; ``"decision"``: lifting now is worth more than nothing and than one more attempt, with
+    ``p_next`` from :func:`expected_next_stability` under ``fold_in(update_key, STOP_KEY)``
+    (``update_key``: the key of the attempt's engine update).  Traceable (the rule is static).
+    """
     if scenario.stability.stop == "threshold":
-        return p_stable > scenario.stability.threshold
-    p_next = expected_next_stability(rng_key, model, scenario, particles, log_weights, grasp)
-    return decision_stop(scenario, p_stable, p_next)
+        return p_stable > scenario.stability.threshold, jnp.full_like(p_stable, jnp.nan)
+    p_next = expected_next_stability(jax.random.fold_in(update_key, STOP_KEY), model, scenario,
+                                     particles, log_weights, grasp)
+    return decision_stop(scenario, p_stable, p_next), p_next

@@ -1,29 +1,24 @@
 """The sequential Monte Carlo skeleton shared by pf-paper, pf-bayes and SMC.
 
 BlackJAX style: a state is a NamedTuple that holds only what the next step needs (no PRNG
-key), and an engine is assembled from parts -- the prior draw (``init``), a per-attempt step
-``attempt(rng_key, state, obs, t) -> (state, EngineInfo)`` that each engine writes, and the
-pieces below, which every weighted engine shares:
+key), and an engine is assembled from parts -- the model's Feynman–Kac pieces
+(:class:`probgrasp.models.FeynmanKac`: the prior draw ``M0`` and attempt ``t``'s ``logG_t``), a
+per-attempt step ``attempt(rng_key, state, obs, t) -> (state, EngineInfo)`` built from the
+steps of :mod:`probgrasp.inference.steps`, and :func:`assimilate_pending`, the loop over the
+attempts of the history the belief has not seen yet (``lax.while_loop``, one ``fold_in(key,
+t)`` per attempt), summing the log-evidence increments.
 
-* :func:`assimilate_pending` -- the loop over the attempts of the history the belief has not
-  seen yet (``lax.while_loop``, one ``fold_in(key, t)`` per attempt), summing the
-  log-evidence increments;
-* :func:`unexplained` -- the collapse test of a new reading (no particle explains it), and
-  :func:`probgrasp.inference.contract.degenerate` -- the degeneracy half of the collapse rule;
-* :func:`weighted_moments`, :func:`resample` and the genealogy counters
-  (:func:`probgrasp.inference.contract.distinct_count`).
+:class:`SequentialEngine` ties them together: ``init`` draws ``N`` particles with
+``FeynmanKac.prior_draw`` (paper Alg. 1 line 1), ``update`` validates a concrete buffer and runs
+:func:`assimilate_pending` with the engine's ``attempt``, ``belief`` returns the weighted
+particle set.  The engines then differ only in ``attempt``:
 
-:class:`SequentialEngine` ties them together: ``init`` draws ``N`` particles from
-``model.object_prior`` with ``numpyro.infer.Predictive`` (paper Alg. 1 line 1), ``update``
-validates a concrete buffer and runs :func:`assimilate_pending` with the engine's ``attempt``,
-``belief`` returns the weighted particle set.  The engines then differ only in ``attempt``:
-
-* ``pf-paper`` (:mod:`probgrasp.inference.particle_filter`): Alg. 1 lines 7-12, re-weigh,
-  resample, jitter until converged;
-* ``pf-bayes`` (same module): one weighing, resample when the ESS is low, random-walk
-  Metropolis rejuvenation (resample-move);
-* ``smc`` (:mod:`probgrasp.inference.smc`): adaptive tempering of the new attempt's
-  likelihood with BlackJAX.
+* ``pf-paper`` (:mod:`probgrasp.inference.particle_filter`): :mod:`~.steps.paper`, Alg. 1
+  lines 7-12, re-weigh, resample, jitter until converged;
+* ``pf-bayes`` (same module): :mod:`~.steps.resample_move`, one weighing, resample when the ESS
+  is low, random-walk Metropolis rejuvenation;
+* ``smc`` (:mod:`probgrasp.inference.smc`): :mod:`~.steps.tempering`, adaptive tempering of
+  the new attempt's likelihood with BlackJAX.
 """
 
 from __future__ import annotations
@@ -33,26 +28,13 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from numpyro.infer import Predictive
 
-from probgrasp.inference.belief import Belief, normalise_log_weights
+from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import EngineInfo
-from probgrasp.models.grasp_model import latent_sites, log_likelihood_fn
+from probgrasp.models.feynman_kac import feynman_kac
 from probgrasp.models.observations import Observations, validate_buffer
 
-__all__ = [
-    "ParticleState",
-    "SequentialEngine",
-    "assimilate_pending",
-    "unexplained",
-    "weighted_moments",
-    "resample",
-    "attempt_slice",
-    "prior_log_density_fn",
-    "LOG_LIK_FLOOR",
-]
-
-LOG_LIK_FLOOR = -100.0  # nats: a reading whose best log-likelihood is below this is unexplained
+__all__ = ["ParticleState", "SequentialEngine", "assimilate_pending"]
 
 
 class ParticleState(NamedTuple):
@@ -64,28 +46,6 @@ class ParticleState(NamedTuple):
     collapsed: jax.Array  # () bool: the last update collapsed (see the contract's rule)
     n_assimilated: jax.Array  # () int32: attempts of the history already in the belief
     carry: Any  # engine-specific (likelihood exponents, adapted proposal scale, ...)
-
-
-# --- model evaluation ------------------------------------------------------------------------
-
-
-def attempt_slice(obs: Observations, t) -> Observations:
-    """A one-slot history holding only attempt ``t`` of ``obs`` (traced ``t`` allowed)."""
-    return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, t, 1, axis=0), obs)
-
-
-def prior_log_density_fn(model, scenario):
-    """``fn(params) -> log p(O = params)`` of ``model.object_prior`` (no tactile terms)."""
-    from numpyro.infer.util import log_density
-
-    def fn(params):
-        lp, _ = log_density(model.object_prior, (scenario,), {}, params)
-        return lp
-
-    return fn
-
-
-# --- shared pieces ---------------------------------------------------------------------------
 
 
 def assimilate_pending(attempt, rng_key, state: ParticleState, obs: Observations, info0: EngineInfo):
@@ -110,52 +70,17 @@ def assimilate_pending(attempt, rng_key, state: ParticleState, obs: Observations
     return state, info._replace(log_evidence_increment=total)
 
 
-def unexplained(ll):
-    """True when no particle explains a reading: no finite log-likelihood above :data:`LOG_LIK_FLOOR`.
-
-    ``ll``: ``(N,)`` log-likelihoods of the new attempt (NaN counts as ``-inf``).
-    """
-    ll = jnp.where(jnp.isnan(ll), -jnp.inf, ll)
-    return ~(jnp.max(ll) > LOG_LIK_FLOOR)
-
-
-def weighted_moments(x, log_weights):
-    """Weighted mean and sd of ``x`` ``(N, D)`` under normalised ``log_weights`` ``(N,)``."""
-    w = jnp.exp(normalise_log_weights(log_weights))
-    mean = jnp.sum(w[:, None] * x, 0)
-    var = jnp.sum(w[:, None] * jnp.square(x - mean), 0)
-    return mean, jnp.sqrt(jnp.maximum(var, 0.0))
-
-
-def max_weight(log_weights):
-    """Largest normalised weight."""
-    return jnp.exp(jnp.max(normalise_log_weights(log_weights)))
-
-
-def resample(resampler, rng_key, particles: dict, log_weights):
-    """Resample a site dict with ``resampler(key, weights, N)``; returns ``(particles, indices)``."""
-    n = log_weights.shape[0]
-    idx = resampler(rng_key, jnp.exp(normalise_log_weights(log_weights)), n)
-    return jax.tree.map(lambda v: v[idx], particles), idx
-
-
-def distinct_values(x):
-    """Distinct values of ``x`` ``(N,)`` (sort, count changes); copies of a resampled particle that
-    no move has changed count once."""
-    xs = jnp.sort(x)
-    return (1 + jnp.sum(xs[1:] != xs[:-1])).astype(jnp.float32)
-
-
 # --- the skeleton ----------------------------------------------------------------------------
 
 
 class SequentialEngine:
     """Base of the weighted engines: prior ``init``, pending-attempt ``update``, ``belief``.
 
-    Subclasses set ``name``, ``has_evidence``, ``records``, ``extra_dims`` and implement
-    ``attempt(rng_key, state, obs, t) -> (state, EngineInfo)`` and ``blank_info(state)`` (the
-    info returned when no attempt is pending, same structure); they may override
-    ``init_carry()`` and ``prepare(state, obs)`` / ``finish(state)`` (run around the loop).
+    Subclasses set ``name``, ``has_evidence``, ``records``, ``extra_dims``, assign ``self.attempt``
+    a step ``(rng_key, state, obs, t) -> (state, EngineInfo)`` built by a factory of
+    :mod:`probgrasp.inference.steps`, and implement ``blank_info(state)`` (the info returned
+    when no attempt is pending, same structure); they may override ``init_carry()`` and
+    ``prepare(state, obs)`` / ``finish(state)`` (run around the loop).
     """
 
     jittable = True
@@ -168,9 +93,8 @@ class SequentialEngine:
         if not (isinstance(n_particles, int) and n_particles >= 2):
             raise ValueError(f"n_particles: must be an integer >= 2, got {n_particles!r}")
         self.model, self.scenario, self.n_particles = model, scenario, int(n_particles)
-        self.sites = latent_sites(model, scenario)
-        self._log_lik = log_likelihood_fn(model, scenario)
-        self._log_prior = prior_log_density_fn(model, scenario)
+        self.fk = feynman_kac(model, scenario)
+        self.sites = self.fk.sites
 
     # hashing by identity keeps jit caches keyed on this engine object
     def __repr__(self):
@@ -186,16 +110,13 @@ class SequentialEngine:
     def finish(self, state: ParticleState) -> ParticleState:
         return state
 
-    def attempt(self, rng_key, state: ParticleState, obs: Observations, t):  # pragma: no cover
-        raise NotImplementedError
-
     def blank_info(self, state: ParticleState) -> EngineInfo:  # pragma: no cover
         raise NotImplementedError
 
     # -- contract --------------------------------------------------------------------------
     def init(self, rng_key) -> ParticleState:
-        """Draw ``N`` particles from ``model.object_prior`` (Alg. 1 line 1), equal weights."""
-        draws = Predictive(self.model.object_prior, num_samples=self.n_particles)(rng_key, self.scenario)
+        """Draw ``N`` particles from ``M0``, the model's prior (Alg. 1 line 1), equal weights."""
+        draws = self.fk.prior_draw(rng_key, self.n_particles)
         n = self.n_particles
         return ParticleState(
             particles={s: jnp.asarray(draws[s]) for s in self.sites},
@@ -224,14 +145,3 @@ class SequentialEngine:
     def belief(self, state: ParticleState) -> Belief:
         return Belief.from_weighted(state.particles, state.log_weights, state.log_evidence,
                                     state.collapsed)
-
-    # -- helpers for attempt steps ---------------------------------------------------------
-    def attempt_log_likelihood(self, particles: dict, obs: Observations, t):
-        """``(N,)`` ``log P(T_t, S_t | G_t, O)`` of attempt ``t`` for every particle; ``-inf``
-        outside the prior's support or where the model gives no number (never NaN)."""
-        def one(p):
-            ll = self._log_lik(p, attempt_slice(obs, t))
-            ll = jnp.where(jnp.isfinite(self._log_prior(p)), ll, -jnp.inf)
-            return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
-
-        return jax.vmap(one)(particles)

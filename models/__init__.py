@@ -1,7 +1,9 @@
 """Declarative NumPyro models of the paper's Section III: prior, P(T|G,O), P(S|G,O)."""
 
+from probgrasp.models.feynman_kac import FeynmanKac, attempt_slice, feynman_kac
 from probgrasp.models.grasp_model import (
     PAPER_MODEL,
+    POSE_SITES,
     GraspModel,
     ObjectState,
     joint_model,
@@ -32,6 +34,7 @@ from probgrasp.models.registry import available_models, get_model, register
 from probgrasp.models.scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = [
+    "FeynmanKac", "feynman_kac", "attempt_slice", "POSE_SITES",
     "PAPER_MODEL", "GraspModel", "ObjectState", "joint_model", "latent_sites", "likelihood_model",
     "log_joint", "log_joint_fn", "log_likelihood", "log_likelihood_fn", "object_from_params",
     "object_prior", "stability_log_prob", "stability_model", "stability_prob_fn",

@@ -39,6 +39,7 @@ from probgrasp.sim.geometry import relative_pose
 
 __all__ = [
     "ATTEMPT_PLATES",
+    "POSE_SITES",
     "ObjectState",
     "GraspModel",
     "object_prior",
@@ -60,7 +61,7 @@ __all__ = [
     "object_from_params",
 ]
 
-POSE_SITES = ("x0", "y0", "theta0")
+POSE_SITES = ("x0", "y0", "theta0")  # the pose sites every model has; engines and reports read them here
 
 
 class ObjectState(NamedTuple):
@@ -103,8 +104,6 @@ def touch_and_distance(scenario, obj, obs, distance_dist):
     numpyro.deterministic("d_star", c.distance)
     return d, touched
 
-
-_touch_and_distance = touch_and_distance  # the name alternatives.py imports
 
 
 def _maybe(x, dtype):

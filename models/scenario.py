@@ -22,6 +22,8 @@ import tomli_w
 
 __all__ = [
     "ScenarioError",
+    "STOP_RULES",
+    "PLANNER_KINDS",
     "Scenario",
     "ObjectSpec",
     "GripperSpec",
@@ -110,6 +112,11 @@ class SensorSpec:
     student_df: float = _f(4.0, check="pos", doc="degrees of freedom, Student-t model only")
 
 
+# the names a scenario accepts; inference/planning.py implements one of each
+STOP_RULES = ("threshold", "decision")
+PLANNER_KINDS = ("paper", "info-gain", "lookahead")
+
+
 @dataclass(frozen=True)
 class StabilitySpec:
     widths: tuple = _f(
@@ -121,7 +128,7 @@ class StabilitySpec:
         (0.1, 0.03, 1.5), check="pos", n=3, doc="logistic-plateau model only: edge softness"
     )
     threshold: float = _f(0.5, check="prob_open", doc="stop when P(S) exceeds this (paper)")
-    stop: str = _f("threshold", check=("threshold", "decision"), optional=True,
+    stop: str = _f("threshold", check=STOP_RULES, optional=True,
                    doc="stop rule: 'threshold' (paper: P(S) > threshold) or 'decision' (lift when "
                    "its expected value is positive and beats one more attempt; inference/planning.py)")
     reward: float = _f(1.0, check="pos", optional=True, doc="decision stop: value of a stable lift")
@@ -155,7 +162,7 @@ class PlannerSpec:
     sigma_2_factor: float = _f(0.2, check="pos", doc="sigma_2 = factor * sigma_init (paper)")
     max_iterations: int = _f(20, check="int>=1", doc="Alg. 2 loop cap")
     convergence_tol: float = _f(1e-3, check="pos", doc="Alg. 2 stops when best P(S) gains < tol")
-    kind: str = _f("paper", check=("paper", "info-gain", "lookahead"), optional=True,
+    kind: str = _f("paper", check=PLANNER_KINDS, optional=True,
                    doc="planner: 'paper' (Alg. 2, max P(S)), 'info-gain' (P(S) + info_weight * "
                    "expected information gain), 'lookahead' (two-step; inference/planning.py)")
     n_candidates: int = _f(32, check="int>=2", optional=True,

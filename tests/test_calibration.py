@@ -119,9 +119,9 @@ def test_sim_and_model_simulators_agree():
 def pf_bayes():
     # the paper's N = 2000: at N = 500 SBC with R = 200 *does* see the Monte Carlo error of the
     # resample-move filter in x0/y0 (measured p = 0.007/0.04, 0.002/0.004 at two seeds)
-    from probgrasp.inference.particle_filter import ParticleFilterEngine
+    from probgrasp.inference.particle_filter import BayesFilterEngine
 
-    return ParticleFilterEngine(MODEL, Scenario(), mode="bayes")
+    return BayesFilterEngine(MODEL, Scenario())
 
 
 @pytest.fixture(scope="module")
@@ -264,9 +264,9 @@ def test_engines_are_calibrated_at_paper_size(engine, attempts):
     if engine == "smc":
         e = pytest.importorskip("probgrasp.inference.smc").SMCEngine(MODEL, sc)
     else:
-        from probgrasp.inference.particle_filter import ParticleFilterEngine
+        from probgrasp.inference.particle_filter import BayesFilterEngine
 
-        e = ParticleFilterEngine(MODEL, sc, mode="bayes")
+        e = BayesFilterEngine(MODEL, sc)
     res = run_sbc(e, MODEL, sc, replications=500, num_draws=L, grasps=DEFAULT_GRASPS[attempts],
                   rng_key=jax.random.PRNGKey(13), alpha=ALPHA)
     assert res.all_passed, res.p_values

@@ -32,7 +32,7 @@ from probgrasp.sim import contact
 MODEL = get_model("paper")
 N = 128  # small populations: invariants, not accuracy
 SCENARIO = Scenario().replace(**{"filter.n_particles": N, "smc.n_particles": N})
-FLOOR = -100.0  # inference.particle_filter.LOG_LIK_FLOOR (checked below)
+FLOOR = -100.0  # inference.steps.weigh.LOG_LIK_FLOOR (checked below)
 MARGIN = 5.0  # nats around the floor where the flag may go either way (float32 rounding)
 
 FAST = {"max_examples": 5, "deadline": None, "derandomize": True, "database": None,
@@ -148,7 +148,7 @@ def _run_sequence(name, engine, update, seq, key, check_flags, scenario=SCENARIO
 
 
 def test_floor_matches_the_particle_filter():
-    from probgrasp.inference.particle_filter import LOG_LIK_FLOOR
+    from probgrasp.inference.steps.weigh import LOG_LIK_FLOOR
 
     assert LOG_LIK_FLOOR == FLOOR
 

@@ -181,12 +181,11 @@ def test_grid_pass_cap_summarises_the_evaluated_lattice(monkeypatch):
 def test_grid_density_by_attempt_equals_the_log_joint():
     """The grid sums the log-joint one recorded slot at a time (empty slots skipped); it must be
     the model's ``log_joint`` over the whole buffer, with gaps and an observed outcome too."""
-    from probgrasp.inference.grid import log_joint_by_attempt_fn
-    from probgrasp.models import log_joint
+    from probgrasp.models import feynman_kac, log_joint
 
     sc = Scenario()
     model = get_model("paper")
-    fn = jax.jit(jax.vmap(log_joint_by_attempt_fn(model, sc), in_axes=(0, None)))
+    fn = jax.jit(jax.vmap(feynman_kac(model, sc).log_joint, in_axes=(0, None)))
     ref = jax.jit(jax.vmap(lambda p, o: log_joint(model, sc, p, o), in_axes=(0, None)))
     rng = np.random.default_rng(3)
     params = {s: jnp.asarray(rng.normal(0.0, sd, 64), jnp.float32)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from probgrasp import sim
+from probgrasp.inference.engines import make_engine
 from probgrasp.inference.loop import find_stable_grasp, narrative_stats, run_episodes
-from probgrasp.inference.particle_filter import ParticleFilterEngine
 from probgrasp.inference.planner import expected_stability
 from probgrasp.models import Scenario, get_model
 
@@ -22,7 +22,7 @@ MIRROR = (0.0, 0.3, 15.0)  # the paper's pose reflected through the nominal fram
 
 @pytest.fixture(scope="module")
 def engine():
-    return ParticleFilterEngine(MODEL, SC, mode="paper")
+    return make_engine("pf-paper", MODEL, SC)
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +194,7 @@ def test_boundary_errors(engine):
 def test_narrative_at_paper_size(mode):
     """The paper's N = 2000 filter and 500 planner particles, 200 seeds, both modes."""
     sc = Scenario()
-    eng = ParticleFilterEngine(MODEL, sc, mode=mode)
+    eng = make_engine(f"pf-{mode}", MODEL, sc)
     ep = run_episodes(jax.random.split(jax.random.key(99), 200), eng, MODEL, sc)
     s = narrative_stats(ep)
     print(mode, s)

@@ -18,6 +18,7 @@ import pytest
 from jax.scipy.special import logsumexp
 
 from probgrasp.inference.belief import ess_from_log_weights, flat_particles
+from probgrasp.inference.engines import make_engine
 from probgrasp.models import MeasurementError, Observations, Scenario, get_model
 
 MODEL = get_model("paper")
@@ -90,11 +91,10 @@ def test_a_valid_measurement_is_stored_unchanged():
 
 def _engine(name):
     if name.startswith("pf-"):
-        from probgrasp.inference.particle_filter import ParticleFilterEngine
-
-        return ParticleFilterEngine(MODEL, SCENARIO, mode=name[3:])
+        return make_engine(name, MODEL, SCENARIO)
     if name == "smc":
-        return pytest.importorskip("probgrasp.inference.smc").SMCEngine(MODEL, SCENARIO)
+        pytest.importorskip("probgrasp.inference.smc")
+        return make_engine(name, MODEL, SCENARIO)
     raise ValueError(name)
 
 
@@ -154,7 +154,7 @@ def test_impossible_measurement_is_reported_and_recovered(engines, name):
     b = _check_belief(engine, state)
     assert bool(np.all(np.asarray(b.collapsed))), "collapse not reported in Belief.collapsed"
     if name.startswith("pf-"):
-        from probgrasp.inference.particle_filter import COLLAPSE_ESS_FRACTION
+        from probgrasp.inference.steps.weigh import COLLAPSE_ESS_FRACTION
 
         # documented recovery: the likelihood was tempered (0 < beta < 1) so that the ESS kept at
         # least COLLAPSE_ESS_FRACTION of its value N before the update (bisection on beta: the
@@ -182,9 +182,7 @@ def test_nan_in_a_traced_buffer_never_reaches_the_belief(engines, name):
 def test_pf_ignores_a_measurement_no_particle_can_score():
     # PF documented strategy: no particle with a finite likelihood -> beta = 0, the measurement
     # is ignored and the belief is the prior particle set with uniform weights.
-    from probgrasp.inference.particle_filter import ParticleFilterEngine
-
-    engine = ParticleFilterEngine(MODEL, SCENARIO, mode="bayes")
+    engine = make_engine("pf-bayes", MODEL, SCENARIO)
     s0 = engine.init(jax.random.PRNGKey(0))
     s1, info = jax.jit(engine.update)(jax.random.PRNGKey(1), s0, _raw_obs([np.nan, np.nan]))
     assert bool(info.unexplained) and float(info.extra["temper"]) == 0.0

@@ -25,11 +25,10 @@ from probgrasp.models import (
     stability_prob_matrix,
     touch_and_distance,
 )
-from probgrasp.models.grasp_model import PAPER_MODEL
+from probgrasp.models.grasp_model import PAPER_MODEL, POSE_SITES
 from probgrasp.sim import sense
 
 SC = Scenario()
-POSE_SITES = ("x0", "y0", "theta0")
 PARAMS = {"x0": 0.05, "y0": -0.25, "theta0": -12.0}
 # two grasps on the long sides, one clean miss (gripper 10 away), one long-side grasp whose
 # finger 2 reports no contact (a wrong touch flag, probability contact_error)

@@ -8,18 +8,24 @@ import pytest
 from probgrasp import sim
 from probgrasp.inference.belief import belief_summary
 from probgrasp.inference.contract import INFO_FIELDS, sample_stats
-from probgrasp.inference.particle_filter import (
-    COLLAPSE_ESS_FRACTION,
-    ParticleFilterEngine,
-    _tempered_target,
-    attempt_log_likelihood,
-    prior_log_density_fn,
-)
-from probgrasp.models import Observations, Scenario, get_model, log_joint_fn, log_likelihood_fn
+from probgrasp.inference.engines import make_engine
+from probgrasp.inference.particle_filter import BayesFilterEngine, PaperFilterEngine
+from probgrasp.inference.steps.weigh import COLLAPSE_ESS_FRACTION, log_potentials
+from probgrasp.models import Observations, Scenario, attempt_slice, feynman_kac, get_model, log_joint_fn
 
 SC = Scenario()
 MODEL = get_model("paper")
 REPLICATES = 8
+
+
+def attempt_log_likelihood(log_joint, params, obs, t):
+    """The oracle of ``FeynmanKac.log_potential``: ``log_joint(params, obs_t)`` minus the
+    log-joint of an empty history; ``-inf`` (never NaN) outside the prior's support."""
+    obs1 = attempt_slice(obs, t)
+    empty = obs1._replace(mask=jnp.zeros_like(obs1.mask), outcome_mask=jnp.zeros_like(obs1.outcome_mask))
+    lp1, lp0 = log_joint(params, obs1), log_joint(params, empty)
+    ll = jnp.where(jnp.isfinite(lp0), lp1 - lp0, -jnp.inf)
+    return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
 
 
 def _first_grasp_obs(sc=SC, seed=1):
@@ -36,13 +42,13 @@ def _append(obs, grasp, distance, touched=(True, True)):
 
 @pytest.fixture(scope="module")
 def bayes():
-    eng = ParticleFilterEngine(MODEL, SC, mode="bayes")
+    eng = BayesFilterEngine(MODEL, SC)
     return eng, jax.jit(eng.init), jax.jit(eng.update)
 
 
 @pytest.fixture(scope="module")
 def paper():
-    eng = ParticleFilterEngine(MODEL, SC, mode="paper")
+    eng = PaperFilterEngine(MODEL, SC)
     return eng, jax.jit(eng.init), jax.jit(eng.update)
 
 
@@ -151,13 +157,12 @@ def test_attempt_likelihood_is_the_model_increment():
         got, ref = both(params, t)
         np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
     # the engine's fast path (likelihood model alone, prior once) gives the same numbers
-    eng = ParticleFilterEngine(MODEL, SC, mode="bayes")
+    fk = feynman_kac(MODEL, SC)
     for t in range(2):
-        fast = jax.jit(lambda p, t=t: eng.attempt_log_likelihood(p, obs, t))(params)
+        fast = jax.jit(lambda p, t=t: log_potentials(fk, p, obs, t))(params)
         np.testing.assert_allclose(fast, both(params, t)[1], rtol=1e-4, atol=1e-3)
-    ll_fn, lp_fn = log_likelihood_fn(MODEL, SC), prior_log_density_fn(MODEL, SC)
     ones = jnp.ones(SC.loop.max_attempts)
-    target = jax.jit(jax.vmap(lambda p: _tempered_target(ll_fn, lp_fn, p, obs, ones)))
+    target = jax.jit(jax.vmap(lambda p: fk.tempered_log_joint(p, obs, ones)))
     full = jax.jit(jax.vmap(lambda p: lj(p, obs)))
     np.testing.assert_allclose(target(params), full(params), rtol=1e-4, atol=1e-3)
 
@@ -227,20 +232,18 @@ def test_sample_stats_and_belief_shapes(bayes):
 
 
 def test_constructor_validates():
-    with pytest.raises(ValueError, match="mode"):
-        ParticleFilterEngine(MODEL, SC, mode="exact")
     with pytest.raises(ValueError, match="filter.resampler"):
-        ParticleFilterEngine(MODEL, SC, resampler="bogus")
+        PaperFilterEngine(MODEL, SC, resampler="bogus")
     with pytest.raises(ValueError, match="n_particles"):
-        ParticleFilterEngine(MODEL, SC, n_particles=1)
-    eng = ParticleFilterEngine(MODEL, SC, mode="bayes", n_particles=64, resampler="residual")
+        BayesFilterEngine(MODEL, SC, n_particles=1)
+    eng = BayesFilterEngine(MODEL, SC, n_particles=64, resampler="residual")
     assert eng.name == "pf-bayes" and eng.jittable
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("resampler", ["systematic", "stratified", "multinomial", "residual"])
 def test_resamplers_interchangeable(resampler):
-    eng = ParticleFilterEngine(MODEL, SC, mode="bayes", n_particles=1000, resampler=resampler)
+    eng = BayesFilterEngine(MODEL, SC, n_particles=1000, resampler=resampler)
     st, info = jax.jit(eng.update)(jax.random.key(1), eng.init(jax.random.key(0)), _first_grasp_obs())
     s = belief_summary(eng.belief(st))
     assert bool(info.extra["resampled"])
@@ -252,8 +255,8 @@ def test_resamplers_interchangeable(resampler):
 def test_unknown_size_model_has_size_particles():
     sc = Scenario().replace(model="unknown-size")
     model = get_model("unknown-size")
-    for mode in ("bayes", "paper"):
-        eng = ParticleFilterEngine(model, sc, mode=mode, n_particles=500)
+    for name in ("pf-bayes", "pf-paper"):
+        eng = make_engine(name, model, sc, n_particles=500)
         assert set(eng.sites) == {"x0", "y0", "theta0", "length", "width"}
         # non-pose jitter is 0.1 x prior sd (size_sd = (0.3, 0.2))
         assert abs(eng.scales["length"] - 0.03) < 0.005 and abs(eng.scales["width"] - 0.02) < 0.004
@@ -268,7 +271,7 @@ def test_unknown_size_model_has_size_particles():
 def test_eager_update_refuses_a_malformed_buffer():
     from probgrasp.models import MeasurementError
 
-    eng = ParticleFilterEngine(MODEL, SC, mode="bayes", n_particles=16)
+    eng = BayesFilterEngine(MODEL, SC, n_particles=16)
     obs = _append(Observations.empty(SC.loop.max_attempts), (0.0, 0.0, 0.0), (np.nan, 1.0))
     with pytest.raises(MeasurementError, match="distance"):
         eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs)

@@ -16,6 +16,7 @@ from probgrasp.inference import planning
 from probgrasp.inference.planner import expected_stability
 from probgrasp.models import Scenario, ScenarioError
 from probgrasp.models.registry import get_model
+from probgrasp.models.scenario import PLANNER_KINDS
 
 SC = Scenario()
 MODEL = get_model("paper")
@@ -29,7 +30,7 @@ def bimodal(n=1000, seed=0):
     return parts, jnp.zeros(n)
 
 
-@pytest.mark.parametrize("kind", planning.PLANNERS)
+@pytest.mark.parametrize("kind", PLANNER_KINDS)
 def test_each_planner_returns_a_valid_grasp_under_jit(kind):
     sc = SC.replace(**{"planner.kind": kind, "planner.n_particles": 100})
     parts, lw = bimodal(400)
@@ -83,7 +84,7 @@ def test_decision_stop_is_monotone_in_its_costs():
     def stops(**costs):
         sc = SC.replace(**{"stability.stop": "decision", **{f"stability.{k}": v for k, v in costs.items()}})
         g = jnp.asarray([0.0, 0.0, 15.0])
-        f = jax.jit(jax.vmap(lambda p: planning.believed_stable(key, MODEL, sc, parts, lw, p, g)))
+        f = jax.jit(jax.vmap(lambda p: planning.stop_rule(key, MODEL, sc, parts, lw, p, g)[0]))
         return np.asarray(f(jnp.asarray(ps, jnp.float32)))
 
     base = stops()

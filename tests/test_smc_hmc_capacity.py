@@ -1,6 +1,6 @@
 """SMC with the HMC kernel at loop capacity 2: the attempt plate is found by name, not by size.
 
-Regression for ``SMCEngine._slot_log_density``: it used to pick the attempt plate of each
+Regression for ``FeynmanKac.slot_log_density`` (SMC's HMC density): it used to pick the attempt plate of each
 observed site as the plate whose size equals the buffer capacity (``f.size == cap``).  With
 ``loop.max_attempts = 2`` the finger plate (size 2) matched too, and was taken as the attempt
 axis, so the HMC kernel's tempered "prior" (prior x attempts before ``t``) summed finger 0 of
@@ -57,7 +57,7 @@ def test_slot_log_density_splits_by_attempt(case):
     log_joint = log_joint_fn(model, sc)
     for pose in ((0.0, -0.3, -15.0), (0.05, -0.25, 10.0), (-0.1, -0.32, -14.0)):
         params = {s: jnp.asarray(v, jnp.float32) for s, v in zip(SITES, pose, strict=True)}
-        prior, ll = eng._slot_log_density(params, obs)
+        prior, ll = eng.fk.slot_log_density(params, obs)
         lj = [float(log_joint(params, obs.upto(t))) for t in range(3)]
         # float32 sums of a handful of terms (up to ~3e3 nats at the far pose): round-off is
         # ~1e-7 relative per term (measured <= 3e-5 nats), so 1e-3 nats + 1e-5 relative

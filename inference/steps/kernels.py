@@ -1,0 +1,110 @@
+"""The MCMC moves inside SMC's tempering steps: random-walk Metropolis (``rmh``) or HMC.
+
+Each :class:`InnerKernel` bundles what a tempering step needs of its move: the BlackJAX step
+and init functions, the kernel parameters read off the current population, the density of
+the earlier attempts it moves under, the initial adapted scale and its acceptance target.
+
+``rmh``
+    gradient-free (the contact model has kinks at corners), proposal covariance
+    ``scale^2 * Cov(particles)``; the earlier attempts are summed one slot at a time
+    (:meth:`models.FeynmanKac.log_lik_before`), so the density costs ``t + 1`` contact
+    evaluations instead of a trace of the whole fixed-capacity buffer.
+``hmc``
+    BlackJAX HMC (5 leapfrog steps) with the particle variance as inverse mass matrix and an
+    adapted step size; it differentiates the density, so the earlier attempts come from one
+    fixed-length masked trace (:meth:`models.FeynmanKac.slot_log_density`, no while loop).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import blackjax
+import jax
+import jax.numpy as jnp
+
+__all__ = ["InnerKernel", "KERNELS", "proposal_covariance"]
+
+
+class InnerKernel(NamedTuple):
+    """The move of a tempering step (see the module docstring)."""
+
+    name: str
+    step_fn: Callable  # BlackJAX (key, state, logdensity_fn, **parameters) -> (state, info)
+    init_fn: Callable  # BlackJAX (position, logdensity_fn) -> state
+    parameters: Callable  # (tempered state, scale) -> dict of batched kernel parameters
+    history_density: Callable  # (fk, constrain, obs, t) -> log p(O) + ljac + earlier attempts
+    init_scale: Callable  # (n_sites) -> the initial adapted scale / step size
+    target_acceptance: Callable  # (smc spec) -> acceptance rate the scale adapts towards
+
+
+def proposal_covariance(tstate):
+    """``(regularised weighted covariance, weighted variance)`` of a tempered population."""
+    w = tstate.weights
+    x = tstate.particles
+    mu = w @ x
+    cov = (x - mu).T @ ((x - mu) * w[:, None])
+    var = jnp.diag(cov)
+    cov = cov + 1e-6 * jnp.diag(jnp.maximum(var, 1e-12)) + 1e-12 * jnp.eye(x.shape[1])
+    return cov, var
+
+
+# --- rmh --------------------------------------------------------------------------------------
+
+_additive = blackjax.mcmc.random_walk.build_additive_step()
+
+
+def _rmh_step(key, mstate, logdensity_fn, chol):
+    return _additive(key, mstate, logdensity_fn,
+                     lambda k, x: chol @ jax.random.normal(k, x.shape, x.dtype))
+
+
+def _rmh_parameters(tstate, scale):
+    cov, _ = proposal_covariance(tstate)
+    return {"chol": (scale * jnp.linalg.cholesky(cov))[None]}
+
+
+def _rmh_history(fk, constrain, obs, t):
+    def logprior_fn(z):
+        params, ljac = constrain(z)
+        return fk.log_prior(params) + ljac + fk.log_lik_before(params, obs, t)
+
+    return logprior_fn
+
+
+# --- hmc --------------------------------------------------------------------------------------
+
+_hmc = blackjax.mcmc.hmc.build_kernel()
+
+
+def _hmc_step(key, mstate, logdensity_fn, step_size, inverse_mass_matrix):
+    return _hmc(key, mstate, logdensity_fn, step_size, inverse_mass_matrix, 5)
+
+
+def _hmc_parameters(tstate, scale):
+    _, var = proposal_covariance(tstate)
+    return {"step_size": scale[None], "inverse_mass_matrix": var[None]}
+
+
+def _hmc_history(fk, constrain, obs, t):
+    upto_new = obs.upto(t + 1)
+    slots = jnp.arange(obs.capacity)
+
+    def logprior_fn(z):
+        params, ljac = constrain(z)
+        prior, ll = fk.slot_log_density(params, upto_new)
+        return prior + ljac + jnp.sum(jnp.where(slots < t, ll, 0.0))
+
+    return logprior_fn
+
+
+KERNELS = {
+    "rmh": InnerKernel("rmh", _rmh_step, blackjax.mcmc.random_walk.init, _rmh_parameters,
+                       _rmh_history, lambda d: 2.38 / math.sqrt(d),
+                       lambda spec: spec.target_acceptance),
+    # HMC's usual optimum is higher than RWM's
+    "hmc": InnerKernel("hmc", _hmc_step, blackjax.mcmc.hmc.init, _hmc_parameters, _hmc_history,
+                       lambda d: 0.5, lambda spec: max(spec.target_acceptance, 0.65)),
+}
