@@ -79,7 +79,9 @@ def test_lookahead_value_is_at_least_the_myopic_stability():
 def test_decision_stop_is_monotone_in_its_costs():
     parts, lw = bimodal(600)
     key = jax.random.PRNGKey(4)
-    ps = np.linspace(0.05, 0.95, 19)
+    # step 0.005: finer than the 0.0125 by which cost_fail = 3 moves the stop below, whatever
+    # the Monte Carlo p_next of this key
+    ps = np.linspace(0.05, 0.95, 181)
 
     def stops(**costs):
         sc = SC.replace(**{"stability.stop": "decision", **{f"stability.{k}": v for k, v in costs.items()}})

@@ -9,6 +9,7 @@ module                 the step
 ``move``               random-walk Metropolis rejuvenation towards the tempered history
 ``paper``              paper Alg. 1 lines 7-12: weigh, resample, jitter until converged (pf-paper)
 ``resample_move``      weigh once, resample on low ESS, move (pf-bayes)
+``kernels``            the MCMC moves inside smc's tempering steps (rmh, hmc)
 ``tempering``          adaptive tempering of the newest attempt with BlackJAX (smc)
 =====================  ==========================================================================
 
