@@ -50,7 +50,7 @@ import numpy as np
 from probgrasp.inference.belief import belief_summary, flat_particles
 from probgrasp.inference.contract import info_to_json
 from probgrasp.inference.planner import expected_stability
-from probgrasp.inference.planning import STOP_KEY, believed_stable, plan_grasp
+from probgrasp.inference.planning import plan_grasp, stop_rule
 from probgrasp.models import latent_sites
 from probgrasp.models.observations import MeasurementError, Observations, check_measurement
 
@@ -113,16 +113,14 @@ def _assessor(model, scenario):
 
 def _believed_stable(session, last) -> bool:
     """The scenario's stop rule (``stability.stop``) on the last attempt, with the loop's keys."""
-    sc = session.scenario
-    if sc.stability.stop == "threshold":
-        return bool(last["p_stable"] > sc.stability.threshold)
     parts, lw = flat_particles(session.belief)
-    k = jax.random.fold_in(attempt_keys(session._k_loop, session.n_attempts - 1)[1], STOP_KEY)
-    return bool(_stop_rule(k, session.model, sc, parts, lw, jnp.asarray(last["p_stable"], jnp.float32),
-                           jnp.asarray(last["grasp"], jnp.float32)))
+    k_upd = attempt_keys(session._k_loop, session.n_attempts - 1)[1]
+    stop, _ = _stop_rule(k_upd, session.model, session.scenario, parts, lw,
+                         jnp.asarray(last["p_stable"], jnp.float32), jnp.asarray(last["grasp"], jnp.float32))
+    return bool(stop)
 
 
-_stop_rule = jax.jit(believed_stable, static_argnums=(1, 2))
+_stop_rule = jax.jit(stop_rule, static_argnums=(1, 2))
 
 
 @functools.lru_cache(maxsize=16)

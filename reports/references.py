@@ -6,8 +6,8 @@ where it is computed.
 
 from __future__ import annotations
 
-from probgrasp.inference.grid import GRID_SITES, grid_posterior
-from probgrasp.models import Scenario, get_model
+from probgrasp.inference.grid import grid_posterior
+from probgrasp.models import POSE_SITES, Scenario, get_model
 from probgrasp.reports.belief_trees import observations_of, scenario_of
 
 __all__ = ["reference_available", "grid_references"]
@@ -17,7 +17,7 @@ def reference_available(scenario: Scenario, model=None) -> bool:
     """Whether :func:`grid_references` can compute a dense-grid reference for this model
     (``inference.grid`` covers pose-only models: latent sites exactly ``(x0, y0, theta0)``)."""
     model = get_model(scenario.model) if model is None else model
-    return tuple(model.latent_sites(scenario)) == tuple(GRID_SITES)
+    return tuple(model.latent_sites(scenario)) == POSE_SITES
 
 
 def grid_references(dts, scenario: Scenario | None = None, model=None, *,

@@ -12,14 +12,14 @@ import numpy as np
 from benchmarks.suite.inputs import paper_scenario
 from benchmarks.timing import Figure, figure, ratio, repeat
 from probgrasp.inference.loop import default_batch_size, find_stable_grasp, run_episodes
-from probgrasp.inference.particle_filter import ParticleFilterEngine
+from probgrasp.inference.particle_filter import PaperFilterEngine
 from probgrasp.models import get_model
 
 
 def bench_episode(cfg) -> list[Figure]:
     sc = paper_scenario()
     model = get_model("paper")
-    eng = ParticleFilterEngine(model, sc, mode="paper", n_particles=2000)
+    eng = PaperFilterEngine(model, sc, n_particles=2000)
     t0 = time.perf_counter()
     ep = jax.block_until_ready(find_stable_grasp(jax.random.key(0), eng, model, sc))
     first = time.perf_counter() - t0

@@ -9,7 +9,7 @@ import numpy as np
 from benchmarks import numpy_baseline as nb
 from benchmarks.suite.inputs import paper_observations, paper_scenario
 from benchmarks.timing import Figure, compile_and_time, figure, fit_slope, ratio, repeat
-from probgrasp.inference.particle_filter import ParticleFilterEngine
+from probgrasp.inference.particle_filter import PaperFilterEngine
 from probgrasp.models import get_model
 
 
@@ -22,7 +22,7 @@ def bench_pf(cfg) -> list[Figure]:
     sc1 = sc.replace(**{"filter.max_iterations": 1})
     figs, ns, meds = [], [], []
     for n in cfg.pf_ns:
-        eng = ParticleFilterEngine(model, sc1, mode="paper", n_particles=int(n))
+        eng = PaperFilterEngine(model, sc1, n_particles=int(n))
         state = eng.init(jax.random.key(1))
         upd = jax.jit(eng.update)
         key = jax.random.key(2)
@@ -49,7 +49,7 @@ def bench_pf(cfg) -> list[Figure]:
                            note="linear within noise: k <= 1.15"))
     # The paper-mode update as the loop runs it: iterate until converged (<= 20 iterations).
     n = sc.filter.n_particles
-    eng = ParticleFilterEngine(model, sc, mode="paper", n_particles=n)
+    eng = PaperFilterEngine(model, sc, n_particles=n)
     state = eng.init(jax.random.key(1))
     upd = jax.jit(eng.update)
     comp, times, compiled = compile_and_time(upd, (jax.random.key(3), state, obs), cfg.repeats,

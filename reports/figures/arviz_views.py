@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import xarray as xr
 
-from probgrasp.reports.figures.style import POSE_SITES, axis_label
+from probgrasp.models import POSE_SITES
+from probgrasp.reports.figures.style import axis_label
 
 
 def _posterior_only(dt: xr.DataTree, stats=("diverging",), var_names=POSE_SITES):

@@ -9,9 +9,9 @@ import numpy as np
 import xarray as xr
 from matplotlib.figure import Figure
 
-from probgrasp.models import Scenario
+from probgrasp.models import POSE_SITES, Scenario
 from probgrasp.reports.belief_trees import draws, scenario_of, true_pose_of
-from probgrasp.reports.figures.style import POSE_SITES, axis_label
+from probgrasp.reports.figures.style import axis_label
 
 
 def _rectangle(scenario: Scenario, pose):

@@ -8,8 +8,9 @@ import matplotlib.ticker
 import numpy as np
 from matplotlib.figure import Figure
 
+from probgrasp.models import POSE_SITES
 from probgrasp.reports.belief_trees import is_exact
-from probgrasp.reports.figures.style import POSE_SITES, engine_color
+from probgrasp.reports.figures.style import engine_color
 
 _TEMPER_NAMES = ("tempering", "tempering_param", "lmbda", "lambda", "beta", "temperature",
                  "tempering_schedule")

@@ -12,9 +12,9 @@ import xarray as xr
 from matplotlib.figure import Figure
 
 from probgrasp.inference.planner import expected_stability
-from probgrasp.models import Scenario, get_model
+from probgrasp.models import POSE_SITES, Scenario, get_model
 from probgrasp.reports.belief_trees import scenario_of, weighted_particles
-from probgrasp.reports.figures.style import ANGLE_UNIT, LENGTH_UNIT, POSE_SITES
+from probgrasp.reports.figures.style import ANGLE_UNIT, LENGTH_UNIT
 
 
 @functools.cache

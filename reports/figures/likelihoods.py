@@ -9,8 +9,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from numpyro import handlers
 
-from probgrasp.models import Observations, Scenario, get_model, stability_prob_fn
-from probgrasp.reports.figures.style import ANGLE_UNIT, AXIS_STYLE, LENGTH_UNIT, POSE_SITES
+from probgrasp.models import POSE_SITES, Observations, Scenario, get_model, stability_prob_fn
+from probgrasp.reports.figures.style import ANGLE_UNIT, AXIS_STYLE, LENGTH_UNIT
 
 
 def tactile_density(scenario: Scenario, model=None, n: int = 401):

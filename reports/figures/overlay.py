@@ -7,8 +7,9 @@ import numpy as np
 import xarray as xr
 from matplotlib.figure import Figure
 
+from probgrasp.models import POSE_SITES
 from probgrasp.reports.belief_trees import draws, is_exact, true_pose_of, weighted_particles
-from probgrasp.reports.figures.style import POSE_SITES, axis_label, engine_color, unit_of
+from probgrasp.reports.figures.style import axis_label, engine_color, unit_of
 
 
 def _weighted_hist(dt, site, bins):

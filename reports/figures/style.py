@@ -11,7 +11,6 @@ from matplotlib.figure import Figure
 
 from probgrasp.reports.io import atomic_write_bytes
 
-POSE_SITES = ("x0", "y0", "theta0")
 AXIS_STYLE = {"x": dict(color="red", ls="-"), "y": dict(color="green", ls="--"),
               "theta": dict(color="blue", ls="-")}
 ENGINE_COLORS = {"pf-paper": "C0", "pf-bayes": "C1", "smc": "C2", "nuts": "C3", "grid": "0.45"}
