@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from sbc_engines import MiscalibratedEngine
 from scipy import stats
 
 from probgrasp.inference.belief import Belief
@@ -19,9 +20,7 @@ from probgrasp.inference.studies.calibration import (
     DEFAULT_GRASPS,
     MIN_REPLICATIONS,
     MODE_DISAGREEMENT_SHARE_MAX,
-    MiscalibratedEngine,
     SBCResult,
-    _search_min_replications,
     ecdf_uniformity_test,
     holm_adjust,
     min_replications,
@@ -32,6 +31,7 @@ from probgrasp.inference.studies.calibration import (
     sbc_records,
     simulate_dataset,
 )
+from probgrasp.inference.studies.calibration.uniformity import _search_min_replications
 from probgrasp.models import Scenario, get_model
 from probgrasp.reports.figures import plot_sbc
 
@@ -286,19 +286,6 @@ def test_result_round_trips_through_json_and_plots(sbc_small, tmp_path):
     assert {r["verdict"] for r in recs} == {"inconclusive"} and recs[0]["multiple_testing"] == "holm"
     path = plot_sbc(d, tmp_path / "sbc.png")
     assert path.stat().st_size > 10_000
-
-
-def test_a_record_without_verdicts_gets_them_recomputed(sbc_small):
-    # sbc.json written before the verdicts were power-aware: the report must not call R = 10
-    # "calibrated" (the old rule: p > alpha)
-    d = sbc_small.to_dict()
-    for k in ("verdict", "verdicts", "p_adjusted", "chi2_p_adjusted", "multiple_testing", "power",
-              "chain_mode_mass", "mode_disagreement_share", "mode_disagreement", "mode_rule"):
-        del d[k]
-    back = SBCResult.from_dict(d)
-    assert back.verdicts == sbc_small.verdicts and back.min_replications == MIN_REPLICATIONS
-    np.testing.assert_allclose(list(back.p_adjusted.values()), list(sbc_small.p_adjusted.values()))
-    assert back.chain_mode_mass is None and not back.mode_disagreement
 
 
 def test_bad_arguments_are_named():

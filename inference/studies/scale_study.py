@@ -73,12 +73,12 @@ def closed_loop_study(engine_name, scenario: Scenario, *, episodes: int = 1000, 
     progress : callable ``(done, total)``, optional
     """
     from probgrasp.inference.loop import find_stable_grasp, run_episodes
-    from probgrasp.inference.studies.calibration import _resolve_engine
+    from probgrasp.inference.studies.common import resolve_engine
 
     model = get_model(model or scenario.model) if not hasattr(model, "object_prior") else model
     if not (isinstance(episodes, int) and episodes >= 1):
         raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")
-    engine = _resolve_engine(engine_name, model, scenario)
+    engine = resolve_engine(engine_name, model, scenario)
     k_pose, k_ep = jax.random.split(jax.random.PRNGKey(seed))
     poses = _true_poses(k_pose, model, scenario, episodes, true_pose)
     keys = jax.random.split(k_ep, episodes)
