@@ -38,7 +38,7 @@ from probgrasp import sim  # noqa: E402
 from probgrasp.inference.engines import make_engine  # noqa: E402
 from probgrasp.inference.loop import run_episodes  # noqa: E402
 from probgrasp.inference.planning import decision_stop, expected_next_stability, plan_grasp  # noqa: E402
-from probgrasp.inference.studies.scale_study import _true_poses  # noqa: E402
+from probgrasp.inference.studies.scale_study import episode_inputs  # noqa: E402
 from probgrasp.models import load_scenario  # noqa: E402
 from probgrasp.models.registry import get_model  # noqa: E402
 
@@ -108,9 +108,7 @@ def _episodes(engine_name, sc, keys, poses, chunk):
 def run_cell(engine_name, base, planner, pose, episodes, seed, chunk, check=False):
     model = get_model(base.model)
     sc = base.replace(**{"planner.kind": planner})
-    k_pose, k_ep = jax.random.split(jax.random.PRNGKey(seed))
-    poses = _true_poses(k_pose, model, sc, episodes, pose)
-    keys = jax.random.split(k_ep, episodes)
+    keys, poses = episode_inputs(model, sc, episodes, pose, seed)  # closed_loop_study's episodes
     t0 = time.perf_counter()
     full = _episodes(engine_name, sc.replace(**NEVER), keys, poses, chunk)
     t_full = time.perf_counter() - t0

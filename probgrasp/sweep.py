@@ -3,8 +3,8 @@
 :func:`run_sweep` connects to a running ``dask scheduler`` (``scheduler=ADDRESS``) or starts a
 :class:`distributed.LocalCluster` (worker processes with one thread each), submits one Dask task
 per unit that is not finished yet, and writes each unit's result into the run directory as it
-arrives -- ``units/<id>.parquet`` (its tidy records), then ``units/<id>.json`` (timings, the
-unit, task extras), both atomically; the JSON is the mark of a finished unit, so ``--resume``
+arrives -- ``units/<id>.parquet`` (its tidy records), then ``units/<id>.json`` (timings
+and the unit), both atomically; the JSON is the mark of a finished unit, so ``--resume``
 recomputes nothing finished and an interrupted run loses only the units in flight.  Workers
 send results back to the client, so they need no shared file system, only the same
 ``probgrasp`` installation (and plugin files at the same paths).
@@ -137,7 +137,6 @@ def _write_unit(out: Path, unit, result: dict) -> dict:
         df.to_parquet(tmp, index=False)
     record = {**unit.to_dict(), "label": unit.label(), "rows": len(df),
               **{k: result[k] for k in ("compile_s", "run_s", "wall_s", "cache_hits", "host", "pid")},
-              "extra": result.get("extra", []),
               "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     write_json(js, record)
     return record
@@ -261,89 +260,39 @@ def run_sweep(sweep, out, *, scheduler: str | None = None, workers: int | None =
                         scheduler=where, compute_s=compute_s, startup_s=total_s - compute_s)
 
 
-def _axis_value(v):
-    return json.dumps(list(v)) if isinstance(v, tuple) else v
-
-
 def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int, scheduler: str,
                  compute_s: float, startup_s: float = 0.0) -> dict:
-    """Merge the unit files into ``results.parquet``, write ``sweep.json`` and the report."""
+    """Merge the unit files into ``results.parquet`` (the study's merge:
+    :func:`~probgrasp.inference.studies.sweep.merge_units`), write ``sweep.json`` and the report."""
     import pandas as pd
 
-    from probgrasp.inference.studies.sweep import (
-        RESULT_COLUMNS,
-        summarise_calibration,
-        summarise_closed_loop,
-    )
-    from probgrasp.models.scenario import Scenario
+    from probgrasp.inference.studies.sweep import axis_value, merge_units
     from probgrasp.reports.io import atomic_path
     from probgrasp.rundir import read_json, write_json
 
     out = Path(out)
-    axes = list(sweep.axis_names)
-    frames, timings, extras = [], [], []
+    frames, timings = [], []
     for u in units:
         pq, js = _unit_paths(out, u.id)
         rec = read_json(js)
         timings.append({k: rec.get(k) for k in ("id", "label", "engine", "seeds", "episodes", "compile_s",
                                                 "run_s", "wall_s", "cache_hits", "host", "pid", "rows")})
-        point = [list(p) for p in u.point]
-        extras += [{**x, "engine": u.engine, "point": point} for x in rec.get("extra", [])]
         df = pd.read_parquet(pq)
         for a, v in u.point:
-            df[a] = _axis_value(v)
+            df[a] = axis_value(v)
         df["unit"] = u.id
         frames.append(df)
     raw = pd.concat(frames, ignore_index=True)
-    if sweep.task == "closed-loop":
-        with atomic_path(out / "episodes.parquet", suffix=".parquet") as tmp:
+    # the units' own records, per episode or replication, beside the merged table
+    per_unit = {"closed-loop": "episodes.parquet", "calibrate": "replications.parquet"}.get(sweep.task)
+    if per_unit:
+        with atomic_path(out / per_unit, suffix=".parquet") as tmp:
             raw.to_parquet(tmp, index=False)
-        rows, study_rows = [], []
-        by_point = {}
-        for u in units:
-            by_point.setdefault((u.point, u.engine), u)
-        for (point, engine), u in by_point.items():
-            sc = Scenario.from_toml(u.scenario_toml)
-            for seed in sweep.seeds:
-                sel = raw[(raw["engine"] == engine) & (raw["seed"] == seed)]
-                for a, v in point:
-                    sel = sel[sel[a] == _axis_value(v)]
-                summary, recs = summarise_closed_loop(sel.to_dict("records"), sc)
-                summary.update({"engine": engine, "scenario": sc.name, "true_pose": sweep.option("true_pose"),
-                                "seed": seed, "point": [list(p) for p in point]})
-                study_rows.append(summary)
-                for r in recs:
-                    rows.append({**{a: _axis_value(v) for a, v in point}, "engine": engine, "seed": seed,
-                                 "attempt": 0, **r})
-        table = pd.DataFrame.from_records(rows, columns=axes + list(RESULT_COLUMNS))
+    table, task_results = merge_units(sweep, units, raw, {t["id"]: t["wall_s"] for t in timings})
+    if sweep.task == "closed-loop":
         from probgrasp.inference.studies.scale_study import study_table
 
-        extras = study_rows
-        (out / "closed_loop.md").write_text(study_table(study_rows) + "\n")
-    elif sweep.task == "calibrate":
-        with atomic_path(out / "replications.parquet", suffix=".parquet") as tmp:
-            raw.to_parquet(tmp, index=False)
-        rows, extras = [], []
-        walls = {}
-        by_point = {}
-        for u in units:
-            by_point.setdefault((u.point, u.engine), u)
-            walls[(u.point, u.engine)] = walls.get((u.point, u.engine), 0.0) + read_json(
-                _unit_paths(out, u.id)[1])["wall_s"]
-        for (point, engine), u in by_point.items():
-            for seed in sweep.seeds:
-                sel = raw[(raw["engine"] == engine) & (raw["seed"] == seed)]
-                for a, v in point:
-                    sel = sel[sel[a] == _axis_value(v)]
-                result, recs = summarise_calibration(sel.to_dict("records"), u.options, engine,
-                                                     u.scenario_toml, seed, walls[(point, engine)])
-                extras.append({**result, "engine": engine, "point": [list(p) for p in point]})
-                for r in recs:
-                    rows.append({**{a: _axis_value(v) for a, v in point}, "engine": engine, "seed": seed,
-                                 "attempt": 0, **r})
-        table = pd.DataFrame.from_records(rows, columns=axes + list(RESULT_COLUMNS))
-    else:
-        table = raw[axes + list(RESULT_COLUMNS)]
+        (out / "closed_loop.md").write_text(study_table(task_results) + "\n")
     table = table.astype({"value": "float64"})
     with atomic_path(out / "results.parquet", suffix=".parquet") as tmp:
         table.to_parquet(tmp, index=False)
@@ -351,12 +300,12 @@ def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int,
 
     summary = {
         "kind": "sweep", "task": sweep.task, "scenario": sweep.scenario,
-        "axes": [[a, [_axis_value(v) for v in vals]] for a, vals in sweep.axes],
+        "axes": [[a, [axis_value(v) for v in vals]] for a, vals in sweep.axes],
         "engines": list(sweep.engines), "seeds": list(sweep.seeds), "options": dict(sweep.options),
         "units": len(units), "computed": computed, "reused": reused, "workers": workers,
         "scheduler": scheduler, "compute_s": compute_s, "startup_s": startup_s,
         "units_per_s": (computed / compute_s) if computed and compute_s > 0 else None,
-        "rows": int(len(table)), "unit_timings": timings, "task_results": extras,
+        "rows": int(len(table)), "unit_timings": timings, "task_results": task_results,
         "versions": package_versions(),
     }
     write_json(out / "sweep.json", _finite(summary))

@@ -36,14 +36,15 @@ import numpy as np
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
 from probgrasp.inference.contract import INFO_FIELDS, sample_stats
 from probgrasp.inference.engines import make_engine
+from probgrasp.inference.studies.common import compile_clock
 from probgrasp.models.grasp_model import latent_sites
 from probgrasp.models.observations import Observations
 from probgrasp.models.registry import get_model
 from probgrasp.models.scenario import Scenario, load_scenario
 
 __all__ = [
-    "DEFAULT_OFFLINE_GRASPS", "offline_sequence", "compare_offline", "compare_closed_loop",
-    "energy_distance", "versions", "reference_posteriors",
+    "DEFAULT_OFFLINE_GRASPS", "offline_sequence", "offline_unit", "replicated", "compare_offline",
+    "compare_closed_loop", "energy_distance", "versions", "reference_posteriors",
 ]
 
 # G = 0, then the paper's corrective grasp (Sec. IV: (0.07, -0.32, -14.3) after the first attempt)
@@ -194,8 +195,9 @@ def _scenario_and_model(scenario):
     return scenario, get_model(scenario.model)
 
 
-def _replicated(engine, replicates):
-    """``init``/``update`` vmapped over replicate keys and jitted (jittable engines)."""
+def replicated(engine):
+    """``init``/``update`` vmapped over replicate keys and jitted (jittable engines); a caller
+    that keeps them (the sweep, per process) compiles once for every unit."""
     init = jax.jit(jax.vmap(engine.init))
     update = jax.jit(jax.vmap(engine.update, in_axes=(0, 0, None)))
     return init, update
@@ -206,10 +208,91 @@ def _belief_rows(engine, states, replicates) -> Belief:
     return _stack_beliefs(rows)
 
 
+def offline_unit(name, engine, model, scenario, obs, references, *, seed: int = 0,
+                 replicates: int = 4, functions=None, on_belief=None, progress=None) -> list[dict]:
+    """One engine on one recorded sequence, scored against its grid references: the unit of
+    the offline comparison (:func:`compare_offline` runs one per engine, the sweep one per
+    sweep point, engine and seed).
+
+    Parameters
+    ----------
+    name : str
+        The engine's registry name; with ``seed`` it fixes the engine's keys.
+    engine : Engine
+    model, scenario : the model and scenario of ``obs``
+    obs : Observations
+        The sequence (:func:`offline_sequence` at ``fold_in(key(seed), 0)``).
+    references : output of :func:`reference_posteriors` for ``obs``
+    replicates : int
+        Independent runs of a jittable engine, the chains of R-hat.
+    functions : ``(init, update)`` of :func:`replicated`, optional
+        Compiled once by a caller that runs many units; built here otherwise.
+    on_belief, progress : callables ``(engine, attempt, belief, obs, sample_stats)`` and
+        ``(attempt)``, optional
+
+    Returns
+    -------
+    list of ``{"engine", "attempt", "metric", "value"}`` records (plus ``"site"``); ``compile_s``
+    and ``run_s`` split each update's wall time (:func:`~.common.compile_clock`).
+    """
+    sites = latent_sites(model, scenario)
+    refs, ref_draws = references
+    n_att = int(obs.count)
+    ekey = jax.random.fold_in(jax.random.key(seed), zlib.crc32(name.encode()) % 2**31)  # not hash()
+    clock = compile_clock()
+    records: list[dict] = []
+
+    def rec(engine_name, attempt, metric, value, site=None):
+        r = {"engine": engine_name, "attempt": attempt, "metric": metric,
+             "value": None if value is None else float(value)}
+        if site is not None:
+            r["site"] = site
+        records.append(r)
+
+    def timed(update, *args):
+        c0, t0 = clock.seconds, time.perf_counter()
+        state, info = update(*args)
+        jax.block_until_ready(state)
+        wall = time.perf_counter() - t0
+        compile_s = min(clock.seconds - c0, wall)
+        return state, info, compile_s, wall - compile_s
+
+    def score(t, belief, o, info, compile_s, run_s):
+        if on_belief is not None:
+            on_belief(name, t, belief, o, sample_stats(engine, info))
+        _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
+                    jax.random.fold_in(ekey, 77 + t), engine, info)
+        if progress is not None:
+            progress(t)
+
+    if engine.jittable:
+        keys = jax.random.split(ekey, replicates)
+        init, update = functions if functions is not None else replicated(engine)
+        states = init(keys)
+        for t in range(1, n_att + 1):
+            o = obs.upto(t)
+            ukeys = jax.vmap(lambda k, t=t: jax.random.fold_in(k, t))(keys)
+            states, info, compile_s, run_s = timed(update, ukeys, states, o)
+            score(t, _belief_rows(engine, states, replicates), o, info, compile_s, run_s)
+    else:
+        state = engine.init(ekey)
+        for t in range(1, n_att + 1):
+            o = obs.upto(t)
+            k = jax.random.fold_in(ekey, t)
+            state, info, compile_s, run_s = timed(engine.update, k, state, o)
+            if t == 1:
+                # the first call compiles: update again, so that run_s is a run time (the state
+                # and numbers are those of the second call, as they always were)
+                state, info, _, run_s = timed(engine.update, k, state, o)
+            score(t, engine.belief(state), o, info, compile_s, run_s)
+    return records
+
+
 def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, progress=None,
                     engine_overrides: dict | None = None, on_belief=None,
                     references=None) -> list[dict]:
-    """Feed one recorded attempt sequence to every engine and score it against the grid.
+    """Feed one recorded attempt sequence to every engine and score it against the grid
+    (:func:`offline_unit` per engine).
 
     Parameters
     ----------
@@ -228,7 +311,6 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
     """
     scenario, model = _scenario_and_model(scenario)
     overrides = engine_overrides or {}
-    sites = latent_sites(model, scenario)
     key = jax.random.key(seed)
     obs = offline_sequence(scenario, jax.random.fold_in(key, 0))
     n_att = int(obs.count)
@@ -251,57 +333,17 @@ def compare_offline(scenario, engines, *, replicates: int = 4, seed: int = 0, pr
         records.append(r)
 
     # reference posteriors (the dense grid, pose-only models): records under "reference"
-    refs, ref_draws = references if references is not None else reference_posteriors(
+    references = references if references is not None else reference_posteriors(
         model, scenario, obs, key, rec=rec)
     for t in range(1, n_att + 1):
         tick(f"{scenario.name}: reference attempt {t}")
 
     for name in engines:
         engine = make_engine(name, model, scenario, **overrides.get(name, {}))
-        ekey = jax.random.fold_in(key, zlib.crc32(name.encode()) % 2**31)  # reproducible (not hash())
-        if engine.jittable:
-            keys = jax.random.split(ekey, replicates)
-            init, update = _replicated(engine, replicates)
-            states = init(keys)
-            for t in range(1, n_att + 1):
-                o = obs.upto(t)
-                ukeys = jax.vmap(lambda k, t=t: jax.random.fold_in(k, t))(keys)
-                compile_s = 0.0
-                if t == 1:
-                    t0 = time.perf_counter()
-                    update = update.lower(ukeys, states, o).compile()
-                    compile_s = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                states, info = update(ukeys, states, o)
-                jax.block_until_ready(states)
-                run_s = time.perf_counter() - t0
-                belief = _belief_rows(engine, states, replicates)
-                if on_belief is not None:
-                    on_belief(name, t, belief, o, sample_stats(engine, info))
-                _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
-                            jax.random.fold_in(ekey, 77 + t), engine, info)
-                tick(f"{scenario.name}: {name} attempt {t}")
-        else:
-            state = engine.init(ekey)
-            for t in range(1, n_att + 1):
-                o = obs.upto(t)
-                k = jax.random.fold_in(ekey, t)
-                t0 = time.perf_counter()
-                state, info = engine.update(k, state, o)
-                first = time.perf_counter() - t0
-                compile_s, run_s = 0.0, first
-                if t == 1:
-                    # the first call compiles: run it again to split compile from run time
-                    t0 = time.perf_counter()
-                    state, info = engine.update(k, state, o)
-                    run_s = time.perf_counter() - t0
-                    compile_s = max(first - run_s, 0.0)
-                belief = engine.belief(state)
-                if on_belief is not None:
-                    on_belief(name, t, belief, o, sample_stats(engine, info))
-                _record_all(rec, name, t, belief, sites, refs[t], ref_draws[t], compile_s, run_s,
-                            jax.random.fold_in(ekey, 77 + t), engine, info)
-                tick(f"{scenario.name}: {name} attempt {t}")
+        unit = offline_unit(name, engine, model, scenario, obs, references, seed=seed,
+                            replicates=replicates, on_belief=on_belief,
+                            progress=lambda t, name=name: tick(f"{scenario.name}: {name} attempt {t}"))
+        records += [dict(tag, **r) for r in unit]
     return records
 
 

@@ -25,27 +25,33 @@ process and returns tidy records; it keeps what it builds (engines, compiled fun
 references) per process (:func:`functools.lru_cache` keyed on the scenario TOML and the engine
 name), so a worker compiles once per scenario and engine and later units only run.  It splits
 its wall time into ``compile_s`` (JAX tracing, lowering and XLA compilation or persistent-cache
-loads, from JAX's monitoring events) and ``run_s`` (the rest).
+loads: :func:`~probgrasp.inference.studies.common.compile_clock`) and ``run_s`` (the rest).
 
-Tasks, at each point, engine and seed (the numbers equal those of the single-machine command
-at the same seed):
+Tasks, at each point, engine and seed (each unit is its study's own unit function, so the
+numbers equal those of the single-machine command at the same seed):
 
 ``offline``
-    :func:`~probgrasp.inference.studies.comparison.compare_offline`: the offline sequence
-    simulated at ``seed`` is fed to the engine (``replicates`` runs) and scored against the
-    grid reference after each attempt (``attempt`` column).
+    :func:`~probgrasp.inference.studies.comparison.offline_unit`, as
+    :func:`~probgrasp.inference.studies.comparison.compare_offline` runs it: the offline
+    sequence simulated at ``seed`` is fed to the engine (``replicates`` runs) and scored against
+    the grid reference after each attempt (``attempt`` column).
 ``closed-loop``
+    :func:`~probgrasp.inference.studies.scale_study.run_episode_chunk`, the chunks of
     :func:`~probgrasp.inference.studies.scale_study.closed_loop_study` (``make study``):
     ``episodes`` episodes at ``true_pose`` from the root ``seed``; units of
-    ``episodes_per_unit`` episodes each; :func:`summarise_closed_loop` merges them in episode
-    order and summarises them as ``closed_loop_study`` does.
+    ``episodes_per_unit`` episodes each;
+    :func:`~probgrasp.inference.studies.scale_study.summarise_episode_rows` merges them in
+    episode order and summarises them as ``closed_loop_study`` does.
 ``calibrate``
+    :func:`~probgrasp.inference.studies.calibration.sbc_replications`, the slices of
     :func:`~probgrasp.inference.studies.calibration.run_sbc` (``probgrasp calibrate --seed``):
     ``replications`` SBC replications with ``draws`` draws and ``attempts`` fixed grasps, in
     units of ``replications_per_unit`` (the same keys); :func:`summarise_calibration` merges
     the units' ranks and runs the tests.
 
-This module knows nothing of Dask: :mod:`probgrasp.sweep` ships :func:`run_unit` to workers.
+:func:`merge_units` turns the finished units' records into the results table and the task
+results.  This module knows nothing of Dask or of files: :mod:`probgrasp.sweep` ships
+:func:`run_unit` to workers and writes the run directory.
 """
 
 from __future__ import annotations
@@ -63,8 +69,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["SweepError", "Sweep", "Unit", "TASKS", "TASK_OPTIONS", "parse_sweep", "load_sweep",
-           "sweep_units", "run_unit", "summarise_closed_loop", "summarise_calibration", "RESULT_COLUMNS",
-           "UNIT_FORMAT"]
+           "sweep_units", "run_unit", "merge_units", "summarise_calibration", "axis_value",
+           "RESULT_COLUMNS", "UNIT_FORMAT"]
 
 TASKS = ("offline", "closed-loop", "calibrate")
 UNIT_FORMAT = 1  # part of every unit id: bump when a unit's records change meaning
@@ -369,36 +375,6 @@ def sweep_units(sweep: Sweep) -> list[Unit]:
 # --- computing a unit (in a worker process) --------------------------------------------------
 
 
-class _CompileClock:
-    """Seconds JAX spends tracing, lowering and compiling (or loading from the persistent
-    cache), from its monitoring events; one listener per process."""
-
-    EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
-              "/jax/core/compile/jaxpr_to_mlir_module_duration",
-              "/jax/core/compile/backend_compile_duration")
-
-    def __init__(self):
-        self.seconds = 0.0
-        self.cache_hits = 0
-        import jax.monitoring as mon
-
-        mon.register_event_duration_secs_listener(self._duration)
-        mon.register_event_listener(self._event)
-
-    def _duration(self, event, duration, **_):
-        if event in self.EVENTS:
-            self.seconds += float(duration)
-
-    def _event(self, event, **_):
-        if event == "/jax/compilation_cache/cache_hits":
-            self.cache_hits += 1
-
-
-@functools.cache
-def _clock() -> _CompileClock:
-    return _CompileClock()
-
-
 @functools.lru_cache(maxsize=64)
 def _built(scenario_toml: str, engine_name: str):
     """``(scenario, model, engine)``, built once per process per scenario and engine."""
@@ -412,12 +388,11 @@ def _built(scenario_toml: str, engine_name: str):
 
 
 @functools.lru_cache(maxsize=64)
-def _offline_functions(scenario_toml: str, engine_name: str, replicates: int):
+def _offline_functions(scenario_toml: str, engine_name: str):
     """The replicated ``init``/``update`` of a jittable engine, jitted once per process."""
-    from probgrasp.inference.studies.comparison import _replicated
+    from probgrasp.inference.studies.comparison import replicated
 
-    _, _, engine = _built(scenario_toml, engine_name)
-    return _replicated(engine, replicates)
+    return replicated(_built(scenario_toml, engine_name)[2])
 
 
 @functools.lru_cache(maxsize=16)
@@ -438,123 +413,41 @@ def _offline_reference(scenario_toml: str, seed: int):
 
 
 def _offline(unit: Unit, seed: int, rec) -> None:
-    """:func:`compare_offline` of one engine at one seed, with this process's cached engine,
-    compiled update and grid reference (same keys, same numbers)."""
-    import zlib
-
-    import jax
-
-    from probgrasp.inference.studies.comparison import _belief_rows, _record_all
+    """:func:`~probgrasp.inference.studies.comparison.offline_unit` of one engine at one seed
+    (:func:`compare_offline`'s keys and numbers), with this process's cached engine, compiled
+    update and grid reference."""
+    from probgrasp.inference.studies.comparison import offline_unit
 
     sc, model, engine = _built(unit.scenario_toml, unit.engine)
-    from probgrasp.models.grasp_model import latent_sites
-
-    sites = latent_sites(model, sc)
-    replicates = dict(unit.options)["replicates"]
-    obs, (refs, ref_draws) = _offline_reference(unit.scenario_toml, seed)
-    n_att = int(obs.count)
-    key = jax.random.key(seed)
-    ekey = jax.random.fold_in(key, zlib.crc32(unit.engine.encode()) % 2**31)
-
-    def r(engine_name, t, metric, value, site=None):
-        rec(seed=seed, attempt=t, metric=metric, value=value, site=site)
-
-    clock = _clock()
-    if engine.jittable:
-        keys = jax.random.split(ekey, replicates)
-        init, update = _offline_functions(unit.scenario_toml, unit.engine, replicates)
-        states = init(keys)
-        for t in range(1, n_att + 1):
-            o = obs.upto(t)
-            ukeys = jax.vmap(lambda k, t=t: jax.random.fold_in(k, t))(keys)
-            c0, t0 = clock.seconds, time.perf_counter()
-            states, info = update(ukeys, states, o)
-            jax.block_until_ready(states)
-            wall = time.perf_counter() - t0
-            compile_s = min(clock.seconds - c0, wall)
-            belief = _belief_rows(engine, states, replicates)
-            _record_all(r, unit.engine, t, belief, sites, refs[t], ref_draws[t], compile_s,
-                        wall - compile_s, jax.random.fold_in(ekey, 77 + t), engine, info)
-    else:
-        state = engine.init(ekey)
-        for t in range(1, n_att + 1):
-            o = obs.upto(t)
-            k = jax.random.fold_in(ekey, t)
-            c0, t0 = clock.seconds, time.perf_counter()
-            state, info = engine.update(k, state, o)
-            jax.block_until_ready(state)
-            wall = time.perf_counter() - t0
-            compile_s = min(clock.seconds - c0, wall)
-            run_s = wall - compile_s
-            if t == 1:
-                # compare_offline updates twice at the first attempt (the second call's time is
-                # its run time); the same here, so that NUTS's warm state and numbers agree
-                t0 = time.perf_counter()
-                state, info = engine.update(k, state, o)
-                jax.block_until_ready(state)
-                run_s = time.perf_counter() - t0
-            _record_all(r, unit.engine, t, engine.belief(state), sites, refs[t], ref_draws[t],
-                        compile_s, run_s, jax.random.fold_in(ekey, 77 + t), engine, info)
-
-
-_EPISODE_FIELDS = ("n_attempts", "stable", "truly_stable", "collapsed", "first_true_outcome")
+    obs, references = _offline_reference(unit.scenario_toml, seed)
+    functions = _offline_functions(unit.scenario_toml, unit.engine) if engine.jittable else None
+    for r in offline_unit(unit.engine, engine, model, sc, obs, references, seed=seed,
+                          replicates=dict(unit.options)["replicates"], functions=functions):
+        rec(seed=seed, attempt=r["attempt"], metric=r["metric"], value=r["value"], site=r.get("site"))
 
 
 def _closed_loop(unit: Unit, seed: int, rec) -> None:
     """Episodes ``[start, stop)`` of :func:`closed_loop_study` at root ``seed`` (the same keys
     and true poses as the whole study, so the merged units give its numbers)."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from probgrasp.inference.loop import find_stable_grasp, run_episodes
-    from probgrasp.inference.studies.scale_study import _true_poses
+    from probgrasp.inference.studies.scale_study import episode_inputs, episode_rows, run_episode_chunk
 
     sc, model, engine = _built(unit.scenario_toml, unit.engine)
     opts = dict(unit.options)
-    episodes = opts["episodes"]
     start, stop = unit.episodes
-    k_pose, k_ep = jax.random.split(jax.random.PRNGKey(seed))
-    poses = _true_poses(k_pose, model, sc, episodes, opts["true_pose"])[start:stop]
-    keys = jax.random.split(k_ep, episodes)[start:stop]
-    if engine.jittable:
-        per = opts["episodes_per_unit"]
-        n = keys.shape[0]
-        if n < per:  # pad: every chunk of a sweep has one shape, one compilation
-            keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], per - n, 0)])
-            poses = jnp.concatenate([poses, jnp.repeat(poses[-1:], per - n, 0)])
-        ep = run_episodes(keys, engine, model, sc, poses)
-        data = {f: np.asarray(getattr(ep, f))[:n] for f in ("n_attempts", "stable", "truly_stable",
-                                                            "final_pose_error", "collapsed", "made",
-                                                            "true_outcome")}
-    else:
-        eps = [find_stable_grasp(keys[i], engine, model, sc, poses[i], keep_beliefs=False)
-               for i in range(keys.shape[0])]
-        data = {f: np.stack([np.asarray(getattr(e, f)) for e in eps])
-                for f in ("n_attempts", "stable", "truly_stable", "final_pose_error", "collapsed",
-                          "made", "true_outcome")}
-    collapsed = np.any(np.asarray(data["collapsed"], bool) & np.asarray(data["made"], bool), -1)
-    first = np.asarray(data["true_outcome"], bool).reshape(len(collapsed), -1)[:, 0]
-    err = np.asarray(data["final_pose_error"], float)
-    from probgrasp.models.grasp_model import POSE_SITES
-
-    for i in range(len(collapsed)):
-        e = start + i
-        for f, v in (("n_attempts", data["n_attempts"][i]), ("stable", data["stable"][i]),
-                     ("truly_stable", data["truly_stable"][i]), ("collapsed", collapsed[i]),
-                     ("first_true_outcome", first[i])):
-            rec(seed=seed, attempt=0, metric=f, value=float(v), episode=e)
-        for k, s in enumerate(POSE_SITES[: err.shape[-1]]):
-            rec(seed=seed, attempt=0, metric="final_pose_error", value=float(err[i, k]), site=s,
-                episode=e)
+    keys, poses = episode_inputs(model, sc, opts["episodes"], opts["true_pose"], seed)
+    # every chunk of a sweep has one shape: one compilation
+    data = run_episode_chunk(engine, model, sc, keys[start:stop], poses[start:stop],
+                             pad_to=opts["episodes_per_unit"])
+    for r in episode_rows(data, start):
+        rec(seed=seed, attempt=0, **r)
 
 
-def _sbc_parts(unit_or_options, engine_name, scenario_toml, seed):
+def _sbc_parts(options, engine_name, scenario_toml, seed):
     """The engine, model, scenario (seed set), grasps, ``(how, simulator)`` of a calibrate unit."""
     from probgrasp.inference.studies.calibration import DEFAULT_GRASPS, sbc_settings
 
     sc, model, engine = _built(scenario_toml, engine_name)
-    opts = dict(unit_or_options)
+    opts = dict(options)
     grasps = DEFAULT_GRASPS["one" if opts["attempts"] == 1 else "two"]
     how, simulator = sbc_settings(engine, model)
     return engine, model, sc.replace(seed=seed), grasps, how, simulator, opts
@@ -565,85 +458,35 @@ def _calibrate(unit: Unit, seed: int, rec) -> None:
     seed``: the same keys, ``split(key(seed), replications)``), one row per replication and
     value; :func:`summarise_calibration` merges the units into the run's SBC result."""
     import jax
-    import numpy as np
 
-    from probgrasp.inference.studies.calibration import sbc_replications
+    from probgrasp.inference.studies.calibration import replication_rows, sbc_replications
+    from probgrasp.models.grasp_model import latent_sites
 
     engine, model, sc, grasps, how, simulator, opts = _sbc_parts(unit.options, unit.engine,
                                                                 unit.scenario_toml, seed)
     start, stop = unit.episodes
     keys = jax.random.split(jax.random.key(sc.seed), opts["replications"])[start:stop]
-    ranks, collapsed, ess, chain_mass = sbc_replications(engine, model, sc, keys, grasps, opts["draws"],
-                                                         how, simulator)
-    from probgrasp.models.grasp_model import latent_sites
-
-    sites = latent_sites(model, sc)
-    chain_mass = np.asarray(chain_mass, float).reshape(len(ranks), -1)
-    for i in range(len(ranks)):
-        for k, site in enumerate(sites):
-            rec(seed=seed, attempt=0, metric="rank", value=float(ranks[i][k]), site=site, episode=start + i)
-        rec(seed=seed, attempt=0, metric="collapsed", value=float(collapsed[i]), episode=start + i)
-        rec(seed=seed, attempt=0, metric="ess", value=float(ess[i]), episode=start + i)
-        for c, m in enumerate(chain_mass[i]):
-            rec(seed=seed, attempt=0, metric="chain_mass", value=float(m), site=f"chain{c}",
-                episode=start + i)
-
-
-def summarise_calibration(rows, options, engine_name, scenario_toml, seed, wall_s):
-    """The units' per-replication rows of one (point, engine, seed), merged in replication
-    order, tested as :func:`run_sbc` tests them: ``(SBC result dict, tidy records)``."""
-    import jax
-    import numpy as np
-
-    from probgrasp.inference.studies.calibration import sbc_result
-
-    engine, model, sc, grasps, how, simulator, opts = _sbc_parts(options, engine_name, scenario_toml,
-                                                                seed)
-    by = {}
-    for r in rows:
-        site = r["site"] if isinstance(r["site"], str) else None
-        by.setdefault((r["metric"], site), {})[int(r["episode"])] = r["value"]
-    from probgrasp.models.grasp_model import latent_sites
-
-    sites = latent_sites(model, sc)
-    order = sorted(by[("collapsed", None)])
-    ranks = np.stack([[by[("rank", s)][i] for s in sites] for i in order]).astype(int)
-    chains = sorted((k[1] for k in by if k[0] == "chain_mass"), key=lambda c: int(c[5:]))
-    chain_mass = np.asarray([[by[("chain_mass", c)][i] for c in chains] for i in order], float)
-    out = (ranks, np.asarray([by[("collapsed", None)][i] for i in order], bool),
-           np.asarray([by[("ess", None)][i] for i in order], float), chain_mass)
-    rng_key = jax.random.key(sc.seed)
-    res = sbc_result(engine_name, engine, model, sc, grasps, out, num_draws=opts["draws"],
-                     simulator=simulator, how=how, seed=int(jax.random.randint(rng_key, (), 0, 2**31 - 1)),
-                     wall=wall_s)
-    recs = []
-    for s in res.sites:
-        recs += [{"metric": "p_value", "site": s, "value": res.p_values[s]},
-                 {"metric": "p_adjusted", "site": s, "value": res.p_adjusted[s]},
-                 {"metric": "chi2_p", "site": s, "value": res.chi2_p[s]},
-                 {"metric": "miscalibrated", "site": s, "value": float(res.verdicts[s] == "MISCALIBRATED")}]
-    recs += [{"metric": "power", "site": None, "value": res.power},
-             {"metric": "mean_ess", "site": None, "value": res.mean_ess},
-             {"metric": "collapsed", "site": None, "value": float(res.collapsed)}]
-    if res.mode_disagreement_share is not None:
-        recs.append({"metric": "mode_disagreement_share", "site": None, "value": res.mode_disagreement_share})
-    return {"seed": seed, "verdict": res.verdict, "verdicts": res.verdicts, "sbc": res.to_dict()}, recs
+    out = sbc_replications(engine, model, sc, keys, grasps, opts["draws"], how, simulator)
+    for r in replication_rows(out, latent_sites(model, sc), start):
+        rec(seed=seed, attempt=0, **r)
 
 
 def run_unit(unit: Unit) -> dict:
     """Compute one unit here; returns ``{"records": [...], "compile_s", "run_s", "wall_s",
-    "cache_hits", "host", "pid", "extra"}`` (records: :data:`RESULT_COLUMNS` plus ``episode``;
-    closed-loop records are per episode).  A debugging delay ``PROBGRASP_SWEEP_UNIT_DELAY_S``
-    (seconds) is slept first, so tests can stop a worker while it holds a unit."""
+    "cache_hits", "host", "pid"}`` (records: :data:`RESULT_COLUMNS` plus ``episode``;
+    closed-loop records are per episode, calibrate records per replication).  A debugging delay
+    ``PROBGRASP_SWEEP_UNIT_DELAY_S`` (seconds) is slept first, so tests can stop a worker while
+    it holds a unit."""
     import socket
+
+    from probgrasp.inference.studies.common import compile_clock
 
     delay = float(os.environ.get("PROBGRASP_SWEEP_UNIT_DELAY_S", "0") or 0)
     if delay > 0:
         time.sleep(delay)
-    clock = _clock()
+    clock = compile_clock()
     c0, h0, t0 = clock.seconds, clock.cache_hits, time.perf_counter()
     records: list[dict] = []
-    extra = []
 
     def rec(*, seed, attempt, metric, value, site=None, episode=None):
         records.append({"engine": unit.engine, "seed": int(seed), "attempt": int(attempt),
@@ -662,47 +505,80 @@ def run_unit(unit: Unit) -> dict:
     wall = time.perf_counter() - t0
     compile_s = min(clock.seconds - c0, wall)
     return {"records": records, "compile_s": compile_s, "run_s": wall - compile_s, "wall_s": wall,
-            "cache_hits": clock.cache_hits - h0, "host": socket.gethostname(), "pid": os.getpid(),
-            "extra": extra}
+            "cache_hits": clock.cache_hits - h0, "host": socket.gethostname(), "pid": os.getpid()}
 
 
 # --- merging ---------------------------------------------------------------------------------
 
 
-def summarise_closed_loop(episode_rows, scenario) -> tuple[dict, list[dict]]:
-    """Per-episode rows of one (point, engine, seed), merged in episode order, summarised as
-    :func:`~probgrasp.inference.studies.scale_study.closed_loop_study` summarises its episodes.
+def axis_value(v):
+    """An axis value as the results table stores it (a list as its JSON text)."""
+    return json.dumps(list(v)) if isinstance(v, tuple) else v
 
-    Returns ``(summary dict, records)``: the summary (``study_table`` row material) and tidy
-    records ``{"metric", "site", "value"}``.
+
+def summarise_calibration(rows, options, engine_name, scenario_toml, seed, wall_s):
+    """The units' per-replication rows of one (point, engine, seed), merged in replication
+    order, tested as :func:`run_sbc` tests them: ``(SBC result dict, tidy records)``."""
+    import jax
+
+    from probgrasp.inference.studies.calibration import (
+        merge_replication_rows,
+        result_records,
+        sbc_result,
+    )
+    from probgrasp.models.grasp_model import latent_sites
+
+    engine, model, sc, grasps, how, simulator, opts = _sbc_parts(options, engine_name, scenario_toml,
+                                                                seed)
+    out = merge_replication_rows(rows, latent_sites(model, sc))
+    rng_key = jax.random.key(sc.seed)
+    res = sbc_result(engine_name, engine, model, sc, grasps, out, num_draws=opts["draws"],
+                     simulator=simulator, how=how, seed=int(jax.random.randint(rng_key, (), 0, 2**31 - 1)),
+                     wall=wall_s)
+    return ({"seed": seed, "verdict": res.verdict, "verdicts": res.verdicts, "sbc": res.to_dict()},
+            result_records(res))
+
+
+def merge_units(sweep: Sweep, units, raw, unit_walls: dict) -> tuple:
+    """The results table and the task results of a finished sweep.
+
+    ``raw`` is every unit's records as one ``pandas.DataFrame`` with one column per axis
+    (:func:`axis_value`); ``unit_walls`` maps a unit id to its wall time.  ``offline`` records
+    are the table as they are; ``closed-loop`` episodes and ``calibrate`` replications are
+    merged per (point, engine, seed) by their study
+    (:func:`~probgrasp.inference.studies.scale_study.summarise_episode_rows`,
+    :func:`summarise_calibration`) into one summary each (the task results) and its tidy records.
+    Returns ``(table with columns axes + RESULT_COLUMNS, task results)``.
     """
-    import numpy as np
+    import pandas as pd
 
-    from probgrasp.inference.studies.scale_study import summarise_episodes
-    from probgrasp.models.grasp_model import POSE_SITES
+    from probgrasp.inference.studies.scale_study import summarise_episode_rows
+    from probgrasp.models.scenario import Scenario
 
-    by = {}
-    for r in episode_rows:
-        site = r["site"] if isinstance(r["site"], str) else None  # None comes back from Parquet as NaN
-        by.setdefault((r["metric"], site), {})[int(r["episode"])] = r["value"]
-    order = sorted(by[("n_attempts", None)])
-    col = {k: np.asarray([v[e] for e in order]) for k, v in by.items()}
-    err = np.stack([col[("final_pose_error", s)] for s in POSE_SITES if ("final_pose_error", s) in col], -1)
-    data = {"n_attempts": col[("n_attempts", None)].astype(int),
-            "stable": col[("stable", None)].astype(bool),
-            "truly_stable": col[("truly_stable", None)].astype(bool),
-            "final_pose_error": err,
-            "collapsed": col[("collapsed", None)].astype(bool)[:, None],
-            "made": np.ones((len(order), 1), bool),
-            "true_outcome": col[("first_true_outcome", None)].astype(bool)[:, None]}
-    s = summarise_episodes(data, scenario)
-    out = []
-    for k, v in s.items():
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            out.append({"metric": k, "site": None, "value": float(v)})
-    for k, n in s["attempts_histogram"].items():
-        out.append({"metric": f"stopped_after_{k}", "site": None, "value": float(n)})
-    for name in ("final_error_mean", "final_error_sd", "final_error_abs_mean"):
-        for site, v in zip(POSE_SITES, s[name], strict=False):
-            out.append({"metric": name, "site": site, "value": float(v)})
-    return s, out
+    axes = list(sweep.axis_names)
+    if sweep.task == "offline":
+        return raw[axes + list(RESULT_COLUMNS)], []
+    rows, results = [], []
+    by_point, walls = {}, {}
+    for u in units:
+        by_point.setdefault((u.point, u.engine), u)
+        walls[(u.point, u.engine)] = walls.get((u.point, u.engine), 0.0) + unit_walls[u.id]
+    for (point, engine), u in by_point.items():
+        where = [list(p) for p in point]
+        sc = Scenario.from_toml(u.scenario_toml)
+        for seed in sweep.seeds:
+            sel = raw[(raw["engine"] == engine) & (raw["seed"] == seed)]
+            for a, v in point:
+                sel = sel[sel[a] == axis_value(v)]
+            if sweep.task == "closed-loop":
+                result, recs = summarise_episode_rows(sel.to_dict("records"), sc)
+                result.update({"engine": engine, "scenario": sc.name,
+                               "true_pose": sweep.option("true_pose"), "seed": seed, "point": where})
+            else:
+                result, recs = summarise_calibration(sel.to_dict("records"), u.options, engine,
+                                                     u.scenario_toml, seed, walls[(point, engine)])
+                result = {**result, "engine": engine, "point": where}
+            results.append(result)
+            rows += [{**{a: axis_value(v) for a, v in point}, "engine": engine, "seed": seed,
+                      "attempt": 0, **r} for r in recs]
+    return pd.DataFrame.from_records(rows, columns=axes + list(RESULT_COLUMNS)), results
