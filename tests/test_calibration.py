@@ -28,7 +28,6 @@ from probgrasp.inference.studies.calibration import (
     ranks_of_truth,
     run_sbc,
     sbc_power,
-    sbc_records,
     simulate_dataset,
 )
 from probgrasp.inference.studies.calibration.uniformity import _search_min_replications
@@ -281,9 +280,7 @@ def test_result_round_trips_through_json_and_plots(sbc_small, tmp_path):
     np.testing.assert_array_equal(back.chain_mode_mass, sbc_small.chain_mode_mass)
     assert back.power == sbc_small.power and back.mode_disagreement_share == 0.0
     assert sum(d["histograms"]["y0"]["counts"]) == 10
-    recs = sbc_records(back)
-    assert [r["site"] for r in recs] == ["x0", "y0", "theta0"]
-    assert {r["verdict"] for r in recs} == {"inconclusive"} and recs[0]["multiple_testing"] == "holm"
+    assert set(back.verdicts.values()) == {"inconclusive"} and back.multiple_testing == "holm"
     path = plot_sbc(d, tmp_path / "sbc.png")
     assert path.stat().st_size > 10_000
 

@@ -1,4 +1,5 @@
-"""What the studies share: resolving an engine argument, and the clock of JAX compilation time.
+"""What the studies share: resolving an engine argument, i.i.d. draws from a weighted belief, and
+the clock of JAX compilation time.
 
 A study's wall time is split into ``compile_s`` (JAX tracing, lowering and XLA compilation or
 persistent-cache loads, read from JAX's monitoring events by :func:`compile_clock`) and
@@ -9,7 +10,10 @@ from __future__ import annotations
 
 import functools
 
-__all__ = ["resolve_engine", "CompileClock", "compile_clock"]
+import jax
+import jax.numpy as jnp
+
+__all__ = ["resolve_engine", "iid_draws", "CompileClock", "compile_clock"]
 
 
 def resolve_engine(spec, model, scenario):
@@ -23,6 +27,18 @@ def resolve_engine(spec, model, scenario):
     if callable(spec):
         return spec(model, scenario)
     raise ValueError(f"engine: expected a name, an Engine or a factory, got {spec!r}")
+
+
+def iid_draws(rng_key, belief, n: int) -> dict:
+    """``(C, n)`` equally weighted draws per chain: i.i.d. multinomial draws of each row.
+
+    Not systematic resampling: its indices are sorted, so the draws would follow the particles'
+    storage order (copies side by side) and R-hat / bulk ESS would read that order as
+    autocorrelation -- the same reason the DataTree conversion draws i.i.d.
+    """
+    keys = jax.random.split(rng_key, belief.log_weights.shape[0])
+    idx = jax.vmap(lambda k, lw: jax.random.categorical(k, lw, shape=(n,)))(keys, belief.log_weights)
+    return {s: jnp.take_along_axis(v, idx, 1) for s, v in belief.particles.items()}
 
 
 class CompileClock:

@@ -36,7 +36,7 @@ import numpy as np
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
 from probgrasp.inference.contract import INFO_FIELDS, sample_stats
 from probgrasp.inference.engines import make_engine
-from probgrasp.inference.studies.common import compile_clock
+from probgrasp.inference.studies.common import compile_clock, iid_draws
 from probgrasp.models.grasp_model import latent_sites
 from probgrasp.models.observations import Observations
 from probgrasp.models.registry import get_model
@@ -99,19 +99,6 @@ def energy_distance(x, y):
     return float(2 * mean_dist(x, y) - mean_dist(x, x) - mean_dist(y, y))
 
 
-def _equal_weight_draws(rng_key, belief: Belief, n: int):
-    """``(C, n)`` equally weighted draws per chain: i.i.d. multinomial draws of each row.
-
-    Not systematic resampling: its indices are sorted, so the draws would follow the particles'
-    storage order (copies side by side) and R-hat / bulk ESS would read that order as
-    autocorrelation -- the same reason the DataTree conversion draws i.i.d.
-    """
-    c, _ = belief.shape
-    keys = jax.random.split(rng_key, c)
-    idx = jax.vmap(lambda k, lw: jax.random.categorical(k, lw, shape=(n,)))(keys, belief.log_weights)
-    return {s: jnp.take_along_axis(v, idx, 1) for s, v in belief.particles.items()}
-
-
 def _stack_beliefs(beliefs: list[Belief]) -> Belief:
     return Belief(
         particles={k: jnp.concatenate([b.particles[k] for b in beliefs]) for k in beliefs[0].particles},
@@ -147,7 +134,7 @@ def _belief_metrics(rng_key, belief: Belief, sites, ref, ref_draws, has_evidence
         out.append(("chain_mass_theta0_positive_min", float(per_chain.min()), None))
         out.append(("chain_mass_theta0_positive_max", float(per_chain.max()), None))
     c, d = belief.shape
-    draws = _equal_weight_draws(rng_key, belief, min(d, 1000))
+    draws = iid_draws(rng_key, belief, min(d, 1000))
     if c > 1:
         for s in sites:
             x = np.asarray(draws[s], np.float64)
@@ -160,7 +147,7 @@ def _belief_metrics(rng_key, belief: Belief, sites, ref, ref_draws, has_evidence
     if ref_draws is not None:
         scale = np.asarray([ref.sd[s] for s in sites])
         m = ENERGY_DRAWS
-        pooled = _equal_weight_draws(jax.random.fold_in(rng_key, 1), _pool(belief), m)
+        pooled = iid_draws(jax.random.fold_in(rng_key, 1), _pool(belief), m)
         x = np.stack([np.asarray(pooled[s][0]) for s in sites], -1) / scale
         y = np.stack([np.asarray(ref_draws[s][:m]) for s in sites], -1) / scale
         out.append(("energy_distance", energy_distance(x, y), None))

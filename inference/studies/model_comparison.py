@@ -52,6 +52,8 @@ from numpyro import handlers
 
 from probgrasp.inference.belief import Belief
 from probgrasp.inference.engines import make_engine
+from probgrasp.inference.studies.common import iid_draws
+from probgrasp.inference.studies.comparison import replicated
 from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites, log_likelihood_fn
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
@@ -144,9 +146,7 @@ def _jitted(engine_name: str, model: GraspModel, scenario: Scenario, overrides: 
     """The engine and its ``init``/``update`` vmapped over replicate keys and jitted (cached, so
     repeated fits of one model and scenario reuse the compilation)."""
     engine = make_engine(engine_name, model, scenario, **dict(overrides))
-    init = jax.jit(jax.vmap(engine.init))
-    update = jax.jit(jax.vmap(engine.update, in_axes=(0, 0, None)))
-    return engine, init, update
+    return (engine, *replicated(engine))
 
 
 def _pointwise_fn(model: GraspModel, scenario: Scenario):
@@ -160,13 +160,6 @@ def _pointwise_fn(model: GraspModel, scenario: Scenario):
 
 
 _pointwise = functools.lru_cache(maxsize=32)(_pointwise_fn)
-
-
-def _iid_draws(rng_key, belief: Belief, n: int) -> dict:
-    """``(C, n)`` i.i.d. multinomial draws from each chain's weighted particles."""
-    keys = jax.random.split(rng_key, belief.log_weights.shape[0])
-    idx = jax.vmap(lambda k, lw: jax.random.categorical(k, lw, shape=(n,)))(keys, belief.log_weights)
-    return {s: jnp.take_along_axis(v, idx, 1) for s, v in belief.particles.items()}
 
 
 def check_engine(engine) -> None:
@@ -228,7 +221,7 @@ def fit_model(model: GraspModel, scenario: Scenario, obs: Observations, engine_n
         log_evidence=jnp.concatenate([jnp.reshape(b.log_evidence, (-1,)) for b in rows]),
         collapsed=jnp.concatenate([jnp.reshape(b.collapsed, (-1,)) for b in rows]),
     )
-    post = _iid_draws(jax.random.fold_in(rng_key, 10_007), belief, draws)
+    post = iid_draws(jax.random.fold_in(rng_key, 10_007), belief, draws)
     c = belief.log_weights.shape[0]
     flat = {s: jnp.reshape(v, (-1,)) for s, v in post.items()}
     ll = _pointwise(model, scenario)(flat, obs)  # (C * D, capacity)

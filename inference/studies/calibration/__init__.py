@@ -72,7 +72,6 @@ from probgrasp.inference.studies.calibration.result import (
     MODE_SITE,
     MODE_SPREAD_MAX,
     SBCResult,
-    sbc_records,
 )
 from probgrasp.inference.studies.calibration.runs import (
     DEFAULT_GRASPS,
@@ -114,7 +113,6 @@ __all__ = [
     "ranks_of_truth",
     "ecdf_uniformity_test",
     "rank_histogram",
-    "sbc_records",
     "holm_adjust",
     "sbc_power",
     "min_replications",

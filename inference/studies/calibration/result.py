@@ -15,7 +15,7 @@ from probgrasp.inference.studies.calibration.uniformity import (
     rank_histogram,
 )
 
-__all__ = ["SBCResult", "sbc_records", "MODE_SITE", "MODE_SPREAD_MAX", "MODE_DISAGREEMENT_SHARE_MAX"]
+__all__ = ["SBCResult", "MODE_SITE", "MODE_SPREAD_MAX", "MODE_DISAGREEMENT_SHARE_MAX"]
 
 #: Per-chain mode masses: spread above which a replication's chains disagree, and the share of
 #: disagreeing replications above which the run is flagged.
@@ -203,21 +203,3 @@ class SBCResult:
             chain_mode_mass=None if cmm is None else np.asarray(cmm, float).reshape(r, -1),
             mode_disagreement_share=data["mode_disagreement_share"],
         )
-
-
-def sbc_records(result: SBCResult) -> list[dict]:
-    """One flat record per coordinate (for tables and ``comparison.json``-style listings)."""
-    return [
-        {
-            "scenario": result.scenario, "engine": result.engine, "attempts": len(result.grasps),
-            "site": s, "replications": result.replications, "num_draws": result.num_draws,
-            "p_value": float(result.p_values[s]), "p_adjusted": float(result.p_adjusted[s]),
-            "chi2_p": float(result.chi2_p[s]), "chi2_p_adjusted": float(result.chi2_p_adjusted[s]),
-            "multiple_testing": result.multiple_testing, "verdict": result.verdicts[s],
-            "passed": bool(result.passed[s]), "alpha": result.alpha, "collapsed": result.collapsed,
-            "min_replications": result.min_replications,
-            "mode_disagreement_share": result.mode_disagreement_share,
-        }
-        for s in result.sites
-    ]
-
