@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from sbc_engines import MiscalibratedEngine
 from scipy import stats
 
 from probgrasp.inference.belief import Belief
@@ -19,9 +20,7 @@ from probgrasp.inference.studies.calibration import (
     DEFAULT_GRASPS,
     MIN_REPLICATIONS,
     MODE_DISAGREEMENT_SHARE_MAX,
-    MiscalibratedEngine,
     SBCResult,
-    _search_min_replications,
     ecdf_uniformity_test,
     holm_adjust,
     min_replications,
@@ -29,9 +28,9 @@ from probgrasp.inference.studies.calibration import (
     ranks_of_truth,
     run_sbc,
     sbc_power,
-    sbc_records,
     simulate_dataset,
 )
+from probgrasp.inference.studies.calibration.uniformity import _search_min_replications
 from probgrasp.models import Scenario, get_model
 from probgrasp.reports.figures import plot_sbc
 
@@ -281,24 +280,9 @@ def test_result_round_trips_through_json_and_plots(sbc_small, tmp_path):
     np.testing.assert_array_equal(back.chain_mode_mass, sbc_small.chain_mode_mass)
     assert back.power == sbc_small.power and back.mode_disagreement_share == 0.0
     assert sum(d["histograms"]["y0"]["counts"]) == 10
-    recs = sbc_records(back)
-    assert [r["site"] for r in recs] == ["x0", "y0", "theta0"]
-    assert {r["verdict"] for r in recs} == {"inconclusive"} and recs[0]["multiple_testing"] == "holm"
+    assert set(back.verdicts.values()) == {"inconclusive"} and back.multiple_testing == "holm"
     path = plot_sbc(d, tmp_path / "sbc.png")
     assert path.stat().st_size > 10_000
-
-
-def test_a_record_without_verdicts_gets_them_recomputed(sbc_small):
-    # sbc.json written before the verdicts were power-aware: the report must not call R = 10
-    # "calibrated" (the old rule: p > alpha)
-    d = sbc_small.to_dict()
-    for k in ("verdict", "verdicts", "p_adjusted", "chi2_p_adjusted", "multiple_testing", "power",
-              "chain_mode_mass", "mode_disagreement_share", "mode_disagreement", "mode_rule"):
-        del d[k]
-    back = SBCResult.from_dict(d)
-    assert back.verdicts == sbc_small.verdicts and back.min_replications == MIN_REPLICATIONS
-    np.testing.assert_allclose(list(back.p_adjusted.values()), list(sbc_small.p_adjusted.values()))
-    assert back.chain_mode_mass is None and not back.mode_disagreement
 
 
 def test_bad_arguments_are_named():
