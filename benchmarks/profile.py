@@ -187,6 +187,7 @@ def profile_smc():
 
 def profile_demo():
     import probgrasp.reports.figures as figures
+    from probgrasp.report import run_figures
 
     env = dict(os.environ)
     cache = tempfile.mkdtemp(prefix="probgrasp-profile-cache-")
@@ -226,10 +227,10 @@ def profile_demo():
                  "arviz_pair", "arviz_energy", "save_figure", "load_datatree"):
         if hasattr(figures, name):
             timed(name)
-    figures.generate_run_figures(out, force=True)  # warm-up: compiles, fills font caches
+    run_figures(out, force=True)  # warm-up: compiles, fills font caches
     times.clear()
     t = time.perf_counter()
-    figures.generate_run_figures(out, force=True)
+    run_figures(out, force=True)
     total = time.perf_counter() - t
     print("  figures in-process (second call):")
     _row("all figures", total * 1e3, total * 1e3)

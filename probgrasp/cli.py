@@ -265,8 +265,7 @@ def demo(
     check_writable(out)
     _check_memory(sc, [(name, fitted[name], {})])
     from probgrasp.demo import run_demo
-    from probgrasp.reports.figures import generate_run_figures
-    from probgrasp.reports.html import build_report
+    from probgrasp.report import build_report, run_figures
 
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
@@ -276,7 +275,7 @@ def demo(
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        generate_run_figures(stage, engine=name)
+        run_figures(stage, engine=name)
         timings["figures_s"] = time.perf_counter() - t0
         write_json(stage / "timings.json", timings)  # the report shows the phases before it
         bar.update(task, advance=1, description="report")
@@ -398,13 +397,13 @@ def calibrate(
                          grasps=DEFAULT_GRASPS["one" if attempts == 1 else "two"],
                          rng_key=jax.random.key(sc.seed), progress=progress)
         (stage / "scenario.toml").write_text(sc.to_toml())
+        from probgrasp.report import build_report
         from probgrasp.reports.datatree import package_versions
-        from probgrasp.reports.html import build_sbc_report
 
         write_json(stage / "sbc.json", {**result.to_dict(), "versions": package_versions()})
         (stage / "figures").mkdir()
         plot_sbc(result, stage / "figures" / "sbc.png")
-        build_sbc_report(stage)
+        build_report(stage)
     from rich.console import Console
     from rich.table import Table
 
@@ -506,11 +505,11 @@ def report(
     load_recorded_plugins(run_dir, replacements=bool(plugin),
                           warn=lambda msg: typer.echo(f"warning: {msg}", err=True))
     if (run_dir / "session.json").is_file():  # a grasp session: its views from the committed steps
-        from probgrasp.inference.session import GraspSession, session_lock
+        from probgrasp.session import GraspSession, session_lock
 
         with session_lock(run_dir):
             GraspSession.load(run_dir).refresh_views()
-    from probgrasp.reports.html import build_report
+    from probgrasp.report import build_report
 
     html, md = build_report(run_dir)
     typer.echo(f"wrote {html} and {md}")
@@ -560,14 +559,7 @@ def _known_errors():
     from probgrasp.plugins import PluginError
     from probgrasp.rundir import RunDirError
 
-    errs = [CLIError, ScenarioError, MeasurementError, RunDirError, PluginError, SessionError]
-    try:
-        from probgrasp.reports.html import RunDirError as ReportRunDirError
-
-        errs.append(ReportRunDirError)
-    except ImportError:  # pragma: no cover
-        pass
-    return tuple(errs)
+    return (CLIError, ScenarioError, MeasurementError, RunDirError, PluginError, SessionError)
 
 
 def main(argv=None) -> int:

@@ -108,12 +108,8 @@ def compare_models_cmd(
     from probgrasp.inference.studies.comparison import DEFAULT_OFFLINE_GRASPS
     from probgrasp.inference.studies.model_comparison import compare_models, simulate_observations
     from probgrasp.models import write_observations
-    from probgrasp.reports.model_comparison import (
-        build_model_comparison_report,
-        comparison_json,
-        plot_model_compare,
-        plot_model_evidence,
-    )
+    from probgrasp.report import build_report
+    from probgrasp.reports.model_comparison import comparison_json, plot_model_compare, plot_model_evidence
 
     if observations is not None:
         obs = recording.observations()
@@ -152,7 +148,7 @@ def compare_models_cmd(
         plot_model_evidence(doc, stage / "figures" / "model_evidence.png")
         if result.compare_table is not None:
             plot_model_compare(result.compare_table, stage / "figures" / "model_compare.png")
-        build_model_comparison_report(stage)
+        build_report(stage)
         bar.update(task, completed=len(model_objs) + 1)
     _print_table(doc)
     typer.echo(f"run directory: {out}  (model_comparison.json, report: {out / 'report.html'})")

@@ -1,7 +1,7 @@
 """``probgrasp infer`` (a recorded sequence) and ``probgrasp session ...`` (a robot, step by step).
 
 Both take measurements from outside the package, so nothing they write claims to know the true
-pose or the true stability.  See :mod:`probgrasp.inference.session` for the session directory
+pose or the true stability.  See :mod:`probgrasp.session` for the session directory
 and its crash and concurrency guarantees.
 """
 
@@ -90,10 +90,11 @@ def infer(
     n = len(recording)
     _check_memory(sc, [(name, fitted[name], {"planning": False, "beliefs": n + 1})])
     from probgrasp.inference.session import infer_recording
-    from probgrasp.models import get_model, write_observations
-    from probgrasp.reports.figures import generate_run_figures
-    from probgrasp.reports.html import build_report
+    from probgrasp.models import get_model, latent_sites, write_observations
+    from probgrasp.report import build_report, run_figures
+    from probgrasp.reports.datatree import recorded_datatrees
     from probgrasp.reports.io import save_datatree
+    from probgrasp.summary import recorded_summary
 
     model = get_model(sc.model)
     with _progress() as bar, staged_run_dir(out, force=force) as stage:
@@ -110,14 +111,15 @@ def infer(
         t0 = time.perf_counter()
         bdir = stage / "beliefs" / name
         bdir.mkdir(parents=True)
-        for t, dt in enumerate(run.datatrees()):
+        for t, dt in enumerate(recorded_datatrees(run)):
             save_datatree(dt, bdir / f"attempt-{t}.nc")
-        summary = run.summary(source="file", versions=_versions(), observations_file=observations)
+        summary = recorded_summary("infer", run.engine, sc, run.seed, latent_sites(model, sc), run.attempts,
+                                   versions=_versions(), observations_file=observations)
         write_json(stage / "summary.json", summary)
         timings["save_s"] = time.perf_counter() - t0
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        generate_run_figures(stage, engine=name)
+        run_figures(stage, engine=name)
         timings["figures_s"] = time.perf_counter() - t0
         write_json(stage / "timings.json", timings)
         bar.update(task, advance=1, description="report")
@@ -170,7 +172,7 @@ def _grasp(text):
 
 
 def _existing_session(directory: Path) -> None:
-    from probgrasp.inference.session import read_session
+    from probgrasp.session import read_session
 
     read_session(directory)  # SessionError: one line naming what is wrong
 
@@ -199,7 +201,7 @@ def session_new(
     from probgrasp.rundir import check_writable
 
     check_writable(directory)
-    from probgrasp.inference.session import GraspSession
+    from probgrasp.session import GraspSession
 
     s = GraspSession.create(directory, sc, fitted[name], seed=sc.seed, plugins=plugins, force=force)
     _echo_json({"session": str(directory), "scenario": sc.name, "model": sc.model, "engine": name,
@@ -213,7 +215,7 @@ def session_plan(directory: Path = typer.Argument(help="a session directory", me
     or the attempt cap is reached -- then grasp is the one to lift at)."""
     _setup_jax()
     _existing_session(directory)
-    from probgrasp.inference.session import GraspSession, session_lock
+    from probgrasp.session import GraspSession, session_lock
 
     with session_lock(directory):
         _load_session_plugins(directory)
@@ -241,7 +243,7 @@ def session_observe(
     s_obs = _flag(stable, "--stable")
     g = _grasp(grasp)
     _existing_session(directory)
-    from probgrasp.inference.session import GraspSession, session_lock
+    from probgrasp.session import GraspSession, session_lock
 
     with session_lock(directory):
         _load_session_plugins(directory)
@@ -258,7 +260,7 @@ def session_show(directory: Path = typer.Argument(help="a session directory", me
     """Print the session's history, current belief and status as JSON."""
     _setup_jax()
     _existing_session(directory)
-    from probgrasp.inference.session import GraspSession
+    from probgrasp.session import GraspSession
 
     _load_session_plugins(directory)
     _echo_json(GraspSession.load(directory).show(), indent=1)

@@ -15,15 +15,17 @@ import jax
 import numpy as np
 
 from probgrasp.models import Scenario, get_model, latent_sites
-from probgrasp.rundir import RunDirError, read_json, write_json
+from probgrasp.rundir import RunDir, RunDirError, read_json
+from probgrasp.summary import build_summary
 
 __all__ = ["run_compare", "comparison_table"]
 
-def _prepare(out: Path, scenario: Scenario, *, force: bool, resume: bool) -> None:
+def _prepare(run: RunDir, scenario: Scenario, *, force: bool, resume: bool) -> None:
+    out = run.path
     if force and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    saved = out / "scenario.toml"
+    saved = run.scenario_file
     if resume and saved.exists():
         try:
             previous = Scenario.from_toml(saved.read_text())
@@ -32,25 +34,24 @@ def _prepare(out: Path, scenario: Scenario, *, force: bool, resume: bool) -> Non
         if previous != scenario:
             raise RunDirError(f"--resume: the scenario differs from the one saved in {saved}")
     else:
-        (out / "scenario.toml").write_text(scenario.to_toml())
-    (out / "partial").mkdir(exist_ok=True)
+        run.write_text(saved, scenario.to_toml())
+    run.partial_file("offline", "reference").parent.mkdir(exist_ok=True)
 
 
-def _save_beliefs(out, name, scenario, model, beliefs, seed):
+def _save_beliefs(run: RunDir, name, scenario, model, beliefs, seed):
     from probgrasp.inference.engines import make_engine
     from probgrasp.reports.datatree import belief_to_datatree
     from probgrasp.reports.io import save_datatree
 
     engine = make_engine(name, model, scenario)
 
-    bdir = out / "beliefs" / name
-    bdir.mkdir(parents=True, exist_ok=True)
+    run.belief_dir(name).mkdir(parents=True, exist_ok=True)
     for t, (belief, obs, stats) in beliefs.items():
         dt = belief_to_datatree(belief, engine=name, kind=engine.kind, has_evidence=engine.has_evidence,
                                 scenario=scenario, obs=obs, attempt=t,
                                 seed=seed, model=model, sample_stats=stats,
                                 rng_key=jax.random.fold_in(jax.random.key(seed), t))
-        save_datatree(dt, bdir / f"attempt-{t}.nc")
+        save_datatree(dt, run.belief_file(name, t))
 
 
 class _References:
@@ -82,7 +83,7 @@ class _References:
         return self._value
 
 
-def _offline_unit(out, scenario, model, name, replicates, progress, references):
+def _offline_unit(run, scenario, model, name, replicates, progress, references):
     from probgrasp.inference.studies.comparison import compare_offline
 
     beliefs = {}
@@ -93,7 +94,7 @@ def _offline_unit(out, scenario, model, name, replicates, progress, references):
 
     records = compare_offline(scenario, [name], replicates=replicates, seed=scenario.seed,
                               progress=progress, on_belief=on_belief, references=references.get())
-    _save_beliefs(out, name, scenario, model, beliefs, scenario.seed)
+    _save_beliefs(run, name, scenario, model, beliefs, scenario.seed)
     return records
 
 
@@ -137,25 +138,21 @@ def _summary(scenario, model, records, versions) -> dict:
             "p_stable": None, "planned_p_stable": None, "true_outcome": bool(truth[t]), "ess": None,
             "collapsed": False,
         })
-    return {
-        "scenario_name": scenario.name, "model": scenario.model, "engine": "comparison",
-        "mode": "comparison",  # the report reads this field (no stability badges), not the name
-        "seed": scenario.seed, "versions": versions, "true_pose": list(scenario.object.true_pose),
-        "sites": sites, "n_attempts": n, "max_attempts": scenario.loop.max_attempts,
-        "stable": False, "truly_stable": bool(truth[n - 1]) if n else False, "attempts": attempts,
-        "final_belief": {"mean": attempts[-1]["belief_mean"], "sd": attempts[-1]["belief_sd"]} if n else {},
-        "note": "offline comparison: the attempts are the recorded sequence fed to every engine; "
-                "the belief columns are the grid reference posterior",
-    }
+    return build_summary(
+        "compare", scenario, engine="comparison", seed=scenario.seed, sites=sites, attempts=attempts,
+        stable=False, versions=versions, true_pose=list(scenario.object.true_pose),
+        truly_stable=bool(truth[n - 1]) if n else False,
+        note="offline comparison: the attempts are the recorded sequence fed to every engine; "
+             "the belief columns are the grid reference posterior")
 
 
 def comparison_table(records, title=""):
-    """The rich tables of ``reports.html.comparison_tables`` (the report's tables, the same
+    """The rich tables of ``reports.tables.comparison_tables`` (the report's tables, the same
     cells): one row per engine and attempt (offline), then the closed-loop rows."""
     from rich.console import Group
     from rich.table import Table
 
-    from probgrasp.reports.html import comparison_tables
+    from probgrasp.reports.tables import comparison_tables
 
     tables = comparison_tables(records)
     out = []
@@ -174,7 +171,7 @@ def comparison_table(records, title=""):
 
 def comparison_markdown(records) -> str:
     """The same tables as :func:`comparison_table`, as Markdown (``comparison.md``)."""
-    from probgrasp.reports.html import comparison_tables
+    from probgrasp.reports.tables import comparison_tables
 
     lines = []
     for spec in comparison_tables(records).values():
@@ -190,12 +187,11 @@ def comparison_markdown(records) -> str:
 def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicates: int,
                 force: bool, resume: bool, progress=None, versions=None):
     """Run (or resume) the comparison into ``out``; returns the printed table."""
-    from probgrasp.reports.figures import generate_run_figures
-    from probgrasp.reports.html import build_report
+    from probgrasp.report import build_report, run_figures
 
-    out = Path(out)
+    run = RunDir(out)
     model = get_model(scenario.model)
-    _prepare(out, scenario, force=force, resume=resume)
+    _prepare(run, scenario, force=force, resume=resume)
     from probgrasp.inference.engines import make_engine
 
     units = [("offline", "reference")] + [("offline", n) for n in engines]
@@ -206,7 +202,7 @@ def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicate
     references = _References(scenario, model)
     records: list = []
     for mode, name in units:
-        path = out / "partial" / f"{mode}-{name}.json"
+        path = run.partial_file(mode, name)
         if resume and path.exists():
             records += read_json(path)
             continue
@@ -214,16 +210,14 @@ def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicate
             references.get()
             recs = references.records
         elif mode == "offline":
-            recs = _offline_unit(out, scenario, model, name, replicates, progress, references)
+            recs = _offline_unit(run, scenario, model, name, replicates, progress, references)
         else:
             recs = _closed_unit(scenario, name, seeds, progress)
-        write_json(path, recs)
+        run.write_json(path, recs)
         records += recs
-    write_json(out / "comparison.json", records)
-    from probgrasp.reports.io import atomic_write_text
-
-    atomic_write_text(out / "comparison.md", comparison_markdown(records))
-    write_json(out / "summary.json", _summary(scenario, model, records, versions or {}))
-    generate_run_figures(out, force=True)
-    build_report(out)
+    run.write_json(run.comparison_file, records)
+    run.write_text(run.comparison_md, comparison_markdown(records))
+    run.write_json(run.summary_file, _summary(scenario, model, records, versions or {}))
+    run_figures(run.path, force=True)
+    build_report(run.path)
     return comparison_table(records, title=f"{scenario.name}: engines vs the grid posterior")

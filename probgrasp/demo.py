@@ -12,7 +12,10 @@ from probgrasp.inference.contract import info_to_json
 from probgrasp.inference.engines import make_engine
 from probgrasp.inference.loop import find_stable_grasp
 from probgrasp.models import get_model, latent_sites
-from probgrasp.rundir import write_json
+from probgrasp.reports.datatree import episode_to_datatrees
+from probgrasp.reports.io import save_datatree
+from probgrasp.rundir import RunDir
+from probgrasp.summary import build_summary
 
 __all__ = ["run_demo", "episode_summary"]
 
@@ -40,28 +43,10 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> di
                 "collapsed": bool(ep.collapsed[t]),
             }
         )
-    last = max(n - 1, 0)
-    return {
-        "scenario_name": scenario.name,
-        "model": scenario.model,
-        "engine": engine_name,
-        "planner": scenario.planner.kind,
-        "stop_rule": scenario.stability.stop,
-        "seed": seed,
-        "versions": versions,
-        "true_pose": list(scenario.object.true_pose),
-        "sites": list(sites),
-        "n_attempts": n,
-        "max_attempts": scenario.loop.max_attempts,
-        "stable": bool(ep.stable),
-        "truly_stable": bool(ep.truly_stable),
-        "final_pose_error": ep.final_pose_error.tolist(),
-        "attempts": attempts,
-        "final_belief": {
-            "mean": dict(zip(sites, map(float, ep.mean[last]), strict=True)),
-            "sd": dict(zip(sites, map(float, ep.sd[last]), strict=True)),
-        },
-    }
+    return build_summary("demo", scenario, engine=engine_name, seed=seed, sites=sites, attempts=attempts,
+                         stable=bool(ep.stable), versions=versions, true_pose=list(scenario.object.true_pose),
+                         truly_stable=bool(ep.truly_stable), planner=scenario.planner.kind,
+                         stop_rule=scenario.stability.stop, final_pose_error=ep.final_pose_error.tolist())
 
 
 def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: dict,
@@ -72,9 +57,6 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     the caller writes ``timings.json`` with the other phases (timings live beside the summary
     so that ``summary.json`` is reproducible bit for bit).
     """
-    from probgrasp.reports.datatree import episode_to_datatrees
-    from probgrasp.reports.io import atomic_write_text, save_datatree
-
     model = get_model(scenario.model)
     sites = latent_sites(model, scenario)
     engine = make_engine(engine_name, model, scenario)
@@ -85,15 +67,15 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     episode = find_stable_grasp(k_episode, engine, model, scenario)
     jax.block_until_ready(episode.p_stable)
     wall = time.perf_counter() - t0
-    atomic_write_text(stage / "scenario.toml", scenario.to_toml())
+    run = RunDir(stage)
+    run.write_text(run.scenario_file, scenario.to_toml())
     summary = episode_summary(episode, scenario, engine_name, seed, sites, versions)
-    bdir = stage / "beliefs" / engine_name
-    bdir.mkdir(parents=True, exist_ok=True)
+    run.belief_dir(engine_name).mkdir(parents=True, exist_ok=True)
     if progress:
         progress("saving beliefs")
     # belief t >= 1 carries the engine's diagnostics of the update that produced it
     for t, dt in enumerate(episode_to_datatrees(episode, engine=engine, scenario=scenario,
                                                 seed=seed, model=model)):
-        save_datatree(dt, bdir / f"attempt-{t}.nc")
-    write_json(stage / "summary.json", summary)
+        save_datatree(dt, run.belief_file(engine_name, t))
+    run.write_json(run.summary_file, summary)
     return {"summary": summary, "episode": episode, "model": model, "episode_s": wall}

@@ -1,4 +1,8 @@
-"""Run directories: created whole or not at all, never overwritten by accident.
+"""Run directories: their layout, their kind, reading and atomic writing (:class:`RunDir`).
+
+:class:`RunDir` is the only code that knows where a file of a run directory lives
+(``docs/run-directory.md``); everything else asks it for paths, or for the loaded contents.
+Run directories are created whole or not at all, never overwritten by accident.
 
 A run is built in a staging directory beside its destination (``OUT.partial-<pid>``) and
 moved into place only when complete, so an interrupted run never leaves a half-written run
@@ -19,12 +23,29 @@ import os
 import shutil
 from pathlib import Path
 
-__all__ = ["RunDirError", "staged_run_dir", "check_destination", "check_writable", "output_errors",
-           "write_json", "read_json"]
+from probgrasp.models import Scenario, ScenarioError
+from probgrasp.reports.io import atomic_write_text, load_datatree
+
+__all__ = ["RunDir", "RunDirError", "KINDS", "staged_run_dir", "check_destination", "check_writable",
+           "output_errors", "write_json", "read_json"]
+
+# what made a run directory: summary.json records it as "kind"; the runs without a summary.json
+# are known by the one record they hold
+KINDS = ("demo", "compare", "infer", "session", "calibrate", "compare-models", "sweep")
+_RECORD_OF_KIND = {"sweep": "sweep.json", "calibrate": "sbc.json", "compare-models": "model_comparison.json"}
+_BELIEF_PREFIX, _BELIEF_SUFFIX = "attempt-", ".nc"
+# what a report needs of the records (the full schema: docs/run-directory.schema.json)
+_SUMMARY_KEYS = ("kind", "scenario_name", "engine", "seed", "n_attempts", "stable", "sites", "attempts")
+_SIMULATED_KEYS = ("truly_stable",)  # demo, compare: the simulated ground truth
+_ATTEMPT_KEYS = ("attempt", "grasp", "distance", "touched")
+SBC_KEYS = ("engine", "scenario", "model", "sites", "grasps", "replications", "num_draws", "ranks",
+            "alpha", "p_values", "passed", "chi2_p", "gamma", "collapsed", "mean_ess")
+_MODEL_RECORD_KEYS = ("model", "log_evidence", "log_bayes_factor", "posterior_probability")
 
 
 class RunDirError(RuntimeError):
-    """A run directory cannot be created, read or replaced; the message says why."""
+    """A run directory cannot be created, read or replaced, or a file in it is missing or
+    corrupt; the message names the file and says why."""
 
 
 def check_destination(out: Path, *, force: bool, resume: bool = False) -> None:
@@ -118,15 +139,266 @@ def staged_run_dir(out: Path, *, force: bool):
 
 def write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file, then rename); NaN/inf are refused, not written."""
-    from probgrasp.reports.io import atomic_write_text
-
     atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 def read_json(path: Path):
+    """The JSON in ``path``; :class:`RunDirError` naming it when missing or corrupt."""
     try:
         return json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise RunDirError(f"{path}: missing") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise RunDirError(f"{path}: unreadable or corrupt ({e})") from None
+
+
+class RunDir:
+    """One run directory: every path in it, its kind, reading and atomic writing.
+
+    The layout (``docs/run-directory.md``)::
+
+        scenario.toml  plugins.json  summary.json  timings.json  observations.csv
+        comparison.json  comparison.md  partial/<mode>-<engine>.json      (compare)
+        sbc.json (calibrate)  model_comparison.json (compare-models)  sweep.json (sweep)
+        beliefs/<engine>/attempt-<t>.nc   the belief after t attempts (t = 0: the prior)
+        figures/*.png  report.html  report.md
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    def __repr__(self) -> str:
+        return f"RunDir({str(self.path)!r})"
+
+    # -- the layout ----------------------------------------------------------------------------
+    @property
+    def scenario_file(self) -> Path:
+        return self.path / "scenario.toml"
+
+    @property
+    def summary_file(self) -> Path:
+        return self.path / "summary.json"
+
+    @property
+    def timings_file(self) -> Path:
+        return self.path / "timings.json"
+
+    @property
+    def comparison_file(self) -> Path:
+        return self.path / "comparison.json"
+
+    @property
+    def comparison_md(self) -> Path:
+        return self.path / "comparison.md"
+
+    @property
+    def observations_file(self) -> Path:
+        return self.path / "observations.csv"
+
+    @property
+    def sbc_file(self) -> Path:
+        return self.path / _RECORD_OF_KIND["calibrate"]
+
+    @property
+    def model_comparison_file(self) -> Path:
+        return self.path / _RECORD_OF_KIND["compare-models"]
+
+    @property
+    def sweep_file(self) -> Path:
+        return self.path / _RECORD_OF_KIND["sweep"]
+
+    @property
+    def results_file(self) -> Path:
+        return self.path / "results.parquet"
+
+    @property
+    def closed_loop_md(self) -> Path:
+        """The closed-loop tabulation of a closed-loop sweep."""
+        return self.path / "closed_loop.md"
+
+    @property
+    def figures_dir(self) -> Path:
+        return self.path / "figures"
+
+    @property
+    def report_html(self) -> Path:
+        return self.path / "report.html"
+
+    @property
+    def report_md(self) -> Path:
+        return self.path / "report.md"
+
+    @property
+    def beliefs_dir(self) -> Path:
+        return self.path / "beliefs"
+
+    def partial_file(self, mode: str, engine: str) -> Path:
+        """A finished unit of a resumable comparison: ``partial/<mode>-<engine>.json``."""
+        return self.path / "partial" / f"{mode}-{engine}.json"
+
+    def belief_dir(self, engine: str) -> Path:
+        return self.beliefs_dir / engine
+
+    def belief_file(self, engine: str, t: int) -> Path:
+        """The belief of ``engine`` after ``t`` attempts (``t = 0``: the prior)."""
+        return self.belief_dir(engine) / f"{_BELIEF_PREFIX}{int(t)}{_BELIEF_SUFFIX}"
+
+    def belief_files(self, engine: str | None = None) -> list[tuple[str, int, Path]]:
+        """``(engine, t, path)`` of every saved belief (of ``engine``, else of all), sorted by
+        engine name, then attempt number (so attempt-10 follows attempt-9)."""
+        found = []
+        for path in self.beliefs_dir.glob(f"{engine or '*'}/{_BELIEF_PREFIX}*{_BELIEF_SUFFIX}"):
+            try:
+                t = int(path.name[len(_BELIEF_PREFIX):-len(_BELIEF_SUFFIX)])
+            except ValueError:
+                continue  # not a belief of ours (a temporary file, a stray copy)
+            found.append((path.parent.name, t, path))
+        return sorted(found, key=lambda e: (e[0], e[1]))
+
+    # -- the kind --------------------------------------------------------------------------------
+    def kind(self) -> str:
+        """What made this run directory (one of :data:`KINDS`): ``summary.json``'s ``kind``, or
+        the kind whose record (``sweep.json``, ``sbc.json``, ``model_comparison.json``) it holds."""
+        if not self.path.is_dir():
+            raise RunDirError(f"{self.path}: run directory does not exist")
+        if self.summary_file.is_file():
+            summary = self.read_json(self.summary_file)
+            kind = summary.get("kind") if isinstance(summary, dict) else None
+            if kind not in KINDS:
+                raise RunDirError(f"{self.summary_file}: kind: expected one of {', '.join(KINDS)}, "
+                                  f"got {kind!r}")
+            return kind
+        for kind, name in _RECORD_OF_KIND.items():
+            if (self.path / name).is_file():
+                return kind
+        raise RunDirError(f"{self.summary_file}: missing (not a probgrasp run directory?)")
+
+    # -- reading and writing ---------------------------------------------------------------------
+    # the methods below take the paths of the layout above (``run.summary_file``, ...)
+    def read_json(self, path, *, required: bool = True):
+        """The JSON in ``path``; None when absent and not ``required``."""
+        if not required and not path.is_file():
+            return None
+        return read_json(path)
+
+    def read_record(self, path, keys) -> dict:
+        """A required JSON object holding every key of ``keys`` (RunDirError naming the file)."""
+        record = self.read_json(path)
+        if not isinstance(record, dict):
+            raise RunDirError(f"{path}: expected a JSON object")
+        missing = [k for k in keys if k not in record]
+        if missing:
+            raise RunDirError(f"{path}: missing keys {', '.join(missing)}")
+        return record
+
+    def read_scenario(self) -> Scenario:
+        """The scenario of the run (``scenario.toml``)."""
+        if not self.path.is_dir():
+            raise RunDirError(f"{self.path}: run directory does not exist")
+        path = self.scenario_file
+        if not path.is_file():
+            raise RunDirError(f"{path}: missing")
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise RunDirError(f"{path}: unreadable ({e})") from None
+        try:
+            return Scenario.from_toml(text)
+        except ScenarioError as e:
+            if str(e).startswith("model: unknown model"):
+                # a well-formed scenario naming a model that no loaded plugin registers
+                raise RunDirError(f"{path}: {e} (a plugin model? load the plugin that registers "
+                                  "it with --plugin FILE.py|module.name)") from None
+            raise RunDirError(f"{path}: corrupt scenario ({e})") from None
+
+    def read_summary(self) -> dict:
+        """``summary.json``, checked for what the report reads (its kind, every attempt's grasp
+        and readings)."""
+        summary = self.read_record(self.summary_file, _SUMMARY_KEYS)
+        if summary["kind"] in ("demo", "compare"):
+            summary = self.read_record(self.summary_file, _SUMMARY_KEYS + _SIMULATED_KEYS)
+        for i, a in enumerate(summary["attempts"]):
+            gone = [k for k in _ATTEMPT_KEYS if k not in a]
+            if gone:
+                raise RunDirError(f"{self.summary_file}: attempts[{i}] lacks {', '.join(gone)}")
+        return summary
+
+    def read_comparison(self) -> list | None:
+        """The records of ``comparison.json`` (None without one)."""
+        records = self.read_json(self.comparison_file, required=False)
+        if records is None:
+            return None
+        if not isinstance(records, list):
+            raise RunDirError(f"{self.comparison_file}: expected a JSON list of records")
+        for i, r in enumerate(records):
+            if not isinstance(r, dict) or not {"engine", "metric", "value"} <= set(r):
+                raise RunDirError(f"{self.comparison_file}: record {i} lacks 'engine', 'metric' or 'value'")
+        return records
+
+    def read_timings(self) -> dict:
+        """``timings.json`` (``{}`` without one)."""
+        timings = self.read_json(self.timings_file, required=False)
+        return timings if isinstance(timings, dict) else {}
+
+    def load_beliefs(self, engine: str | None = None) -> list:
+        """``(engine, t, DataTree)`` of every saved belief (:meth:`belief_files` order); raises
+        :class:`RunDirError` naming a missing directory or an unreadable file."""
+        files = self.belief_files(engine)
+        if not files:
+            raise RunDirError(f"{self.beliefs_dir}: missing (no beliefs/<engine>/attempt-<t>.nc files)")
+        try:
+            return [(name, t, load_datatree(path)) for name, t, path in files]
+        except (ValueError, FileNotFoundError) as e:
+            raise RunDirError(f"{self.beliefs_dir}: {e}") from None
+
+    def beliefs_by_engine(self) -> dict:
+        """``engine -> [DataTree after t attempts, t = 0, 1, ...]`` (:meth:`load_beliefs`)."""
+        out: dict[str, list] = {}
+        for name, _, dt in self.load_beliefs():
+            out.setdefault(name, []).append(dt)
+        return out
+
+    def read_sbc(self) -> dict:
+        """``sbc.json`` of a calibration run, checked (ranks: replications x sites)."""
+        sbc = self.read_record(self.sbc_file, SBC_KEYS)
+        ranks = sbc["ranks"]
+        if not (isinstance(ranks, list) and len(ranks) == sbc["replications"]
+                and all(isinstance(r, list) and len(r) == len(sbc["sites"]) for r in ranks)):
+            raise RunDirError(f"{self.sbc_file}: ranks must be replications x sites")
+        return sbc
+
+    def read_model_comparison(self) -> dict:
+        """``model_comparison.json`` of a ``compare-models`` run, checked (every record names
+        its model, log evidence, log Bayes factor and posterior probability)."""
+        path = self.model_comparison_file
+        if not path.is_file():
+            raise RunDirError(f"{path}: missing (not a compare-models run directory?)")
+        doc = self.read_json(path)
+        try:
+            for r in doc["records"]:
+                missing = [k for k in _MODEL_RECORD_KEYS if k not in r]
+                if missing:
+                    raise KeyError(", ".join(missing))
+        except (KeyError, TypeError) as e:
+            raise RunDirError(f"{path}: unreadable or corrupt ({e})") from None
+        return doc
+
+    def read_sweep(self):
+        """``(sweep.json, results.parquet as a DataFrame)`` of a sweep run."""
+        import pandas as pd
+
+        summary = self.read_json(self.sweep_file)
+        try:
+            table = pd.read_parquet(self.results_file)
+        except (OSError, ValueError) as e:
+            raise RunDirError(f"{self.results_file}: missing or unreadable ({e})") from None
+        return summary, table
+
+    def write_json(self, path, data) -> Path:
+        """Write ``data`` as JSON to ``path`` atomically."""
+        write_json(path, data)
+        return Path(path)
+
+    def write_text(self, path, text: str) -> Path:
+        """Write ``text`` to ``path`` atomically."""
+        return atomic_write_text(path, text)

@@ -360,9 +360,9 @@ def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int,
         "versions": package_versions(),
     }
     write_json(out / "sweep.json", _finite(summary))
-    from probgrasp.reports.sweep import build_sweep_report
+    from probgrasp.report import build_report
 
-    build_sweep_report(out)
+    build_report(out)
     return summary
 
 

@@ -9,8 +9,11 @@ module         what it holds
 ``io``         ``save_datatree`` / ``load_datatree`` (netCDF, atomic), ``atomic_write_text``
 ``diagnostics``  ``diagnose``: ``arviz_stats.summary`` plus flags (R-hat, ESS, collapse, acceptance)
 ``figures``    the paper's Fig. 3/4 panels, engine overlays, ArviZ trace/rank/pair/energy plots, SBC
-``html``       ``build_report``: ``report.html`` and ``report.md`` from a run directory alone
-``synthetic``  a small synthetic run directory for tests of the report layer
+``format``     how numbers are written (one "missing" mark), in reports and terminal tables alike
+``tables``     the report's tables from loaded data: timeline, diagnostics, engine comparison
+``html``       ``run_report`` / ``sbc_report``: ``report.html`` and ``report.md`` text from loaded data
+               (``probgrasp.report.build_report`` reads the run directory and writes them)
+``synthetic``  exact importance-sampling and short NUTS beliefs for tests of the report layer
 =============  ======================================================================================
 
 The names in ``__all__`` are imported lazily, so ``import probgrasp.reports`` stays cheap.
@@ -22,15 +25,15 @@ from probgrasp._lazy import lazy_exports
 
 __all__ = [
     "belief_to_datatree", "episode_to_datatrees", "save_datatree", "load_datatree", "diagnose",
-    "diagnose_run", "generate_run_figures", "build_report", "build_sbc_report", "RunDirError",
+    "generate_run_figures", "run_report", "sbc_report",
 ]
 
 _WHERE = {
     "belief_to_datatree": "datatree", "episode_to_datatrees": "datatree",
     "save_datatree": "io", "load_datatree": "io",
-    "diagnose": "diagnostics", "diagnose_run": "diagnostics",
+    "diagnose": "diagnostics",
     "generate_run_figures": "figures",
-    "build_report": "html", "build_sbc_report": "html", "RunDirError": "html",
+    "run_report": "html", "sbc_report": "html",
 }
 
 

@@ -44,6 +44,8 @@ from probgrasp.models.predictive import posterior_predictive
 __all__ = [
     "belief_to_datatree",
     "episode_to_datatrees",
+    "recorded_belief_datatree",
+    "recorded_datatrees",
     "resample_equal_weights",
     "trim_observations",
     "package_versions",
@@ -402,3 +404,17 @@ def episode_to_datatrees(episode, *, engine, scenario: Scenario, seed: int, mode
             scenario=scenario, obs=episode.obs, attempt=t, seed=seed, model=model,
             plan=plan, sample_stats=stats))
     return out
+
+
+def recorded_belief_datatree(engine, model, scenario, obs, t, seed, belief, info=None, plan=None):
+    """The belief after ``t`` attempts of measurements from outside as a DataTree (no true pose)."""
+    return belief_to_datatree(belief, engine=engine, scenario=scenario, info=info, obs=obs, attempt=t,
+                              seed=seed, model=model, plan=plan, true_pose=None)
+
+
+def recorded_datatrees(run) -> list[xr.DataTree]:
+    """One DataTree per belief of an ``inference.session.RecordedRun`` (attempt 0 = prior), with
+    the update's diagnostics."""
+    return [recorded_belief_datatree(run.engine, run.model, run.scenario, run.obs, t, run.seed, b,
+                                     run.infos[t - 1] if t else None, run.plans[t])
+            for t, b in enumerate(run.beliefs)]

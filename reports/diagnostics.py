@@ -22,7 +22,6 @@ equal-tailed interval, R-hat, bulk / tail ESS, MCSE) and a list of :class:`Flag`
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import NamedTuple
 
 import arviz_stats as azs
@@ -34,7 +33,6 @@ __all__ = [
     "Flag",
     "DiagnosticsResult",
     "diagnose",
-    "diagnose_run",
     "chain_structure",
     "summary_table",
     "RHAT_MAX",
@@ -218,21 +216,6 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
             break
 
     return DiagnosticsResult(engine, int(dt.attrs.get("attempt", -1)), table, flags, stats)
-
-
-def diagnose_run(run_dir) -> list[DiagnosticsResult]:
-    """:func:`diagnose` for every ``beliefs/<engine>/attempt-<t>.nc`` of a run directory."""
-    from probgrasp.reports.io import load_datatree
-
-    out = []
-    for path in sorted(Path(run_dir, "beliefs").glob("*/attempt-*.nc"), key=_belief_key):
-        res = diagnose(load_datatree(path))
-        out.append(res._replace(engine=res.engine or path.parent.name, attempt=_belief_key(path)[1]))
-    return out
-
-
-def _belief_key(path: Path):
-    return (path.parent.name, int(path.stem.split("-", 1)[1]))
 
 
 def summary_table(results) -> pd.DataFrame:

@@ -776,18 +776,12 @@ def arviz_energy(dt: xr.DataTree):
 # --- run directory -----------------------------------------------------------------------------
 
 
-def _belief_files(run_dir: Path) -> dict[str, list[Path]]:
-    out = {}
-    for d in sorted(p for p in (run_dir / "beliefs").glob("*") if p.is_dir()):
-        files = sorted(d.glob("attempt-*.nc"), key=lambda p: int(p.stem.split("-", 1)[1]))
-        if files:
-            out[d.name] = files
-    return out
-
-
-def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = False,
-                         failures: list | None = None) -> list[FigureInfo]:
+def generate_run_figures(run_dir, *, beliefs: dict[str, list], engine: str | None = None,
+                         force: bool = False, failures: list | None = None) -> list[FigureInfo]:
     """Every figure of a run directory, made from its files only when missing (or ``force``).
+
+    ``beliefs``: ``engine -> [DataTree after t attempts, t = 0, 1, ...]``, loaded by the caller
+    (``probgrasp.rundir.RunDir.beliefs_by_engine``).
 
     ``engine`` picks the engine whose episode Fig. 4 shows (default: ``summary.json``'s engine,
     else the first). Returns the figures in report order with captions. With a ``failures``
@@ -796,12 +790,10 @@ def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = Fa
     """
     import json
 
-    from probgrasp.reports.io import load_datatree
-
     run_dir = Path(run_dir)
     fig_dir = run_dir / "figures"
     scenario = Scenario.from_toml((run_dir / "scenario.toml").read_text())
-    files = _belief_files(run_dir)
+    files = beliefs
     if engine is None:
         try:
             engine = json.loads((run_dir / "summary.json").read_text()).get("engine")
@@ -809,12 +801,8 @@ def generate_run_figures(run_dir, *, engine: str | None = None, force: bool = Fa
             engine = None
     if engine not in files:
         engine = next(iter(files), None)
-    loaded: dict[str, list] = {}
-
-    def beliefs(name):
-        if name not in loaded:
-            loaded[name] = [load_datatree(p) for p in files[name]]
-        return loaded[name]
+    def beliefs(name):  # noqa: F811 - the loaded beliefs of one engine
+        return files[name]
 
     out: list[FigureInfo] = []
 

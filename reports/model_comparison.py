@@ -4,23 +4,22 @@ A run directory holds ``model_comparison.json`` (:func:`comparison_json`), ``sce
 ``plugins.json``, ``observations.csv`` (the attempts every model was fitted to) and
 ``figures/model_compare.png`` (``arviz_plots.plot_compare`` of the PSIS-LOO table) and
 ``figures/model_evidence.png`` (log-evidence per model with every replicate).
-:func:`build_model_comparison_report` writes ``report.html`` (self-contained, images as data URIs)
-and ``report.md`` from those files alone; :func:`probgrasp.reports.html.build_report` dispatches
-to it when the directory holds ``model_comparison.json`` and no ``summary.json``.
+:func:`model_comparison_report` renders ``report.html`` (self-contained, images as data URIs)
+and ``report.md`` from the loaded record; :func:`probgrasp.report.build_report` reads the run
+directory and writes them.
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import json
 import math
 from pathlib import Path
 
-from probgrasp.reports.io import atomic_write_text
+from probgrasp.reports.format import fixed
 
 __all__ = ["comparison_json", "plot_model_compare", "plot_model_evidence",
-           "build_model_comparison_report", "COMPARE_COLUMNS"]
+           "model_comparison_report", "COMPARE_COLUMNS"]
 
 # arviz_stats.compare columns kept in the JSON and the report
 COMPARE_COLUMNS = ("rank", "elpd", "se", "elpd_diff", "dse", "p", "weight", "p_worse", "diag_diff",
@@ -125,17 +124,6 @@ def plot_model_evidence(doc: dict, path: Path) -> Path:
     return Path(path)
 
 
-def _num(v, digits=3) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, str):
-        return v
-    f = float(v)
-    if not math.isfinite(f):
-        return "–"
-    return f"{f:.{digits}f}" if abs(f) < 1e4 else f"{f:.3g}"
-
-
 _COLUMNS = (("model", "model"), ("log_evidence", "log evidence"), ("log_evidence_sd", "MC sd (replicate)"),
             ("log_evidence_se", "se (pooled)"), ("log_bayes_factor", "log BF vs best"),
             ("posterior_probability", "P(model | T)"), ("elpd_loo", "elpd LOO"),
@@ -160,28 +148,16 @@ def _table_html(header, rows) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
 
 
-def build_model_comparison_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
-    """Write ``report.html`` and ``report.md`` of a ``compare-models`` run directory.
+def model_comparison_report(doc: dict, fig_dir: Path, *, scenario_toml: str | None = None,
+                            force_figures: bool = False) -> tuple[str, str]:
+    """``(html, markdown)`` of a ``compare-models`` run from its ``model_comparison.json``.
 
-    Missing figures are remade from ``model_comparison.json`` (the evidence figure always can
-    be; the ArviZ compare plot from the JSON's compare table).  Raises
-    :class:`probgrasp.reports.html.RunDirError` for a missing or corrupt record.
+    Missing figures are remade into ``fig_dir`` from the record (the evidence figure always can
+    be; the ArviZ compare plot from the record's compare table).  Raises ``ValueError`` for a
+    corrupt PNG.
     """
-    from probgrasp.reports.html import RunDirError
-
-    run_dir = Path(run_dir)
-    path = run_dir / "model_comparison.json"
-    try:
-        doc = json.loads(path.read_text())
-        records = doc["records"]
-        for r in records:
-            for k in ("model", "log_evidence", "log_bayes_factor", "posterior_probability"):
-                r[k]  # noqa: B018 - presence check
-    except FileNotFoundError:
-        raise RunDirError(f"{path}: missing (not a compare-models run directory?)") from None
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise RunDirError(f"{path}: unreadable or corrupt ({e})") from None
-    figdir = run_dir / "figures"
+    records = doc["records"]
+    figdir = Path(fig_dir)
     figdir.mkdir(exist_ok=True)
     figures = []
     ev = figdir / "model_evidence.png"
@@ -203,15 +179,15 @@ def build_model_comparison_report(run_dir, *, force_figures: bool = False) -> tu
     for name, p, cap in figures:
         data = p.read_bytes()
         if not data.startswith(b"\x89PNG\r\n\x1a\n"):
-            raise RunDirError(f"{p}: corrupt PNG")
+            raise ValueError(f"{p}: corrupt PNG")
         embedded.append((name, cap, base64.b64encode(data).decode()))
 
     header = [h for _, h in _COLUMNS]
-    rows = [[str(r.get(k, "")) if k in ("model", "collapsed_replicates") else _num(r.get(k))
+    rows = [[str(r.get(k, "")) if k in ("model", "collapsed_replicates") else fixed(r.get(k))
              for k, _ in _COLUMNS] for r in records]
     ct = doc.get("compare_table") or []
     ct_cols = [c for c in COMPARE_COLUMNS if any(c in row for row in ct)]
-    ct_rows = [[row["model"]] + [_num(row.get(c)) if not isinstance(row.get(c), str) else row[c]
+    ct_rows = [[row["model"]] + [fixed(row.get(c)) if not isinstance(row.get(c), str) else row[c]
                                  for c in ct_cols] for row in ct]
     best = records[0]
     src = doc.get("observations") or {}
@@ -223,7 +199,7 @@ def build_model_comparison_report(run_dir, *, force_figures: bool = False) -> tu
     facts = [("evidence", doc.get("evidence_combination", "")),
              ("model prior", doc.get("model_prior", "")),
              ("replicates", str(doc.get("replicates"))),
-             ("wall time", f"{_num(doc.get('wall_s'), 1)} s")]
+             ("wall time", f"{fixed(doc.get('wall_s'), 1)} s")]
     notes = list(doc.get("notes") or [])
     if doc.get("compare_error"):
         notes.append(doc["compare_error"])
@@ -236,7 +212,6 @@ def build_model_comparison_report(run_dir, *, force_figures: bool = False) -> tu
         md += ["## PSIS-LOO (arviz_stats.compare)", "", *_table_md(["model", *ct_cols], ct_rows), ""]
     md += [f"- **{k}**: {v}" for k, v in facts] + [""]
     md += [f"![{n}](figures/{n})" for n, _, _ in embedded]
-    md_path = atomic_write_text(run_dir / "report.md", "\n".join(md) + "\n")
 
     body = [f"<h1>{html.escape(title)}</h1>",
             "<p>" + html.escape(lead).replace("**", "") + "</p>",
@@ -248,11 +223,9 @@ def build_model_comparison_report(run_dir, *, force_figures: bool = False) -> tu
     for n, cap, data in embedded:
         body.append(f'<figure><img alt="{html.escape(n)}" src="data:image/png;base64,{data}">'
                     f"<figcaption>{html.escape(cap)}</figcaption></figure>")
-    sc_path = run_dir / "scenario.toml"
-    if sc_path.is_file():
+    if scenario_toml is not None:
         body.append("<details><summary>scenario.toml</summary><pre>"
-                    + html.escape(sc_path.read_text()) + "</pre></details>")
+                    + html.escape(scenario_toml) + "</pre></details>")
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{_CSS}</style></head><body>{''.join(body)}</body></html>")
-    html_path = atomic_write_text(run_dir / "report.html", page)
-    return html_path, md_path
+    return page, "\n".join(md) + "\n"

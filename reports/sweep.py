@@ -18,7 +18,7 @@ import json
 import math
 from pathlib import Path
 
-__all__ = ["build_sweep_report", "HEADLINE", "axis_figures"]
+__all__ = ["sweep_report", "HEADLINE", "axis_figures"]
 
 # (metric, how it reads); a metric with a site gets one panel per site
 HEADLINE = {
@@ -175,20 +175,12 @@ def _median(xs):
     return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
 
 
-def build_sweep_report(run_dir) -> tuple[Path, Path]:
-    """Write ``report.html`` (figures embedded) and ``report.md`` of a sweep run directory."""
-    import pandas as pd
-
-    from probgrasp.reports.io import atomic_write_text
-    from probgrasp.rundir import RunDirError, read_json
-
-    run_dir = Path(run_dir)
-    summary = read_json(run_dir / "sweep.json")
-    try:
-        table = pd.read_parquet(run_dir / "results.parquet")
-    except (OSError, ValueError) as e:
-        raise RunDirError(f"{run_dir / 'results.parquet'}: missing or unreadable ({e})") from None
-    figures = axis_figures(table, summary, run_dir / "figures")
+def sweep_report(summary: dict, table, fig_dir: Path, *, closed_loop_md: str | None = None
+                 ) -> tuple[str, str]:
+    """``(html, markdown)`` of a sweep from its ``sweep.json`` record and ``results.parquet``
+    table (figures made into ``fig_dir`` and embedded); ``closed_loop_md``: the closed-loop
+    tabulation of a closed-loop sweep, where it has one."""
+    figures = axis_figures(table, summary, Path(fig_dir))
     head, rows = _means_table(table, summary)
     thead, trows = _timing_rows(summary)
     t = summary["unit_timings"]
@@ -209,8 +201,8 @@ def build_sweep_report(run_dir) -> tuple[Path, Path]:
         ("rows in results.parquet", str(summary["rows"])),
     ]
     extra_md, extra_html = "", ""
-    if summary["task"] == "closed-loop" and (run_dir / "closed_loop.md").is_file():
-        md = (run_dir / "closed_loop.md").read_text()
+    if summary["task"] == "closed-loop" and closed_loop_md is not None:
+        md = closed_loop_md
         extra_md = "\n## Closed loop (as `make study` tabulates it)\n\n" + md
         extra_html = "<h2>Closed loop</h2><pre>" + html.escape(md) + "</pre>"
     elif summary["task"] == "calibrate":
@@ -243,6 +235,4 @@ def build_sweep_report(run_dir) -> tuple[Path, Path]:
         + "<h2>Figures</h2>" + imgs + extra_html
         + "<h2>Compile and run time per unit</h2>" + _html_table(thead, trows)
         + "</body></html>")
-    h = atomic_write_text(run_dir / "report.html", page)
-    m = atomic_write_text(run_dir / "report.md", "\n".join(md))
-    return h, m
+    return page, "\n".join(md)

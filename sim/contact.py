@@ -26,7 +26,7 @@ Two evaluation paths give the same answer (both are checked against a brute-forc
   is attained at a vertex inside the strip or where an edge crosses a strip boundary; the
   candidates are enumerated with a Python loop over the static vertices.
 
-Performance (``python -m probgrasp.sim.bench_contact``): XLA:CPU fuses producers into every consumer, so
+Performance (``python -m benchmarks.bench_contact``): XLA:CPU fuses producers into every consumer, so
 without care the trigonometry and the whole chain would be recomputed for each of the three
 outputs and each finger.  ``optimization_barrier`` materialises ``cos``/``sin`` of the angles and
 the raw ``(..., 2)`` distances once; the three outputs are then cheap passes over that array.

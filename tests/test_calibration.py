@@ -337,7 +337,8 @@ def test_closed_loop_summary_counts_hand_built_episodes():
 def test_calibration_run_directory_gets_its_own_report(sbc_small, tmp_path):
     """``probgrasp report`` on a calibrate run directory: verdicts, set-up, embedded figure."""
     from probgrasp.cli import main
-    from probgrasp.reports.html import RunDirError, build_report
+    from probgrasp.report import build_report
+    from probgrasp.rundir import RunDirError
 
     run = tmp_path / "calibrate"
     run.mkdir()
@@ -363,7 +364,8 @@ def test_calibration_run_directory_gets_its_own_report(sbc_small, tmp_path):
 
 
 def test_p_values_and_the_multiple_testing_rule_are_in_sbc_json_and_the_report(sbc_small, tmp_path):
-    from probgrasp.reports.html import _num, build_sbc_report
+    from probgrasp.report import build_report
+    from probgrasp.reports.format import num as _num
 
     d = json.loads(json.dumps(sbc_small.to_dict()))
     sites = d["sites"]
@@ -379,7 +381,7 @@ def test_p_values_and_the_multiple_testing_rule_are_in_sbc_json_and_the_report(s
     run.mkdir()
     (run / "scenario.toml").write_text(SCENARIO.to_toml())
     (run / "sbc.json").write_text(json.dumps(d))
-    html_path, md_path = build_sbc_report(run)
+    html_path, md_path = build_report(run)
     for text in (unescape(html_path.read_text()), md_path.read_text()):
         assert "Holm–Bonferroni over the sites, family-wise at alpha = 0.01" in text
         assert f"'calibrated' needs R >= {MIN_REPLICATIONS}" in text

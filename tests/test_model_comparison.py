@@ -138,7 +138,7 @@ def test_cli_two_model_run(tmp_path, monkeypatch, capsys, outlier):
     html = (run / "report.html").read_text()
     assert "data:image/png;base64," in html and "PSIS-LOO" in html and "weak" in html
     # the report rebuilds from the run directory alone, through build_report's dispatch
-    from probgrasp.reports.html import build_report
+    from probgrasp.report import build_report
 
     (run / "report.html").unlink()
     build_report(run)

@@ -133,7 +133,7 @@ def test_demo_rejects_an_unknown_planner(tmp_path, capsys):
 
 def test_a_session_plans_and_stops_with_the_scenarios_planner():
     from probgrasp import sim
-    from probgrasp.inference.session import GraspSession
+    from probgrasp.session import GraspSession
 
     sc = SC.replace(**{"planner.kind": "lookahead", "stability.stop": "decision",
                        "filter.n_particles": 500, "planner.n_particles": 200})

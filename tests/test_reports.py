@@ -368,7 +368,7 @@ def test_ess_panel_reads_the_contract_and_tempering_any_engine(run_dir):
 def test_run_figures_skip_the_ess_figure_for_an_exact_engine_without_warnings(run_dir, tmp_path):
     import warnings
 
-    from probgrasp.reports.figures import generate_run_figures
+    from probgrasp.report import run_figures
 
     copy = tmp_path / "run"
     shutil.copytree(run_dir, copy)
@@ -378,7 +378,7 @@ def test_run_figures_skip_the_ess_figure_for_an_exact_engine_without_warnings(ru
         save_datatree(_with_attrs(load_datatree(p), kind="exact"), p)  # a grid-like engine
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        figs = generate_run_figures(copy)
+        figs = run_figures(copy)
     # e.g. matplotlib's "No artists with labels found to put in legend" for an empty ESS panel
     assert [str(w.message) for w in caught if issubclass(w.category, UserWarning)] == []
     names = {f.name for f in figs}
@@ -421,8 +421,9 @@ def built_run(tmp_path_factory):
     """
     import fcntl
 
-    from probgrasp.reports.html import build_report
-    from probgrasp.reports.synthetic import make_synthetic_run
+    from synthetic_run import make_synthetic_run
+
+    from probgrasp.report import build_report
 
     root = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
@@ -475,7 +476,8 @@ def test_report_is_self_contained(report, run_dir):
     ("rm beliefs", "beliefs"),
 ])
 def test_broken_run_dir_raises_naming_the_file(report, run_dir, tmp_path, damage, named):
-    from probgrasp.reports.html import RunDirError, build_report
+    from probgrasp.report import build_report
+    from probgrasp.rundir import RunDirError
 
     copy = tmp_path / "copy"
     shutil.copytree(run_dir, copy)
@@ -517,7 +519,7 @@ def _html_table(html, start):
 
 
 def test_timeline_shows_the_ess_before_resampling_and_says_which_p_stable(report, run_dir, tmp_path):
-    from probgrasp.reports.html import build_report
+    from probgrasp.report import build_report
 
     copy = _copy_run(run_dir, tmp_path / "run")
 
@@ -541,7 +543,7 @@ def test_timeline_shows_the_ess_before_resampling_and_says_which_p_stable(report
 
 
 def test_diagnostics_without_chains_give_the_reason_and_the_particle_health(run_dir, tmp_path):
-    from probgrasp.reports.html import build_report
+    from probgrasp.report import build_report
 
     copy = _copy_run(run_dir, tmp_path / "run")
     for p in (copy / "beliefs" / "pf-bayes").glob("attempt-*.nc"):
@@ -617,14 +619,14 @@ def _comparison_records(rng, engines=("pf-bayes", "smc", "grid"), attempts=(1, 2
 @pytest.fixture(scope="session")
 def comparison_run(built_run, tmp_path_factory):
     """The synthetic run turned into a comparison run directory (records, summary) and its report."""
-    from probgrasp.reports.html import build_report
+    from probgrasp.report import build_report
 
     copy = _copy_run(built_run, tmp_path_factory.mktemp("comparison") / "run")
     records = _comparison_records(np.random.default_rng(11))
     atomic_write_text(copy / "comparison.json", json.dumps(records))
 
     def offline(s):  # as probgrasp.compare._summary writes it
-        s.update(engine="comparison", mode="comparison", stable=False,
+        s.update(engine="comparison", kind="compare", stable=False,
                  note="offline comparison: the attempts are the recorded sequence fed to every engine")
         for a in s["attempts"]:
             a.update(p_stable=None, planned_p_stable=None, ess=None)
@@ -669,7 +671,7 @@ def test_compare_summary_says_it_is_a_comparison():
     from probgrasp.compare import _summary
 
     s = _summary(SC, MODEL, [], {})
-    assert s["mode"] == "comparison" and s["engine"] == "comparison"
+    assert s["kind"] == "compare" and s["engine"] == "comparison"
 
 
 # --- as a user sees it: headless Chromium ---------------------------------------------------------
@@ -752,10 +754,11 @@ def test_real_engine_datatree_round_trip(tmp_path, obs, name):
 
 @pytest.mark.slow
 def test_report_from_a_real_particle_filter_episode(tmp_path):
+    from probgrasp.demo import episode_summary
     from probgrasp.inference.engines import make_engine
     from probgrasp.inference.loop import find_stable_grasp
+    from probgrasp.report import build_report
     from probgrasp.reports.datatree import episode_to_datatrees
-    from probgrasp.reports.html import build_report
 
     engine = make_engine("pf-paper", MODEL, SC, n_particles=500)
     ep = find_stable_grasp(jax.random.PRNGKey(0), engine, MODEL, SC)
@@ -764,17 +767,7 @@ def test_report_from_a_real_particle_filter_episode(tmp_path):
     assert len(dts) == n + 1 and "planner" in dts[0].children
     for t, dt in enumerate(dts):
         save_datatree(dt, tmp_path / "beliefs" / engine.name / f"attempt-{t}.nc")
-    attempts = [{"attempt": t + 1, "grasp": np.asarray(ep.grasp[t]).tolist(),
-                 "planned_p_stable": float(ep.planned_p[t]), "distance": np.asarray(ep.distance[t]).tolist(),
-                 "touched": np.asarray(ep.touched[t]).tolist(),
-                 "belief_mean": dict(zip(SITES, np.asarray(ep.mean[t]).tolist(), strict=True)),
-                 "belief_sd": dict(zip(SITES, np.asarray(ep.sd[t]).tolist(), strict=True)),
-                 "mass_theta0_positive": float(ep.mass_theta0_positive[t]), "p_stable": float(ep.p_stable[t]),
-                 "true_outcome": bool(ep.true_outcome[t]), "ess": float(ep.ess[t]),
-                 "collapsed": bool(ep.collapsed[t])} for t in range(n)]
-    summary = {"scenario_name": SC.name, "engine": engine.name, "seed": 0, "n_attempts": n,
-               "stable": bool(ep.stable), "truly_stable": bool(ep.truly_stable), "sites": list(SITES),
-               "attempts": attempts, "true_pose": list(SC.object.true_pose)}
+    summary = episode_summary(ep, SC, engine.name, 0, SITES, {})
     atomic_write_text(tmp_path / "summary.json", json.dumps(summary))
     atomic_write_text(tmp_path / "scenario.toml", SC.to_toml())
     html, md = build_report(tmp_path)

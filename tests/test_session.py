@@ -22,7 +22,7 @@ from probgrasp import sim
 from probgrasp.cli import main
 from probgrasp.inference.engines import make_engine
 from probgrasp.inference.grid import grid_posterior
-from probgrasp.inference.session import GraspSession, SessionError, infer_recording, read_session
+from probgrasp.inference.session import SessionError, infer_recording
 from probgrasp.inference.studies.comparison import offline_sequence
 from probgrasp.models import (
     ObservationFileError,
@@ -31,6 +31,7 @@ from probgrasp.models import (
     read_observations,
     write_observations,
 )
+from probgrasp.session import GraspSession, read_session
 
 HEADER = "x,y,theta,d1,d2,touched1,touched2"
 
@@ -170,7 +171,7 @@ def test_infer_cli_writes_a_run_without_ground_truth(tmp_path, cli, monkeypatch)
     assert res.returncode == 0, res.stderr
     run = tmp_path / "run"
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["mode"] == "recorded" and summary["n_attempts"] == 2
+    assert summary["kind"] == "infer" and summary["n_attempts"] == 2
 
     def keys(x):
         if isinstance(x, dict):
@@ -301,7 +302,7 @@ import json, sys
 from pathlib import Path
 sys.path.insert(0, {tests!r})
 from test_session import robot_reading
-from probgrasp.inference.session import GraspSession
+from probgrasp.session import GraspSession
 action, dirs = sys.argv[1], sys.argv[2:]
 out = {{}}
 for d in dirs:

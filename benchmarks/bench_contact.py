@@ -1,4 +1,4 @@
-"""Throughput of :func:`sim.contact` (issue #6): ``python -m probgrasp.sim.bench_contact [--n 4000000]``.
+"""Throughput of :func:`sim.contact` (issue #6): ``python -m benchmarks.bench_contact [--n 4000000]``.
 
 A developer tool, not part of the package API (the benchmark suite is ``benchmarks/``).  Times
 ``jit(contact)`` over ``n`` object poses with one grasp, float32, ``block_until_ready``, and
