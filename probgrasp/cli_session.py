@@ -94,6 +94,7 @@ def infer(
     from probgrasp.report import build_report, run_figures
     from probgrasp.reports.datatree import recorded_datatrees
     from probgrasp.reports.io import save_datatree
+    from probgrasp.rundir import RunDir
     from probgrasp.summary import recorded_summary
 
     model = get_model(sc.model)
@@ -109,10 +110,10 @@ def infer(
         timings = {"inference_s": time.perf_counter() - t0}
         bar.update(task, description="saving beliefs")
         t0 = time.perf_counter()
-        bdir = stage / "beliefs" / name
-        bdir.mkdir(parents=True)
+        layout = RunDir(stage)
+        layout.belief_dir(name).mkdir(parents=True)
         for t, dt in enumerate(recorded_datatrees(run)):
-            save_datatree(dt, bdir / f"attempt-{t}.nc")
+            save_datatree(dt, layout.belief_file(name, t))
         summary = recorded_summary("infer", run.engine, sc, run.seed, latent_sites(model, sc), run.attempts,
                                    versions=_versions(), observations_file=observations)
         write_json(stage / "summary.json", summary)

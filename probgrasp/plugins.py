@@ -35,10 +35,11 @@ import re
 import sys
 from pathlib import Path
 
-__all__ = ["PluginError", "load_plugin", "load_plugins", "load_entry_points", "write_plugins_json",
-           "read_plugins_json", "load_recorded_plugins", "PLUGINS_FILE"]
+from probgrasp.rundir import RunDir
 
-PLUGINS_FILE = "plugins.json"
+__all__ = ["PluginError", "load_plugin", "load_plugins", "load_entry_points", "write_plugins_json",
+           "read_plugins_json", "load_recorded_plugins"]
+
 _MODULE_PREFIX = "probgrasp_plugin_"
 
 
@@ -138,16 +139,13 @@ def load_plugins(specs) -> list[dict]:
 
 def write_plugins_json(run_dir, records) -> Path:
     """Record the plugins a run used in ``run_dir/plugins.json`` (a JSON list, maybe empty)."""
-    from probgrasp.rundir import write_json
-
-    path = Path(run_dir) / PLUGINS_FILE
-    write_json(path, list(records))
-    return path
+    run = RunDir(run_dir)
+    return run.write_json(run.plugins_file, list(records))
 
 
 def read_plugins_json(run_dir) -> list[dict]:
     """The records of ``run_dir/plugins.json``; ``[]`` for a run directory without one."""
-    path = Path(run_dir) / PLUGINS_FILE
+    path = RunDir(run_dir).plugins_file
     if not path.is_file():
         return []
     try:
@@ -179,7 +177,7 @@ def load_recorded_plugins(run_dir, *, replacements: bool = False, warn=None) -> 
                 if replacements:
                     continue
                 raise PluginError(
-                    f"{Path(run_dir) / PLUGINS_FILE}: the run's plugin file {str(path)!r} "
+                    f"{RunDir(run_dir).plugins_file}: the run's plugin file {str(path)!r} "
                     f"(--plugin {r['spec']}) no longer exists; restore it or pass --plugin NEW_PATH"
                 )
             record = load_plugin(str(path))
@@ -191,7 +189,7 @@ def load_recorded_plugins(run_dir, *, replacements: bool = False, warn=None) -> 
             if replacements:
                 continue
             raise PluginError(
-                f"{Path(run_dir) / PLUGINS_FILE}: the run's plugin module {r['module']!r} cannot be "
+                f"{RunDir(run_dir).plugins_file}: the run's plugin module {r['module']!r} cannot be "
                 "found (not installed?); install it or pass --plugin NAME"
             )
         loaded.append(load_plugin(r["module"]))

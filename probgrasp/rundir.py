@@ -23,9 +23,6 @@ import os
 import shutil
 from pathlib import Path
 
-from probgrasp.models import Scenario, ScenarioError
-from probgrasp.reports.io import atomic_write_text, load_datatree
-
 __all__ = ["RunDir", "RunDirError", "KINDS", "staged_run_dir", "check_destination", "check_writable",
            "output_errors", "write_json", "read_json"]
 
@@ -139,6 +136,8 @@ def staged_run_dir(out: Path, *, force: bool):
 
 def write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file, then rename); NaN/inf are refused, not written."""
+    from probgrasp.reports.io import atomic_write_text  # here: importing rundir starts no JAX
+
     atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
@@ -174,6 +173,10 @@ class RunDir:
     @property
     def scenario_file(self) -> Path:
         return self.path / "scenario.toml"
+
+    @property
+    def plugins_file(self) -> Path:
+        return self.path / "plugins.json"
 
     @property
     def summary_file(self) -> Path:
@@ -291,8 +294,10 @@ class RunDir:
             raise RunDirError(f"{path}: missing keys {', '.join(missing)}")
         return record
 
-    def read_scenario(self) -> Scenario:
+    def read_scenario(self):
         """The scenario of the run (``scenario.toml``)."""
+        from probgrasp.models import Scenario, ScenarioError
+
         if not self.path.is_dir():
             raise RunDirError(f"{self.path}: run directory does not exist")
         path = self.scenario_file
@@ -343,6 +348,8 @@ class RunDir:
     def load_beliefs(self, engine: str | None = None) -> list:
         """``(engine, t, DataTree)`` of every saved belief (:meth:`belief_files` order); raises
         :class:`RunDirError` naming a missing directory or an unreadable file."""
+        from probgrasp.reports.io import load_datatree
+
         files = self.belief_files(engine)
         if not files:
             raise RunDirError(f"{self.beliefs_dir}: missing (no beliefs/<engine>/attempt-<t>.nc files)")
@@ -401,4 +408,6 @@ class RunDir:
 
     def write_text(self, path, text: str) -> Path:
         """Write ``text`` to ``path`` atomically."""
+        from probgrasp.reports.io import atomic_write_text
+
         return atomic_write_text(path, text)

@@ -13,6 +13,7 @@ import sys
 import time
 
 import pytest
+from run_schema import assert_valid_summary
 
 from probgrasp.cli import main
 
@@ -44,7 +45,7 @@ def demo_run(tmp_path_factory):
 
 def test_demo_subprocess_writes_a_valid_run_directory(demo_run):
     out, proc = demo_run
-    summary = json.loads((out / "summary.json").read_text())
+    summary = assert_valid_summary(out, "demo")
     assert summary["engine"] == "pf-paper" and summary["seed"] == 3
     n = summary["n_attempts"]
     assert 1 <= n <= summary["max_attempts"]
@@ -103,6 +104,7 @@ def test_compare_small_configuration(tmp_path):
     assert any(r["metric"] == "energy_distance" and r["engine"] == "pf-bayes" for r in records)
     assert (out / "beliefs" / "pf-bayes" / "attempt-1.nc").exists()
     assert (out / "report.html").exists()
+    assert_valid_summary(out, "compare")
 
 
 @pytest.mark.slow

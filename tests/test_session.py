@@ -17,6 +17,7 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 import pytest
+from run_schema import assert_valid_summary
 
 from probgrasp import sim
 from probgrasp.cli import main
@@ -170,8 +171,8 @@ def test_infer_cli_writes_a_run_without_ground_truth(tmp_path, cli, monkeypatch)
     res = cli("infer", "--observations", path.name, "--engine", "pf-bayes", "--out", "run")
     assert res.returncode == 0, res.stderr
     run = tmp_path / "run"
-    summary = json.loads((run / "summary.json").read_text())
-    assert summary["kind"] == "infer" and summary["n_attempts"] == 2
+    summary = assert_valid_summary(run, "infer")
+    assert summary["n_attempts"] == 2
 
     def keys(x):
         if isinstance(x, dict):
@@ -221,6 +222,8 @@ def test_session_in_python_rebuilds_bit_for_bit(tmp_path):
     for a, b in zip(jax.tree.leaves(s._state), jax.tree.leaves(again._state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert again.plan() == s.plan()  # the same next plan from disk
+    summary = assert_valid_summary(tmp_path / "s", "session")  # the run-directory view
+    assert summary["n_attempts"] == 1 and summary["attempts"][0]["planned"]
     with pytest.raises(SessionError, match="no planned grasp"):
         GraspSession(sc, "pf-bayes").observe(1.0, 1.0)
     # an in-memory session saved later holds every step
@@ -247,6 +250,7 @@ def test_session_cli_errors(tmp_path, cli):
     res = cli("session", "observe", d, "--d1", 1.0, "--d2", 1.2, "--grasp", "0,0,0")
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["attempt"] == 1
+    assert_valid_summary(d, "session")
     shown = json.loads(cli("session", "show", d).stdout)
     assert shown["n_attempts"] == 1 and shown["attempts"][0]["planned"] is False
     assert set(shown["belief"]["mean"]) == {"x0", "y0", "theta0"} and not shown["stop"]
