@@ -35,6 +35,8 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     missing a file or one is corrupt.
     """
     run = RunDir(run_dir)
+    if run.scenario_file.is_file():
+        run.read_scenario()  # first: names a model no loaded plugin registers, whatever the kind
     kind = run.kind()
     if kind == "sweep":
         html, md = _sweep(run)
