@@ -36,16 +36,18 @@ test-all: .venv/.synced
 	.venv/bin/python -m pytest -n $(JOBS)
 
 # lint-imports checks the layers contract (pyproject) on the installed layout: the layer folders
-# become subpackages of probgrasp only in the wheel, so the package is installed into a temporary
-# directory and read from there (lint-imports puts its working directory first on sys.path; python
-# -S reads no .pth files, so the editable install's import hook, which would resolve the package
-# to this tree, stays out)
+# become subpackages of probgrasp only in the wheel, so the wheel is built (from the sdist, so no
+# stale build/ leftovers ride along) and installed into a temporary directory, and read there
+# (lint-imports puts its working directory first on sys.path; python -S reads no .pth files, so
+# the editable install's import hook, which would resolve the package to this tree, stays out)
 SITE = $(shell .venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])' 2>/dev/null)
 lint: .venv/.synced
 	.venv/bin/ruff check .
 	@tree=$$(mktemp -d) && trap 'rm -rf "$$tree"' EXIT && \
-	  $(UV) pip install --python .venv/bin/python --quiet --no-deps --no-compile --target "$$tree" . && \
-	  cd "$$tree" && PYTHONPATH="$(SITE)" $(CURDIR)/.venv/bin/python -S -c \
+	  $(UV) build --quiet --python .venv/bin/python --out-dir "$$tree/dist" . && \
+	  $(UV) pip install --python .venv/bin/python --quiet --no-deps --no-compile --target "$$tree/site" \
+	    "$$tree"/dist/*.whl && \
+	  cd "$$tree/site" && PYTHONPATH="$(SITE)" $(CURDIR)/.venv/bin/python -S -c \
 	    'from importlinter.cli import lint_imports_command; lint_imports_command()' \
 	    $(CURDIR)/pyproject.toml --no-cache
 
