@@ -27,6 +27,7 @@ from probgrasp.reports import diagnostics as diag
 from probgrasp.reports.datatree import belief_to_datatree
 from probgrasp.reports.io import atomic_write_text, load_datatree, save_datatree
 from probgrasp.reports.synthetic import importance_belief
+from probgrasp.rundir import RunDir
 
 C, D = 2, 1000
 SC = Scenario()
@@ -251,7 +252,7 @@ def test_fig3_densities_come_from_the_model():
 
 
 def _belief_trees(run_dir, engine):
-    files = sorted((run_dir / "beliefs" / engine).glob("attempt-*.nc"), key=lambda p: int(p.stem[8:]))
+    files = [path for _, _, path in RunDir(run_dir).belief_files(engine)]
     return [load_datatree(p) for p in files]
 
 
@@ -766,7 +767,7 @@ def test_report_from_a_real_particle_filter_episode(tmp_path):
     n = int(ep.n_attempts)
     assert len(dts) == n + 1 and "planner" in dts[0].children
     for t, dt in enumerate(dts):
-        save_datatree(dt, tmp_path / "beliefs" / engine.name / f"attempt-{t}.nc")
+        save_datatree(dt, RunDir(tmp_path).belief_file(engine.name, t))
     summary = episode_summary(ep, SC, engine.name, 0, SITES, {})
     atomic_write_text(tmp_path / "summary.json", json.dumps(summary))
     atomic_write_text(tmp_path / "scenario.toml", SC.to_toml())
