@@ -187,7 +187,7 @@ def profile_smc():
 
 def profile_demo():
     import probgrasp.reports.figures.run as run_figures
-    from probgrasp.reports.io import load_beliefs
+    from probgrasp.rundir import RunDir
 
     env = dict(os.environ)
     cache = tempfile.mkdtemp(prefix="probgrasp-profile-cache-")
@@ -227,10 +227,10 @@ def profile_demo():
                  "arviz_pair", "arviz_energy", "save_figure"):
         timed(name)
     # warm-up: compiles, fills font caches
-    run_figures.generate_run_figures(out, load_beliefs(out), force=True)
+    run_figures.generate_run_figures(out, RunDir(out).beliefs_by_engine(), force=True)
     times.clear()
     t = time.perf_counter()
-    beliefs = load_beliefs(out)
+    beliefs = RunDir(out).beliefs_by_engine()
     times["load_beliefs"] = time.perf_counter() - t
     run_figures.generate_run_figures(out, beliefs, force=True)
     total = time.perf_counter() - t

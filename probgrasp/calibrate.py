@@ -33,11 +33,11 @@ def run_calibrate(sc, name: str, stage: Path, *, replications: int, draws: int, 
                      grasps=DEFAULT_GRASPS["one" if attempts == 1 else "two"],
                      rng_key=jax.random.key(sc.seed), progress=on_progress)
     (stage / "scenario.toml").write_text(sc.to_toml())
+    from probgrasp.report import build_report
     from probgrasp.reports.datatree import package_versions
-    from probgrasp.reports.html import build_sbc_report
 
     write_json(stage / "sbc.json", {**result.to_dict(), "versions": package_versions()})
     (stage / "figures").mkdir()
     plot_sbc(result, stage / "figures" / "sbc.png")
-    build_sbc_report(stage)
+    build_report(stage)
     return result

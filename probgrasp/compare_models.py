@@ -31,12 +31,8 @@ def run_compare_models(model_objs, sc, name: str, stage: Path, *, observations: 
     from probgrasp.inference.studies.comparison import DEFAULT_OFFLINE_GRASPS
     from probgrasp.inference.studies.model_comparison import compare_models, simulate_observations
     from probgrasp.models import get_model, write_observations
-    from probgrasp.reports.model_comparison import (
-        build_model_comparison_report,
-        comparison_json,
-        plot_model_compare,
-        plot_model_evidence,
-    )
+    from probgrasp.report import build_report
+    from probgrasp.reports.model_comparison import comparison_json, plot_model_compare, plot_model_evidence
 
     update = progress or (lambda **_: None)
     if observations is not None:
@@ -73,6 +69,6 @@ def run_compare_models(model_objs, sc, name: str, stage: Path, *, observations: 
     plot_model_evidence(doc, stage / "figures" / "model_evidence.png")
     if result.compare_table is not None:
         plot_model_compare(result.compare_table, stage / "figures" / "model_compare.png")
-    build_model_comparison_report(stage)
+    build_report(stage)
     update(completed=len(model_objs) + 1)
     return doc

@@ -22,10 +22,12 @@ def run_infer(recording, sc, name: str, engine, stage: Path, *, observations: Pa
     summary.
     """
     from probgrasp.inference.session import infer_recording
-    from probgrasp.models import get_model, write_observations
-    from probgrasp.reports.figures import generate_run_figures
-    from probgrasp.reports.html import build_report
-    from probgrasp.reports.io import load_beliefs, save_datatree
+    from probgrasp.models import get_model, latent_sites, write_observations
+    from probgrasp.report import build_report, run_figures
+    from probgrasp.reports.datatree import recorded_datatrees
+    from probgrasp.reports.io import save_datatree
+    from probgrasp.rundir import RunDir
+    from probgrasp.summary import recorded_summary
 
     update = progress or (lambda **_: None)
     model = get_model(sc.model)
@@ -38,16 +40,17 @@ def run_infer(recording, sc, name: str, engine, stage: Path, *, observations: Pa
     timings = {"inference_s": time.perf_counter() - t0}
     update(description="saving beliefs")
     t0 = time.perf_counter()
-    bdir = stage / "beliefs" / name
-    bdir.mkdir(parents=True)
-    for t, dt in enumerate(run.datatrees()):
-        save_datatree(dt, bdir / f"attempt-{t}.nc")
-    summary = run.summary(source="file", versions=versions, observations_file=observations)
+    layout = RunDir(stage)
+    layout.belief_dir(name).mkdir(parents=True)
+    for t, dt in enumerate(recorded_datatrees(run)):
+        save_datatree(dt, layout.belief_file(name, t))
+    summary = recorded_summary("infer", run.engine, sc, run.seed, latent_sites(model, sc), run.attempts,
+                               versions=versions, observations_file=observations)
     write_json(stage / "summary.json", summary)
     timings["save_s"] = time.perf_counter() - t0
     update(advance=1, description="figures")
     t0 = time.perf_counter()
-    generate_run_figures(stage, load_beliefs(stage), engine=name)
+    run_figures(stage, engine=name)
     timings["figures_s"] = time.perf_counter() - t0
     write_json(stage / "timings.json", timings)
     update(advance=1, description="report")

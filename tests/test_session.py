@@ -17,12 +17,13 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 import pytest
+from run_schema import assert_valid_summary
 
 from probgrasp import sim
 from probgrasp.cli import main
 from probgrasp.inference.engines import make_engine
 from probgrasp.inference.grid import grid_posterior
-from probgrasp.inference.session import GraspSession, SessionError, infer_recording, read_session
+from probgrasp.inference.session import SessionError, infer_recording
 from probgrasp.inference.studies.comparison import offline_sequence
 from probgrasp.models import (
     ObservationFileError,
@@ -31,6 +32,7 @@ from probgrasp.models import (
     read_observations,
     write_observations,
 )
+from probgrasp.session import GraspSession, read_session
 
 HEADER = "x,y,theta,d1,d2,touched1,touched2"
 
@@ -169,8 +171,8 @@ def test_infer_cli_writes_a_run_without_ground_truth(tmp_path, cli, monkeypatch)
     res = cli("infer", "--observations", path.name, "--engine", "pf-bayes", "--out", "run")
     assert res.returncode == 0, res.stderr
     run = tmp_path / "run"
-    summary = json.loads((run / "summary.json").read_text())
-    assert summary["mode"] == "recorded" and summary["n_attempts"] == 2
+    summary = assert_valid_summary(run, "infer")
+    assert summary["n_attempts"] == 2
 
     def keys(x):
         if isinstance(x, dict):
@@ -220,6 +222,8 @@ def test_session_in_python_rebuilds_bit_for_bit(tmp_path):
     for a, b in zip(jax.tree.leaves(s._state), jax.tree.leaves(again._state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert again.plan() == s.plan()  # the same next plan from disk
+    summary = assert_valid_summary(tmp_path / "s", "session")  # the run-directory view
+    assert summary["n_attempts"] == 1 and summary["attempts"][0]["planned"]
     with pytest.raises(SessionError, match="no planned grasp"):
         GraspSession(sc, "pf-bayes").observe(1.0, 1.0)
     # an in-memory session saved later holds every step
@@ -246,6 +250,7 @@ def test_session_cli_errors(tmp_path, cli):
     res = cli("session", "observe", d, "--d1", 1.0, "--d2", 1.2, "--grasp", "0,0,0")
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["attempt"] == 1
+    assert_valid_summary(d, "session")
     shown = json.loads(cli("session", "show", d).stdout)
     assert shown["n_attempts"] == 1 and shown["attempts"][0]["planned"] is False
     assert set(shown["belief"]["mean"]) == {"x0", "y0", "theta0"} and not shown["stop"]
@@ -301,7 +306,7 @@ import json, sys
 from pathlib import Path
 sys.path.insert(0, {tests!r})
 from test_session import robot_reading
-from probgrasp.inference.session import GraspSession
+from probgrasp.session import GraspSession
 action, dirs = sys.argv[1], sys.argv[2:]
 out = {{}}
 for d in dirs:

@@ -156,14 +156,7 @@ def known_errors():
     from probgrasp.plugins import PluginError
     from probgrasp.rundir import RunDirError
 
-    errs = [CLIError, ScenarioError, MeasurementError, RunDirError, PluginError, SessionError]
-    try:
-        from probgrasp.reports.html import RunDirError as ReportRunDirError
-
-        errs.append(ReportRunDirError)
-    except ImportError:  # pragma: no cover
-        pass
-    return tuple(errs)
+    return (CLIError, ScenarioError, MeasurementError, RunDirError, PluginError, SessionError)
 
 
 def run_app(app: typer.Typer, argv) -> int:

@@ -28,11 +28,11 @@ def report(
     load_recorded_plugins(run_dir, replacements=bool(plugin),
                           warn=lambda msg: typer.echo(f"warning: {msg}", err=True))
     if (run_dir / "session.json").is_file():  # a grasp session: its views from the committed steps
-        from probgrasp.inference.session import GraspSession, session_lock
+        from probgrasp.session import GraspSession, session_lock
 
         with session_lock(run_dir):
             GraspSession.load(run_dir).refresh_views()
-    from probgrasp.reports.html import build_report
+    from probgrasp.report import build_report
 
     html, md = build_report(run_dir)
     typer.echo(f"wrote {html} and {md}")

@@ -1,7 +1,7 @@
 """``probgrasp session ...``: a robot program drives the grasp loop, one step a process.
 
 The measurements come from outside the package, so nothing a session writes claims to know the
-true pose or the true stability.  See :mod:`probgrasp.inference.session` for the session
+true pose or the true stability.  See :mod:`probgrasp.session` for the session
 directory and its crash and concurrency guarantees.
 """
 
@@ -70,7 +70,7 @@ def _grasp(text):
 
 
 def _existing_session(directory: Path) -> None:
-    from probgrasp.inference.session import read_session
+    from probgrasp.session import read_session
 
     read_session(directory)  # SessionError: one line naming what is wrong
 
@@ -98,7 +98,7 @@ def session_new(
     from probgrasp.rundir import check_writable
 
     check_writable(directory)
-    from probgrasp.inference.session import GraspSession
+    from probgrasp.session import GraspSession
 
     s = GraspSession.create(directory, sc, fitted[name], seed=sc.seed, plugins=plugins, force=force)
     _echo_json({"session": str(directory), "scenario": sc.name, "model": sc.model, "engine": name,
@@ -111,7 +111,7 @@ def session_plan(directory: Path = typer.Argument(help="a session directory", me
     or the attempt cap is reached -- then grasp is the one to lift at)."""
     setup_jax()
     _existing_session(directory)
-    from probgrasp.inference.session import GraspSession, session_lock
+    from probgrasp.session import GraspSession, session_lock
 
     with session_lock(directory):
         _load_session_plugins(directory)
@@ -138,7 +138,7 @@ def session_observe(
     s_obs = _flag(stable, "--stable")
     g = _grasp(grasp)
     _existing_session(directory)
-    from probgrasp.inference.session import GraspSession, session_lock
+    from probgrasp.session import GraspSession, session_lock
 
     with session_lock(directory):
         _load_session_plugins(directory)
@@ -154,7 +154,7 @@ def session_show(directory: Path = typer.Argument(help="a session directory", me
     """Print the session's history, current belief and status as JSON."""
     setup_jax()
     _existing_session(directory)
-    from probgrasp.inference.session import GraspSession
+    from probgrasp.session import GraspSession
 
     _load_session_plugins(directory)
     _echo_json(GraspSession.load(directory).show(), indent=1)

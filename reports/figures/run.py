@@ -1,5 +1,5 @@
 """The figures of a run directory: which ones it gets, in report order, each made only when
-missing, from the beliefs the caller loaded (``reports.io.load_beliefs``)."""
+missing, from the beliefs the caller loaded (``probgrasp.rundir.RunDir.beliefs_by_engine``)."""
 
 from __future__ import annotations
 
@@ -26,8 +26,9 @@ def generate_run_figures(run_dir, beliefs: dict, *, engine: str | None = None, f
                          failures: list | None = None) -> list[FigureInfo]:
     """Every figure of a run directory, made from its files only when missing (or ``force``).
 
-    ``beliefs``: engine name -> its belief DataTrees in attempt order (``reports.io.load_beliefs``
-    of the run directory). ``engine`` picks the engine whose episode Fig. 4 shows (default:
+    ``beliefs``: engine name -> its belief DataTrees in attempt order, loaded by the caller
+    (``probgrasp.rundir.RunDir.beliefs_by_engine``).  ``engine`` picks the engine whose
+    episode Fig. 4 shows (default:
     ``summary.json``'s engine, else the first). Returns the figures in report order with
     captions. With a ``failures`` list, a figure that cannot be made is skipped and
     ``(name, error)`` appended to it; without one, the error propagates.
