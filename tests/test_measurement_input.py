@@ -21,7 +21,8 @@ from probgrasp.inference.belief import ess_from_log_weights, flat_particles
 from probgrasp.models import MeasurementError, Observations, Scenario, get_model
 
 MODEL = get_model("paper")
-N = 256  # small populations: these tests are about flags and finiteness, not accuracy
+N = 128  # small populations (the same as test_engine_properties, so the compiled engines are
+# shared through the compilation cache): these tests are about flags and finiteness, not accuracy
 SCENARIO = Scenario().replace(**{"filter.n_particles": N, "smc.n_particles": N})
 CAP = SCENARIO.loop.max_attempts
 G0 = [0.0, 0.0, 0.0]
