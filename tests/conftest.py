@@ -3,3 +3,15 @@ import os
 # NUTS runs chains in parallel on host devices; the count must be set before JAX starts.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+from probgrasp.jaxconfig import configure  # noqa: E402
+
+# The persistent compilation cache from the first compilation on (the CLI commands that tests
+# run in-process would turn it on later anyway): the two xdist workers and the CLI
+# subprocesses then load what another process already compiled instead of compiling it again,
+# which on an empty cache (a fresh clone) is most of the fast suite's time.  Same directory as
+# the CLI's ($PROBGRASP_CACHE_DIR, else the user cache dir; PROBGRASP_CACHE_DIR=off disables).
+configure()
+
+# the compile counter, its per-test log and the fast suite's compile budget
+pytest_plugins = ["compile_budget", "pytester"]
