@@ -25,9 +25,10 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn  
 
 from benchmarks.timing import git_commit  # noqa: E402
 from probgrasp.inference.engines import available_engines  # noqa: E402
-from probgrasp.inference.studies.scale_study import closed_loop_study, study_table  # noqa: E402
+from probgrasp.inference.studies.scale_study import closed_loop_study  # noqa: E402
 from probgrasp.models import load_scenario  # noqa: E402
 from probgrasp.reports.datatree import package_versions  # noqa: E402
+from probgrasp.reports.sweep import study_table  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 OUT_JSON = HERE / "closed_loop.json"

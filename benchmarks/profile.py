@@ -227,12 +227,14 @@ def profile_demo():
                  "arviz_pair", "arviz_energy", "save_figure"):
         timed(name)
     # warm-up: compiles, fills font caches
-    run_figures.generate_run_figures(out, RunDir(out).beliefs_by_engine(), force=True)
+    run = RunDir(out)
+    run_figures.generate_run_figures(run.figures_dir, run.read_scenario(), run.beliefs_by_engine(),
+                                     force=True)
     times.clear()
     t = time.perf_counter()
-    beliefs = RunDir(out).beliefs_by_engine()
+    beliefs = run.beliefs_by_engine()
     times["load_beliefs"] = time.perf_counter() - t
-    run_figures.generate_run_figures(out, beliefs, force=True)
+    run_figures.generate_run_figures(run.figures_dir, run.read_scenario(), beliefs, force=True)
     total = time.perf_counter() - t
     print("  figures in-process (second call):")
     _row("all figures", total * 1e3, total * 1e3)

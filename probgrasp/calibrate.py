@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from probgrasp.rundir import write_json
+from probgrasp.rundir import RunDir
 
 __all__ = ["run_calibrate"]
 
@@ -32,12 +32,13 @@ def run_calibrate(sc, name: str, stage: Path, *, replications: int, draws: int, 
     result = run_sbc(name, get_model(sc.model), sc, replications=replications, num_draws=draws,
                      grasps=DEFAULT_GRASPS["one" if attempts == 1 else "two"],
                      rng_key=jax.random.key(sc.seed), progress=on_progress)
-    (stage / "scenario.toml").write_text(sc.to_toml())
+    run = RunDir(stage)
+    run.write_text(run.scenario_file, sc.to_toml())
     from probgrasp.report import build_report
     from probgrasp.reports.datatree import package_versions
 
-    write_json(stage / "sbc.json", {**result.to_dict(), "versions": package_versions()})
-    (stage / "figures").mkdir()
-    plot_sbc(result, stage / "figures" / "sbc.png")
+    run.write_record("calibrate", {**result.to_dict(), "versions": package_versions()})
+    run.figures_dir.mkdir()
+    plot_sbc(result, run.figure_file("sbc"))
     build_report(stage)
     return result

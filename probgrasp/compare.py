@@ -35,7 +35,7 @@ def _prepare(run: RunDir, scenario: Scenario, *, force: bool, resume: bool) -> N
             raise RunDirError(f"--resume: the scenario differs from the one saved in {saved}")
     else:
         run.write_text(saved, scenario.to_toml())
-    run.partial_file("offline", "reference").parent.mkdir(exist_ok=True)
+    run.partial_dir.mkdir(exist_ok=True)
 
 
 def _save_beliefs(run: RunDir, name, scenario, model, beliefs, seed):
@@ -217,7 +217,7 @@ def run_compare(scenario: Scenario, engines, out: Path, *, seeds: int, replicate
         records += recs
     run.write_json(run.comparison_file, records)
     run.write_text(run.comparison_md, comparison_markdown(records))
-    run.write_json(run.summary_file, _summary(scenario, model, records, versions or {}))
+    run.write_record("compare", _summary(scenario, model, records, versions or {}))
     run_figures(run.path, force=True)
     build_report(run.path)
     return comparison_table(records, title=f"{scenario.name}: engines vs the grid posterior")

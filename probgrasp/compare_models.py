@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from probgrasp.rundir import write_json
+from probgrasp.rundir import RunDir
 
 __all__ = ["run_compare_models"]
 
@@ -55,20 +55,21 @@ def run_compare_models(model_objs, sc, name: str, stage: Path, *, observations: 
     def on_progress(what, done, total):
         update(description=what, completed=done, total=total + 1)
 
-    (stage / "scenario.toml").write_text(sc.to_toml())
-    write_observations(stage / "observations.csv", np.asarray(obs.grasp)[:n_att],
+    run = RunDir(stage)
+    run.write_text(run.scenario_file, sc.to_toml())
+    write_observations(run.observations_file, np.asarray(obs.grasp)[:n_att],
                        np.asarray(obs.distance)[:n_att], np.asarray(obs.touched)[:n_att], stable)
     t0 = time.perf_counter()
     result = compare_models(model_objs, sc, obs, name, replicates=replicates, seed=seed,
                             draws=draws, progress=on_progress)
     doc = comparison_json(result, scenario=sc, source=source, versions=versions,
                           wall_s=time.perf_counter() - t0)
-    write_json(stage / "model_comparison.json", doc)
+    run.write_record("compare-models", doc)
     update(description="figures and report")
-    (stage / "figures").mkdir()
-    plot_model_evidence(doc, stage / "figures" / "model_evidence.png")
+    run.figures_dir.mkdir()
+    plot_model_evidence(doc, run.figure_file("model_evidence"))
     if result.compare_table is not None:
-        plot_model_compare(result.compare_table, stage / "figures" / "model_compare.png")
+        plot_model_compare(result.compare_table, run.figure_file("model_compare"))
     build_report(stage)
     update(completed=len(model_objs) + 1)
     return doc

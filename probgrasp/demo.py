@@ -77,5 +77,5 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     for t, dt in enumerate(episode_to_datatrees(episode, engine=engine, scenario=scenario,
                                                 seed=seed, model=model)):
         save_datatree(dt, run.belief_file(engine_name, t))
-    run.write_json(run.summary_file, summary)
+    run.write_record("demo", summary)
     return {"summary": summary, "episode": episode, "model": model, "episode_s": wall}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from probgrasp.rundir import write_json
+from probgrasp.rundir import RunDir
 
 __all__ = ["run_infer"]
 
@@ -26,13 +26,13 @@ def run_infer(recording, sc, name: str, engine, stage: Path, *, observations: Pa
     from probgrasp.report import build_report, run_figures
     from probgrasp.reports.datatree import recorded_datatrees
     from probgrasp.reports.io import save_datatree
-    from probgrasp.rundir import RunDir
     from probgrasp.summary import recorded_summary
 
     update = progress or (lambda **_: None)
     model = get_model(sc.model)
-    (stage / "scenario.toml").write_text(sc.to_toml())
-    write_observations(stage / "observations.csv", recording.grasp, recording.distance,
+    layout = RunDir(stage)
+    layout.write_text(layout.scenario_file, sc.to_toml())
+    write_observations(layout.observations_file, recording.grasp, recording.distance,
                        recording.touched, recording.stable)
     t0 = time.perf_counter()
     run = infer_recording(recording, engine, model, sc, seed=sc.seed,
@@ -40,19 +40,18 @@ def run_infer(recording, sc, name: str, engine, stage: Path, *, observations: Pa
     timings = {"inference_s": time.perf_counter() - t0}
     update(description="saving beliefs")
     t0 = time.perf_counter()
-    layout = RunDir(stage)
     layout.belief_dir(name).mkdir(parents=True)
     for t, dt in enumerate(recorded_datatrees(run)):
         save_datatree(dt, layout.belief_file(name, t))
     summary = recorded_summary("infer", run.engine, sc, run.seed, latent_sites(model, sc), run.attempts,
                                versions=versions, observations_file=observations)
-    write_json(stage / "summary.json", summary)
+    layout.write_record("infer", summary)
     timings["save_s"] = time.perf_counter() - t0
     update(advance=1, description="figures")
     t0 = time.perf_counter()
     run_figures(stage, engine=name)
     timings["figures_s"] = time.perf_counter() - t0
-    write_json(stage / "timings.json", timings)
+    layout.write_json(layout.timings_file, timings)
     update(advance=1, description="report")
     build_report(stage)
     return summary

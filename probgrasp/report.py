@@ -18,14 +18,22 @@ __all__ = ["build_report", "run_figures"]
 def run_figures(run_dir, *, engine: str | None = None, force: bool = False, failures: list | None = None,
                 beliefs: dict | None = None):
     """Every figure of a demo, compare, infer or session run, made from its saved beliefs when
-    missing (or ``force``): :func:`probgrasp.reports.figures.generate_run_figures` on the beliefs
-    that :meth:`RunDir.beliefs_by_engine` loads (or ``beliefs``, already loaded)."""
+    missing (or ``force``): :func:`probgrasp.reports.figures.generate_run_figures` on the run's
+    scenario and the beliefs that :meth:`RunDir.beliefs_by_engine` loads (or ``beliefs``, already
+    loaded), Fig. 4 of ``engine`` (default: ``summary.json``'s engine, else the first)."""
     from probgrasp.reports.figures import generate_run_figures
 
     run = RunDir(run_dir)
     if beliefs is None:
         beliefs = run.beliefs_by_engine()
-    return generate_run_figures(run.path, beliefs, engine=engine, force=force, failures=failures)
+    if engine is None:
+        try:
+            summary = run.read_json(run.summary_file, required=False)
+        except RunDirError:
+            summary = None  # a corrupt summary is reported by the report, not by its figures
+        engine = summary.get("engine") if isinstance(summary, dict) else None
+    return generate_run_figures(run.figures_dir, run.read_scenario(), beliefs, engine=engine,
+                                force=force, failures=failures)
 
 
 def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
@@ -79,7 +87,7 @@ def _calibration(run: RunDir, force_figures: bool) -> tuple[str, str]:
         record = sbc_record(raw)
     except ValueError as e:
         raise RunDirError(f"{run.sbc_file}: {e}") from None
-    path = run.figures_dir / "sbc.png"
+    path = run.figure_file("sbc")
     figure, error = None, ""
     try:
         if force_figures or not path.is_file():

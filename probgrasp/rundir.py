@@ -26,10 +26,13 @@ from pathlib import Path
 __all__ = ["RunDir", "RunDirError", "KINDS", "staged_run_dir", "check_destination", "check_writable",
            "output_errors", "write_json", "read_json"]
 
-# what made a run directory: summary.json records it as "kind"; the runs without a summary.json
-# are known by the one record they hold
+# what made a run directory: the run's record (summary.json, or the one record of the runs without
+# one) says it as "kind", written by RunDir.write_record
 KINDS = ("demo", "compare", "infer", "session", "calibrate", "compare-models", "sweep")
-_RECORD_OF_KIND = {"sweep": "sweep.json", "calibrate": "sbc.json", "compare-models": "model_comparison.json"}
+_RECORD_OF_KIND = {"demo": "summary.json", "compare": "summary.json", "infer": "summary.json",
+                   "session": "summary.json", "calibrate": "sbc.json",
+                   "compare-models": "model_comparison.json", "sweep": "sweep.json"}
+_RECORDS = tuple(dict.fromkeys(_RECORD_OF_KIND.values()))  # where kind() looks, in this order
 _BELIEF_PREFIX, _BELIEF_SUFFIX = "attempt-", ".nc"
 # what a report needs of the records (the full schema: docs/run-directory.schema.json)
 _SUMMARY_KEYS = ("kind", "scenario_name", "engine", "seed", "n_attempts", "stable", "sites", "attempts")
@@ -158,7 +161,10 @@ class RunDir:
 
         scenario.toml  plugins.json  summary.json  timings.json  observations.csv
         comparison.json  comparison.md  partial/<mode>-<engine>.json      (compare)
-        sbc.json (calibrate)  model_comparison.json (compare-models)  sweep.json (sweep)
+        sbc.json (calibrate)  model_comparison.json (compare-models)
+        sweep.json  sweep.toml  manifest.json  results.parquet  episodes.parquet
+        replications.parquet  closed_loop.md  units/<id>.parquet  units/<id>.json      (sweep)
+        session.json  steps/<t>/                                                       (session)
         beliefs/<engine>/attempt-<t>.nc   the belief after t attempts (t = 0: the prior)
         figures/*.png  report.html  report.md
     """
@@ -180,7 +186,37 @@ class RunDir:
 
     @property
     def summary_file(self) -> Path:
-        return self.path / "summary.json"
+        return self.path / _RECORD_OF_KIND["demo"]
+
+    def record_file(self, kind: str) -> Path:
+        """The record that says what made a run of ``kind`` (``summary.json``, ``sbc.json``, ...)."""
+        if kind not in KINDS:
+            raise RunDirError(f"kind: expected one of {', '.join(KINDS)}, got {kind!r}")
+        return self.path / _RECORD_OF_KIND[kind]
+
+    @property
+    def session_file(self) -> Path:
+        """The committed state of a grasp session (:mod:`probgrasp.session`)."""
+        return self.path / "session.json"
+
+    @property
+    def lock_file(self) -> Path:
+        """What a process holds while it changes a grasp session."""
+        return self.path / ".lock"
+
+    @property
+    def steps_dir(self) -> Path:
+        """A grasp session's committed steps, ``steps/<t>/``."""
+        return self.path / "steps"
+
+    def step_dir(self, t: int) -> Path:
+        """The committed step ``t`` of a grasp session (the state and belief after ``t`` attempts)."""
+        return self.steps_dir / str(int(t))
+
+    @staticmethod
+    def step_files(step_dir) -> tuple[Path, Path]:
+        """``(state.pkl, belief.nc)`` inside a step directory, committed or staged."""
+        return Path(step_dir) / "state.pkl", Path(step_dir) / "belief.nc"
 
     @property
     def timings_file(self) -> Path:
@@ -211,8 +247,36 @@ class RunDir:
         return self.path / _RECORD_OF_KIND["sweep"]
 
     @property
+    def sweep_toml(self) -> Path:
+        """The sweep file a sweep ran."""
+        return self.path / "sweep.toml"
+
+    @property
+    def manifest_file(self) -> Path:
+        """A sweep's resumable manifest."""
+        return self.path / "manifest.json"
+
+    @property
+    def units_dir(self) -> Path:
+        return self.path / "units"
+
+    def unit_files(self, uid: str) -> tuple[Path, Path]:
+        """A finished unit of a sweep: ``(units/<id>.parquet, units/<id>.json)``."""
+        return self.units_dir / f"{uid}.parquet", self.units_dir / f"{uid}.json"
+
+    @property
     def results_file(self) -> Path:
         return self.path / "results.parquet"
+
+    @property
+    def episodes_file(self) -> Path:
+        """The per-episode records of a closed-loop sweep."""
+        return self.path / "episodes.parquet"
+
+    @property
+    def replications_file(self) -> Path:
+        """The per-replication records of a calibration sweep."""
+        return self.path / "replications.parquet"
 
     @property
     def closed_loop_md(self) -> Path:
@@ -222,6 +286,10 @@ class RunDir:
     @property
     def figures_dir(self) -> Path:
         return self.path / "figures"
+
+    def figure_file(self, name: str) -> Path:
+        """The figure ``name`` of the report: ``figures/<name>.png``."""
+        return self.figures_dir / f"{name}.png"
 
     @property
     def report_html(self) -> Path:
@@ -235,9 +303,14 @@ class RunDir:
     def beliefs_dir(self) -> Path:
         return self.path / "beliefs"
 
+    @property
+    def partial_dir(self) -> Path:
+        """The finished units of a resumable comparison."""
+        return self.path / "partial"
+
     def partial_file(self, mode: str, engine: str) -> Path:
         """A finished unit of a resumable comparison: ``partial/<mode>-<engine>.json``."""
-        return self.path / "partial" / f"{mode}-{engine}.json"
+        return self.partial_dir / f"{mode}-{engine}.json"
 
     def belief_dir(self, engine: str) -> Path:
         return self.beliefs_dir / engine
@@ -260,21 +333,22 @@ class RunDir:
 
     # -- the kind --------------------------------------------------------------------------------
     def kind(self) -> str:
-        """What made this run directory (one of :data:`KINDS`): ``summary.json``'s ``kind``, or
-        the kind whose record (``sweep.json``, ``sbc.json``, ``model_comparison.json``) it holds."""
+        """What made this run directory (one of :data:`KINDS`): the ``kind`` its record
+        (``summary.json``, ``sbc.json``, ``model_comparison.json`` or ``sweep.json``) says,
+        as :meth:`write_record` wrote it."""
         if not self.path.is_dir():
             raise RunDirError(f"{self.path}: run directory does not exist")
-        if self.summary_file.is_file():
-            summary = self.read_json(self.summary_file)
-            kind = summary.get("kind") if isinstance(summary, dict) else None
-            if kind not in KINDS:
-                raise RunDirError(f"{self.summary_file}: kind: expected one of {', '.join(KINDS)}, "
-                                  f"got {kind!r}")
-            return kind
-        for kind, name in _RECORD_OF_KIND.items():
-            if (self.path / name).is_file():
+        for name in _RECORDS:
+            path = self.path / name
+            if path.is_file():
+                record = self.read_json(path)
+                kind = record.get("kind") if isinstance(record, dict) else None
+                if kind not in KINDS or _RECORD_OF_KIND[kind] != name:
+                    kinds = [k for k, n in _RECORD_OF_KIND.items() if n == name]
+                    raise RunDirError(f"{path}: kind: expected one of {', '.join(kinds)}, got {kind!r}")
                 return kind
-        raise RunDirError(f"{self.summary_file}: missing (not a probgrasp run directory?)")
+        raise RunDirError(f"{self.path}: no recorded kind (none of {', '.join(_RECORDS)}; "
+                          "not a probgrasp run directory?)")
 
     # -- reading and writing ---------------------------------------------------------------------
     # the methods below take the paths of the layout above (``run.summary_file``, ...)
@@ -400,6 +474,13 @@ class RunDir:
         except (OSError, ValueError) as e:
             raise RunDirError(f"{self.results_file}: missing or unreadable ({e})") from None
         return summary, table
+
+    def write_record(self, kind: str, data: dict) -> Path:
+        """Write the record of a run of ``kind`` (:meth:`record_file`) atomically, its ``kind``
+        first: what :meth:`kind` reads back."""
+        if data.get("kind", kind) != kind:
+            raise RunDirError(f"kind: the record of a {kind} run says {data['kind']!r}")
+        return self.write_json(self.record_file(kind), {"kind": kind, **data})
 
     def write_json(self, path, data) -> Path:
         """Write ``data`` as JSON to ``path`` atomically."""

@@ -53,9 +53,7 @@ from probgrasp.reports.io import save_datatree
 from probgrasp.rundir import RunDir
 from probgrasp.summary import recorded_summary
 
-__all__ = ["SessionBusy", "GraspSession", "read_session", "session_lock", "SESSION_FILE", "FORMAT"]
-
-SESSION_FILE = "session.json"
+__all__ = ["SessionBusy", "GraspSession", "read_session", "session_lock", "FORMAT"]
 FORMAT = 1
 _FAULT_ENV = "PROBGRASP_FAULT"  # fault injection for the crash tests: kill the process at a point
 
@@ -87,13 +85,14 @@ def session_lock(directory):
     import fcntl
 
     directory = Path(directory)
-    fd = os.open(directory / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    lock = RunDir(directory).lock_file
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise SessionBusy(f"session {directory}: busy: another probgrasp session command is "
-                              f"running on it (it holds {directory / '.lock'}); try again when it "
+                              f"running on it (it holds {lock}); try again when it "
                               "ends") from None
         yield
     finally:
@@ -154,7 +153,8 @@ class GraspSession:
         shutil.rmtree(stage, ignore_errors=True)
         stage.mkdir(parents=True)
         try:
-            (stage / "scenario.toml").write_text(scenario.to_toml())
+            staged = RunDir(stage)
+            staged.write_text(staged.scenario_file, scenario.to_toml())
             write_plugins_json(stage, s.plugins)
             s.directory = stage
             s._write_step(0)
@@ -176,12 +176,13 @@ class GraspSession:
         from probgrasp.models import Scenario, ScenarioError
 
         directory = Path(directory)
+        run = RunDir(directory)
         rec = read_session(directory)
         try:
             scenario = Scenario.from_toml(rec["scenario"])
         except ScenarioError as e:
-            raise SessionError(f"session {directory}: {SESSION_FILE}: scenario: {e}") from None
-        state_path = directory / "steps" / str(rec["step"]) / "state.pkl"
+            raise SessionError(f"session {directory}: {run.session_file.name}: scenario: {e}") from None
+        state_path, _ = run.step_files(run.step_dir(rec["step"]))
         try:
             with open(state_path, "rb") as f:
                 state = pickle.load(f)
@@ -308,7 +309,8 @@ class GraspSession:
             self.directory = directory
         else:
             directory.mkdir(parents=True, exist_ok=True)
-            (directory / "scenario.toml").write_text(self.scenario.to_toml())
+            run = RunDir(directory)
+            run.write_text(run.scenario_file, self.scenario.to_toml())
             write_plugins_json(directory, self.plugins)
             self.directory = directory
             for t in range(self.n_attempts + 1):
@@ -318,19 +320,20 @@ class GraspSession:
     def _write_step(self, t: int) -> None:
         """Write ``steps/<t>/`` (state and belief after ``t`` attempts) whole: staged, then renamed."""
         state, info = self._states[t]
-        steps = self.directory / "steps"
-        steps.mkdir(exist_ok=True)
-        final = steps / str(t)
-        stage = steps / f".{t}.partial-{os.getpid()}"
+        run = RunDir(self.directory)
+        run.steps_dir.mkdir(exist_ok=True)
+        final = run.step_dir(t)
+        stage = final.parent / f".{final.name}.partial-{os.getpid()}"
         shutil.rmtree(stage, ignore_errors=True)
         stage.mkdir()
-        with open(stage / "state.pkl", "wb") as f:
+        state_file, belief_file = RunDir.step_files(stage)
+        with open(state_file, "wb") as f:
             pickle.dump(jax.device_get(state), f, protocol=pickle.HIGHEST_PROTOCOL)
             f.flush()
             os.fsync(f.fileno())
         save_datatree(recorded_belief_datatree(self.engine, self.model, self.scenario, self._obs, t,
                                                self.seed, self.engine.belief(state), info),
-                      stage / "belief.nc")
+                      belief_file)
         if final.exists():  # left by a step killed before its commit: never committed
             shutil.rmtree(final)
         os.replace(stage, final)
@@ -352,7 +355,7 @@ class GraspSession:
         }
 
     def _commit(self) -> None:
-        _atomic_json(self.directory / SESSION_FILE, self._record())
+        _atomic_json(RunDir(self.directory).session_file, self._record())
 
     def summary(self) -> dict:
         return recorded_summary("session", self.engine, self.scenario, self.seed, self.sites, self.history,
@@ -366,7 +369,7 @@ class GraspSession:
         run = RunDir(self.directory)
         run.belief_dir(self.engine_name).mkdir(parents=True, exist_ok=True)
         for t in range(self.n_attempts + 1):
-            src, dst = self.directory / "steps" / str(t) / "belief.nc", run.belief_file(self.engine_name, t)
+            src, dst = RunDir.step_files(run.step_dir(t))[1], run.belief_file(self.engine_name, t)
             if dst.exists() and os.path.samefile(src, dst):
                 continue
             tmp = dst.parent / f".{dst.name}.tmp-{os.getpid()}"
@@ -380,7 +383,7 @@ class GraspSession:
         for _, t, old in run.belief_files(self.engine_name):  # beliefs of steps never committed
             if t > self.n_attempts:
                 old.unlink()
-        run.write_json(run.summary_file, self.summary())
+        run.write_record("session", self.summary())
 
     def show(self) -> dict:
         """History, current belief and status as plain JSON."""
@@ -405,22 +408,22 @@ class GraspSession:
 def read_session(directory) -> dict:
     """The committed ``session.json`` of ``directory`` (validated); :class:`SessionError` if not."""
     directory = Path(directory)
-    path = directory / SESSION_FILE
+    path = RunDir(directory).session_file
     if not directory.is_dir():
         raise SessionError(f"session {directory}: no such directory (create it with probgrasp session new)")
     if not path.is_file():
-        raise SessionError(f"session {directory}: not a session ({SESSION_FILE} missing)")
+        raise SessionError(f"session {directory}: not a session ({path.name} missing)")
     try:
         rec = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SessionError(f"session {directory}: {SESSION_FILE} is corrupt ({e})") from None
+        raise SessionError(f"session {directory}: {path.name} is corrupt ({e})") from None
     need = ("format", "engine", "seed", "scenario", "step", "history")
     if not isinstance(rec, dict) or any(k not in rec for k in need):
-        raise SessionError(f"session {directory}: {SESSION_FILE} lacks one of {', '.join(need)}")
+        raise SessionError(f"session {directory}: {path.name} lacks one of {', '.join(need)}")
     if rec["format"] != FORMAT:
         raise SessionError(f"session {directory}: format {rec['format']} is not supported (this "
                            f"probgrasp writes {FORMAT})")
     if rec["step"] != len(rec["history"]):
-        raise SessionError(f"session {directory}: {SESSION_FILE} is inconsistent (step {rec['step']}, "
+        raise SessionError(f"session {directory}: {path.name} is inconsistent (step {rec['step']}, "
                            f"{len(rec['history'])} attempts)")
     return rec

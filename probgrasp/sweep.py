@@ -40,10 +40,11 @@ from pathlib import Path
 
 from distributed import WorkerPlugin
 
-__all__ = ["run_sweep", "finish_sweep", "SweepWorkerSetup", "prepare_worker", "WORKER_XLA_FLAGS",
-           "MANIFEST", "unit_done", "SweepRunError"]
+from probgrasp.rundir import RunDir, read_json, write_json
 
-MANIFEST = "manifest.json"
+__all__ = ["run_sweep", "finish_sweep", "SweepWorkerSetup", "prepare_worker", "WORKER_XLA_FLAGS",
+           "unit_done", "SweepRunError"]
+
 WORKER_XLA_FLAGS = ("--xla_force_host_platform_device_count=1 --xla_cpu_multi_thread_eigen=false "
                     "intra_op_parallelism_threads=1")
 _PREPARED: set = set()
@@ -107,13 +108,9 @@ def _unit_task(unit, plugins, cache_dir):
 # --- the run directory -----------------------------------------------------------------------
 
 
-def _unit_paths(out: Path, uid: str) -> tuple[Path, Path]:
-    return out / "units" / f"{uid}.parquet", out / "units" / f"{uid}.json"
-
-
 def unit_done(out, uid: str) -> bool:
     """A unit is finished when its Parquet file and then its JSON record were written."""
-    pq, js = _unit_paths(Path(out), uid)
+    pq, js = RunDir(out).unit_files(uid)
     if not (pq.is_file() and js.is_file()):
         return False
     try:
@@ -126,9 +123,7 @@ def _write_unit(out: Path, unit, result: dict) -> dict:
     import pandas as pd
 
     from probgrasp.reports.io import atomic_path
-    from probgrasp.rundir import write_json
-
-    pq, js = _unit_paths(out, unit.id)
+    pq, js = RunDir(out).unit_files(unit.id)
     df = pd.DataFrame.from_records(result["records"], columns=["engine", "seed", "attempt", "metric",
                                                                "site", "value", "episode"])
     df["episode"] = df["episode"].astype("Int64")
@@ -143,9 +138,7 @@ def _write_unit(out: Path, unit, result: dict) -> dict:
 
 
 def _write_manifest(out: Path, sweep, units, done: set) -> None:
-    from probgrasp.rundir import write_json
-
-    write_json(out / MANIFEST, {
+    write_json(RunDir(out).manifest_file, {
         "kind": "sweep-manifest", "task": sweep.task, "sweep_file": sweep.text,
         "axes": [[a, [list(v) if isinstance(v, tuple) else v for v in vals]] for a, vals in sweep.axes],
         "engines": list(sweep.engines), "seeds": list(sweep.seeds),
@@ -207,12 +200,11 @@ def run_sweep(sweep, out, *, scheduler: str | None = None, workers: int | None =
     units = sweep_units(sweep)
     if force and out.exists():
         shutil.rmtree(out)
-    (out / "units").mkdir(parents=True, exist_ok=True)
+    run = RunDir(out)
+    run.units_dir.mkdir(parents=True, exist_ok=True)
     done = {u.id for u in units if unit_done(out, u.id)} if resume else set()
     _write_manifest(out, sweep, units, done)
-    from probgrasp.reports.io import atomic_write_text
-
-    atomic_write_text(out / "sweep.toml", sweep.text)
+    run.write_text(run.sweep_toml, sweep.text)
     todo = [u for u in units if u.id not in done]
     total = len(units)
     if progress is not None:
@@ -268,12 +260,12 @@ def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int,
 
     from probgrasp.inference.studies.sweep import axis_value, merge_units
     from probgrasp.reports.io import atomic_path
-    from probgrasp.rundir import read_json, write_json
 
     out = Path(out)
+    run = RunDir(out)
     frames, timings = [], []
     for u in units:
-        pq, js = _unit_paths(out, u.id)
+        pq, js = run.unit_files(u.id)
         rec = read_json(js)
         timings.append({k: rec.get(k) for k in ("id", "label", "engine", "seeds", "episodes", "compile_s",
                                                 "run_s", "wall_s", "cache_hits", "host", "pid", "rows")})
@@ -284,22 +276,22 @@ def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int,
         frames.append(df)
     raw = pd.concat(frames, ignore_index=True)
     # the units' own records, per episode or replication, beside the merged table
-    per_unit = {"closed-loop": "episodes.parquet", "calibrate": "replications.parquet"}.get(sweep.task)
+    per_unit = {"closed-loop": run.episodes_file, "calibrate": run.replications_file}.get(sweep.task)
     if per_unit:
-        with atomic_path(out / per_unit, suffix=".parquet") as tmp:
+        with atomic_path(per_unit, suffix=".parquet") as tmp:
             raw.to_parquet(tmp, index=False)
     table, task_results = merge_units(sweep, units, raw, {t["id"]: t["wall_s"] for t in timings})
     if sweep.task == "closed-loop":
-        from probgrasp.inference.studies.scale_study import study_table
+        from probgrasp.reports.sweep import study_table
 
-        (out / "closed_loop.md").write_text(study_table(task_results) + "\n")
+        run.write_text(run.closed_loop_md, study_table(task_results) + "\n")
     table = table.astype({"value": "float64"})
-    with atomic_path(out / "results.parquet", suffix=".parquet") as tmp:
+    with atomic_path(run.results_file, suffix=".parquet") as tmp:
         table.to_parquet(tmp, index=False)
     from probgrasp.reports.datatree import package_versions
 
     summary = {
-        "kind": "sweep", "task": sweep.task, "scenario": sweep.scenario,
+        "task": sweep.task, "scenario": sweep.scenario,
         "axes": [[a, [axis_value(v) for v in vals]] for a, vals in sweep.axes],
         "engines": list(sweep.engines), "seeds": list(sweep.seeds), "options": dict(sweep.options),
         "units": len(units), "computed": computed, "reused": reused, "workers": workers,
@@ -308,7 +300,7 @@ def finish_sweep(out, sweep, units, *, computed: int, reused: int, workers: int,
         "rows": int(len(table)), "unit_timings": timings, "task_results": task_results,
         "versions": package_versions(),
     }
-    write_json(out / "sweep.json", _finite(summary))
+    run.write_record("sweep", _finite(summary))
     from probgrasp.report import build_report
 
     build_report(out)

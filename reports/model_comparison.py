@@ -53,12 +53,12 @@ def compare_table_rows(table) -> list[dict]:
 
 
 def comparison_json(result, *, scenario, source: dict, versions: dict, wall_s: float) -> dict:
-    """The ``model_comparison.json`` document of a :class:`ModelComparison`."""
+    """The ``model_comparison.json`` document of a :class:`ModelComparison` (its run's kind is
+    added by the writer, ``RunDir.write_record``)."""
     from probgrasp.inference.studies.model_comparison import LOO_NOTE
 
     n_att = len(result.records[0]["pareto_k"]) if result.records else 0
     return {
-        "kind": "model_comparison",
         "scenario": scenario.name,
         "engine": result.engine,
         "replicates": result.records[0]["replicates"] if result.records else 0,

@@ -18,7 +18,7 @@ import json
 import math
 from pathlib import Path
 
-__all__ = ["sweep_report", "HEADLINE", "axis_figures"]
+__all__ = ["sweep_report", "study_table", "HEADLINE", "axis_figures"]
 
 # (metric, how it reads); a metric with a site gets one panel per site
 HEADLINE = {
@@ -173,6 +173,24 @@ def _median(xs):
         return float("nan")
     n = len(xs)
     return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
+
+
+def study_table(results: list[dict]) -> str:
+    """A Markdown table of several closed-loop study results (one row each;
+    :func:`probgrasp.inference.studies.scale_study.closed_loop_study`): ``closed_loop.md``."""
+    a = max(r["max_attempts"] for r in results)
+    head = (["engine", "true pose", "episodes"] + [f"{k}" for k in range(1, a + 1)]
+            + ["never", "2 or 3", "truly stable", "false success", "collapsed", "|err| x, y, theta"])
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        e = max(r["episodes_run"], 1)
+        hist = [f"{r['attempts_histogram'].get(str(k), 0) / e:.1%}" for k in range(1, a + 1)]
+        err = ", ".join(f"{v:.3g}" for v in r["final_error_abs_mean"])
+        rows.append("| " + " | ".join(
+            [r["engine"], str(r["true_pose"]), str(r["episodes_run"])] + hist
+            + [f"{r['never_stable'] / e:.1%}", f"{r['share_2_or_3']:.1%}", f"{r['share_truly_stable']:.1%}",
+               f"{r['share_false_success']:.1%}", str(r["collapsed_episodes"]), err]) + " |")
+    return "\n".join(rows)
 
 
 def sweep_report(summary: dict, table, fig_dir: Path, *, closed_loop_md: str | None = None

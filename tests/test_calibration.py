@@ -322,14 +322,14 @@ def test_calibration_run_directory_gets_its_own_report(sbc_small, tmp_path):
     """``probgrasp report`` on a calibrate run directory: verdicts, set-up, embedded figure."""
     from probgrasp.cli import main
     from probgrasp.report import build_report
-    from probgrasp.rundir import RunDirError
+    from probgrasp.rundir import RunDir, RunDirError
 
     run = tmp_path / "calibrate"
     run.mkdir()
     (run / "scenario.toml").write_text(Scenario().to_toml())
     d = sbc_small.to_dict()
     d["verdicts"] = {**d["verdicts"], "x0": "MISCALIBRATED"}  # a failing site must show as failing
-    (run / "sbc.json").write_text(json.dumps(d))
+    RunDir(run).write_record("calibrate", d)  # the kind is recorded, as the calibrate command does
     html_path, md_path = build_report(run)
     html, md = html_path.read_text(), md_path.read_text()
     assert "miscalibrated: x0" in html and html.count('badge bad">MISCALIBRATED') == 1
@@ -341,7 +341,7 @@ def test_calibration_run_directory_gets_its_own_report(sbc_small, tmp_path):
     # corrupt input: the report names the file and the CLI exits 2 with one line
     bad = dict(d)
     del bad["ranks"]
-    (run / "sbc.json").write_text(json.dumps(bad))
+    RunDir(run).write_record("calibrate", bad)
     with pytest.raises(RunDirError, match="sbc.json: missing keys ranks"):
         build_report(run)
     assert main(["report", str(run)]) == 2
@@ -350,6 +350,7 @@ def test_calibration_run_directory_gets_its_own_report(sbc_small, tmp_path):
 def test_p_values_and_the_multiple_testing_rule_are_in_sbc_json_and_the_report(sbc_small, tmp_path):
     from probgrasp.report import build_report
     from probgrasp.reports.format import num as _num
+    from probgrasp.rundir import RunDir
 
     d = json.loads(json.dumps(sbc_small.to_dict()))
     sites = d["sites"]
@@ -364,7 +365,7 @@ def test_p_values_and_the_multiple_testing_rule_are_in_sbc_json_and_the_report(s
     run = tmp_path / "cal"
     run.mkdir()
     (run / "scenario.toml").write_text(SCENARIO.to_toml())
-    (run / "sbc.json").write_text(json.dumps(d))
+    RunDir(run).write_record("calibrate", d)
     html_path, md_path = build_report(run)
     for text in (unescape(html_path.read_text()), md_path.read_text()):
         assert "Holm–Bonferroni over the sites, family-wise at alpha = 0.01" in text

@@ -77,16 +77,26 @@ def test_beliefs_are_listed_by_engine_then_attempt_number(tmp_path):
 
 def test_the_kind_is_recorded_not_guessed_from_the_files(tmp_path):
     run = RunDir(tmp_path)
-    with pytest.raises(RunDirError, match="summary.json: missing"):
+    with pytest.raises(RunDirError, match="no recorded kind"):
         run.kind()
-    run.write_json(run.summary_file, {**_demo(), "kind": "compare"})
-    assert run.kind() == "compare"
+    run.write_record("compare", {**_demo(), "kind": "compare"})
+    assert run.kind() == "compare" and run.read_json(run.summary_file)["kind"] == "compare"
     run.write_json(run.summary_file, {"scenario_name": "paper"})  # written before kinds existed
     with pytest.raises(RunDirError, match="summary.json: kind"):
         run.kind()
     run.summary_file.unlink()
     for kind, record in (("calibrate", run.sbc_file), ("compare-models", run.model_comparison_file),
                          ("sweep", run.sweep_file)):
-        run.write_json(record, {})
-        assert run.kind() == kind
+        run.write_json(record, {})  # the record alone says nothing: its kind is not guessed
+        with pytest.raises(RunDirError, match=f"{record.name}: kind"):
+            run.kind()
+        assert run.write_record(kind, {"x": 1}) == record
+        assert run.kind() == kind and list(run.read_json(record)) == ["kind", "x"]
         record.unlink()
+    run.write_json(run.sbc_file, {"kind": "sweep"})  # a kind its record cannot hold
+    with pytest.raises(RunDirError, match="sbc.json: kind: expected one of calibrate, got 'sweep'"):
+        run.kind()
+    with pytest.raises(RunDirError, match="kind: the record of a sweep run says 'demo'"):
+        run.write_record("sweep", {"kind": "demo"})
+    with pytest.raises(RunDirError, match="kind: expected one of"):
+        run.record_file("grasp")

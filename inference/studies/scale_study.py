@@ -29,7 +29,7 @@ from probgrasp.models.registry import get_model
 from probgrasp.models.scenario import Scenario
 
 __all__ = ["closed_loop_study", "run_episode_chunk", "episode_inputs", "true_poses", "EPISODE_FIELDS",
-           "summarise_episodes", "episode_rows", "summarise_episode_rows", "study_table", "PAPER_CLAIM"]
+           "summarise_episodes", "episode_rows", "summarise_episode_rows", "PAPER_CLAIM"]
 
 PAPER_CLAIM = "the system will thus usually make two or three grasps before finding a stable grasp"
 
@@ -204,7 +204,7 @@ def summarise_episode_rows(rows, scenario: Scenario) -> tuple[dict, list[dict]]:
     """:func:`episode_rows` of one study (chunks in any order), merged in episode order and
     summarised as :func:`closed_loop_study` summarises its episodes.
 
-    Returns ``(summary dict, records)``: the summary (``study_table`` row material) and tidy
+    Returns ``(summary dict, records)``: the summary (``reports.sweep.study_table`` row material) and tidy
     records ``{"metric", "site", "value"}``.
     """
     by = {}
@@ -232,20 +232,3 @@ def summarise_episode_rows(rows, scenario: Scenario) -> tuple[dict, list[dict]]:
         for site, v in zip(POSE_SITES, s[name], strict=False):
             out.append({"metric": name, "site": site, "value": float(v)})
     return s, out
-
-
-def study_table(results: list[dict]) -> str:
-    """A Markdown table of several :func:`closed_loop_study` results (one row each)."""
-    a = max(r["max_attempts"] for r in results)
-    head = (["engine", "true pose", "episodes"] + [f"{k}" for k in range(1, a + 1)]
-            + ["never", "2 or 3", "truly stable", "false success", "collapsed", "|err| x, y, theta"])
-    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in results:
-        e = max(r["episodes_run"], 1)
-        hist = [f"{r['attempts_histogram'].get(str(k), 0) / e:.1%}" for k in range(1, a + 1)]
-        err = ", ".join(f"{v:.3g}" for v in r["final_error_abs_mean"])
-        rows.append("| " + " | ".join(
-            [r["engine"], str(r["true_pose"]), str(r["episodes_run"])] + hist
-            + [f"{r['never_stable'] / e:.1%}", f"{r['share_2_or_3']:.1%}", f"{r['share_truly_stable']:.1%}",
-               f"{r['share_false_success']:.1%}", str(r["collapsed_episodes"]), err]) + " |")
-    return "\n".join(rows)

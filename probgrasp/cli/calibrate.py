@@ -39,7 +39,7 @@ def calibrate(
     0.8 against a halved posterior sd; per-chain theta0 mode masses (mode-locking)."""
     setup_jax()
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination, check_writable, staged_run_dir
+    from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles)
@@ -64,7 +64,7 @@ def calibrate(
         result = run_calibrate(sc, name, stage, replications=replications, draws=draws,
                                attempts=attempts, progress=lambda **kw: bar.update(task, **kw))
     _print_result(result, sc, name, attempts=attempts, replications=replications, draws=draws)
-    typer.echo(f"run directory: {out}  (sbc.json, figures/sbc.png, report: {out / 'report.html'})")
+    typer.echo(f"run directory: {out}  (sbc.json, figures/sbc.png, report: {RunDir(out).report_html})")
 
 
 def _print_result(result, sc, name: str, *, attempts: int, replications: int, draws: int) -> None:

@@ -37,7 +37,7 @@ def compare(
     setup_jax()
     from probgrasp.compare import run_compare
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination, check_writable, output_errors
+    from probgrasp.rundir import RunDir, check_destination, check_writable, output_errors
 
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles)
@@ -49,7 +49,7 @@ def compare(
         raise CLIError(f"--replicates: must be >= 2 (R-hat needs chains), got {replicates}")
     if force and resume:
         raise CLIError("--force and --resume: choose one")
-    if resume and not (out / "partial").is_dir():  # compare writes OUT/partial/ first of all
+    if resume and not RunDir(out).partial_dir.is_dir():  # compare writes OUT/partial/ first of all
         raise CLIError(f"--resume: {out} has no interrupted run to resume")
     check_destination(out, force=force, resume=resume)
     check_writable(out)
@@ -71,4 +71,4 @@ def compare(
     from rich.console import Console
 
     Console(width=200).print(table)
-    typer.echo(f"run directory: {out}  (comparison.json, report: {out / 'report.html'})")
+    typer.echo(f"run directory: {out}  (comparison.json, report: {RunDir(out).report_html})")

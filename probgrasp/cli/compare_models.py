@@ -59,7 +59,7 @@ def compare_models_cmd(
     evidence (log Bayes factors, posterior model probabilities) and PSIS-LOO."""
     setup_jax()
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination, check_writable, staged_run_dir
+    from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, particles=particles)
@@ -103,7 +103,7 @@ def compare_models_cmd(
                                  replicates=replicates, draws=draws, versions=versions(),
                                  progress=lambda **kw: bar.update(task, **kw))
     _print_table(doc)
-    typer.echo(f"run directory: {out}  (model_comparison.json, report: {out / 'report.html'})")
+    typer.echo(f"run directory: {out}  (model_comparison.json, report: {RunDir(out).report_html})")
 
 
 def _print_table(doc: dict) -> None:

@@ -37,7 +37,7 @@ def demo(
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
     setup_jax()
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination, check_writable, staged_run_dir, write_json
+    from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles, planner=planner, stop=stop)
@@ -59,15 +59,16 @@ def demo(
         t0 = time.perf_counter()
         run_figures(stage, engine=name)
         timings["figures_s"] = time.perf_counter() - t0
-        write_json(stage / "timings.json", timings)  # the report shows the phases before it
+        run = RunDir(stage)
+        run.write_json(run.timings_file, timings)  # the report shows the phases before it
         bar.update(task, advance=1, description="report")
         t0 = time.perf_counter()
         build_report(stage)
         timings["report_s"] = time.perf_counter() - t0
-        write_json(stage / "timings.json", timings)
+        run.write_json(run.timings_file, timings)
         bar.update(task, advance=1)
     _print_attempts(result["summary"])
-    typer.echo(f"run directory: {out}  (report: {out / 'report.html'})")
+    typer.echo(f"run directory: {out}  (report: {RunDir(out).report_html})")
 
 
 def _print_attempts(summary: dict) -> None:

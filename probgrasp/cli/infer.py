@@ -66,7 +66,7 @@ def infer(
     setup_jax()
     from probgrasp.models import read_observations
     from probgrasp.plugins import write_plugins_json
-    from probgrasp.rundir import check_destination, check_writable, staged_run_dir
+    from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles)
@@ -85,4 +85,4 @@ def infer(
         summary = run_infer(recording, sc, name, fitted[name], stage, observations=observations,
                             versions=versions(), progress=lambda **kw: bar.update(task, **kw))
     _print_recorded(summary)
-    typer.echo(f"run directory: {out}  (summary.json, beliefs/{name}/, report: {out / 'report.html'})")
+    typer.echo(f"run directory: {out}  (summary.json, beliefs/{name}/, report: {RunDir(out).report_html})")

@@ -27,7 +27,9 @@ def report(
     import_plugins(plugin)
     load_recorded_plugins(run_dir, replacements=bool(plugin),
                           warn=lambda msg: typer.echo(f"warning: {msg}", err=True))
-    if (run_dir / "session.json").is_file():  # a grasp session: its views from the committed steps
+    from probgrasp.rundir import RunDir
+
+    if RunDir(run_dir).session_file.is_file():  # a grasp session: its views from the committed steps
         from probgrasp.session import GraspSession, session_lock
 
         with session_lock(run_dir):

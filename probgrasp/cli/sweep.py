@@ -43,15 +43,16 @@ def sweep(
     setup_jax()
     records = import_plugins(plugin)
     from probgrasp.inference.studies.sweep import SweepError, load_sweep
-    from probgrasp.rundir import check_destination, check_writable, output_errors
-    from probgrasp.sweep import MANIFEST, SweepRunError, run_sweep
+    from probgrasp.rundir import RunDir, check_destination, check_writable, output_errors
+    from probgrasp.sweep import SweepRunError, run_sweep
 
     try:
         spec = load_sweep(file)
     except SweepError as e:
         raise CLIError(f"{file}: {e}") from None
-    if resume and not (out / MANIFEST).is_file():
-        raise CLIError(f"--resume: {out} has no sweep to resume ({MANIFEST} missing)")
+    manifest = RunDir(out).manifest_file
+    if resume and not manifest.is_file():
+        raise CLIError(f"--resume: {out} has no sweep to resume ({manifest.name} missing)")
     check_destination(out, force=force, resume=resume)
     check_writable(out)
     from probgrasp.inference.studies.sweep import sweep_units
@@ -81,4 +82,4 @@ def sweep(
                   f"{summary['startup_s']:.1f} s before)" if summary["computed"] else "")
                + f"; per unit compile {comp[len(comp) // 2]:.2f} s, run {run[len(run) // 2]:.2f} s (median)")
     typer.echo(f"run directory: {out}  (results.parquet: {summary['rows']} rows, "
-               f"report: {out / 'report.html'})")
+               f"report: {RunDir(out).report_html})")

@@ -4,7 +4,6 @@ missing, from the beliefs the caller loaded (``probgrasp.rundir.RunDir.beliefs_b
 from __future__ import annotations
 
 import functools
-import json
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -22,26 +21,19 @@ from probgrasp.reports.figures.style import FigureInfo, save_figure
 from probgrasp.reports.references import grid_references, reference_available
 
 
-def generate_run_figures(run_dir, beliefs: dict, *, engine: str | None = None, force: bool = False,
-                         failures: list | None = None) -> list[FigureInfo]:
-    """Every figure of a run directory, made from its files only when missing (or ``force``).
+def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: str | None = None,
+                         force: bool = False, failures: list | None = None) -> list[FigureInfo]:
+    """Every figure of a run, made into ``fig_dir`` only when missing there (or ``force``).
 
-    ``beliefs``: engine name -> its belief DataTrees in attempt order, loaded by the caller
-    (``probgrasp.rundir.RunDir.beliefs_by_engine``).  ``engine`` picks the engine whose
-    episode Fig. 4 shows (default:
-    ``summary.json``'s engine, else the first). Returns the figures in report order with
-    captions. With a ``failures`` list, a figure that cannot be made is skipped and
-    ``(name, error)`` appended to it; without one, the error propagates.
+    ``scenario`` and ``beliefs`` (engine name -> its belief DataTrees in attempt order) are
+    loaded by the caller (``probgrasp.report.run_figures``, through ``probgrasp.rundir.RunDir``).
+    ``engine`` picks the engine whose episode Fig. 4 shows (default, or when it has no beliefs:
+    the first). Returns the figures in report order with captions. With a ``failures`` list, a
+    figure that cannot be made is skipped and ``(name, error)`` appended to it; without one, the
+    error propagates.
     """
-    run_dir = Path(run_dir)
-    fig_dir = run_dir / "figures"
-    scenario = Scenario.from_toml((run_dir / "scenario.toml").read_text())
+    fig_dir = Path(fig_dir)
     beliefs = {name: list(dts) for name, dts in beliefs.items() if len(dts)}
-    if engine is None:
-        try:
-            engine = json.loads((run_dir / "summary.json").read_text()).get("engine")
-        except (OSError, ValueError):
-            engine = None
     if engine not in beliefs:
         engine = next(iter(beliefs), None)
 
