@@ -476,11 +476,11 @@ class RunDir:
         return summary, table
 
     def write_record(self, kind: str, data: dict) -> Path:
-        """Write the record of a run of ``kind`` (:meth:`record_file`) atomically, its ``kind``
-        first: what :meth:`kind` reads back."""
-        if data.get("kind", kind) != kind:
-            raise RunDirError(f"kind: the record of a {kind} run says {data['kind']!r}")
-        return self.write_json(self.record_file(kind), {"kind": kind, **data})
+        """Write the record of a run of ``kind`` (:meth:`record_file`) atomically, ``"kind":
+        kind`` first: what :meth:`kind` reads back.  The run's kind replaces a document's own
+        ``kind`` (``SBCResult.to_dict`` says ``"sbc"``; ``sbc.json`` says ``"calibrate"``)."""
+        return self.write_json(self.record_file(kind), {"kind": kind, **{k: v for k, v in data.items()
+                                                                         if k != "kind"}})
 
     def write_json(self, path, data) -> Path:
         """Write ``data`` as JSON to ``path`` atomically."""

@@ -96,7 +96,26 @@ def test_the_kind_is_recorded_not_guessed_from_the_files(tmp_path):
     run.write_json(run.sbc_file, {"kind": "sweep"})  # a kind its record cannot hold
     with pytest.raises(RunDirError, match="sbc.json: kind: expected one of calibrate, got 'sweep'"):
         run.kind()
-    with pytest.raises(RunDirError, match="kind: the record of a sweep run says 'demo'"):
-        run.write_record("sweep", {"kind": "demo"})
+    run.write_record("calibrate", {"x": 1, "kind": "sbc"})  # a document's own kind gives way
+    assert run.read_json(run.sbc_file) == {"kind": "calibrate", "x": 1} and run.kind() == "calibrate"
     with pytest.raises(RunDirError, match="kind: expected one of"):
         run.record_file("grasp")
+
+
+def test_the_layout_is_spelled_in_rundir_alone():
+    """No module of the package but ``probgrasp/rundir.py`` names a file of a run directory."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    name = re.compile(r"""["'](?:(?:summary|sbc|sweep|session|comparison|model_comparison|plugins|timings|"""
+                      r"""manifest)\.json|(?:scenario|sweep)\.toml|observations\.csv|"""
+                      r"""(?:results|episodes|replications)\.parquet|closed_loop\.md|comparison\.md|"""
+                      r"""report\.(?:html|md))["']|["']attempt-\{""")
+    assert name.search('stage / "sbc.json"') and name.search("f'attempt-{t}.nc'")
+    assert not name.search('"reason": "attempt-cap"')
+    found = [f"{path.relative_to(root)}:{i}"
+             for folder in ("probgrasp", "reports", "inference", "models", "sim")
+             for path in sorted((root / folder).rglob("*.py")) if path != root / "probgrasp" / "rundir.py"
+             for i, line in enumerate(path.read_text().splitlines(), 1) if name.search(line)]
+    assert found == []
