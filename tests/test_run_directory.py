@@ -77,16 +77,45 @@ def test_beliefs_are_listed_by_engine_then_attempt_number(tmp_path):
 
 def test_the_kind_is_recorded_not_guessed_from_the_files(tmp_path):
     run = RunDir(tmp_path)
-    with pytest.raises(RunDirError, match="summary.json: missing"):
+    with pytest.raises(RunDirError, match="no recorded kind"):
         run.kind()
-    run.write_json(run.summary_file, {**_demo(), "kind": "compare"})
-    assert run.kind() == "compare"
+    run.write_record("compare", {**_demo(), "kind": "compare"})
+    assert run.kind() == "compare" and run.read_json(run.summary_file)["kind"] == "compare"
     run.write_json(run.summary_file, {"scenario_name": "paper"})  # written before kinds existed
     with pytest.raises(RunDirError, match="summary.json: kind"):
         run.kind()
     run.summary_file.unlink()
     for kind, record in (("calibrate", run.sbc_file), ("compare-models", run.model_comparison_file),
                          ("sweep", run.sweep_file)):
-        run.write_json(record, {})
-        assert run.kind() == kind
+        run.write_json(record, {})  # the record alone says nothing: its kind is not guessed
+        with pytest.raises(RunDirError, match=f"{record.name}: kind"):
+            run.kind()
+        assert run.write_record(kind, {"x": 1}) == record
+        assert run.kind() == kind and list(run.read_json(record)) == ["kind", "x"]
         record.unlink()
+    run.write_json(run.sbc_file, {"kind": "sweep"})  # a kind its record cannot hold
+    with pytest.raises(RunDirError, match="sbc.json: kind: expected one of calibrate, got 'sweep'"):
+        run.kind()
+    run.write_record("calibrate", {"x": 1, "kind": "sbc"})  # a document's own kind gives way
+    assert run.read_json(run.sbc_file) == {"kind": "calibrate", "x": 1} and run.kind() == "calibrate"
+    with pytest.raises(RunDirError, match="kind: expected one of"):
+        run.record_file("grasp")
+
+
+def test_the_layout_is_spelled_in_rundir_alone():
+    """No module of the package but ``probgrasp/rundir.py`` names a file of a run directory."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    name = re.compile(r"""["'](?:(?:summary|sbc|sweep|session|comparison|model_comparison|plugins|timings|"""
+                      r"""manifest)\.json|(?:scenario|sweep)\.toml|observations\.csv|"""
+                      r"""(?:results|episodes|replications)\.parquet|closed_loop\.md|comparison\.md|"""
+                      r"""report\.(?:html|md))["']|["']attempt-\{""")
+    assert name.search('stage / "sbc.json"') and name.search("f'attempt-{t}.nc'")
+    assert not name.search('"reason": "attempt-cap"')
+    found = [f"{path.relative_to(root)}:{i}"
+             for folder in ("probgrasp", "reports", "inference", "models", "sim")
+             for path in sorted((root / folder).rglob("*.py")) if path != root / "probgrasp" / "rundir.py"
+             for i, line in enumerate(path.read_text().splitlines(), 1) if name.search(line)]
+    assert found == []
