@@ -108,9 +108,17 @@ class NUTSEngine:
     def _build_jit_driver(self):
         """``run(keys (chains,), obs) -> (draws site -> (chains, samples), extra)``, jitted once."""
         template = Observations.empty(self.scenario.loop.max_attempts)
-        _, potential_fn_gen, postprocess_fn_gen, _ = initialize_model(
-            jax.random.key(0), self._model_fn, model_args=(template,), dynamic_args=True,
-            init_strategy=init_to_sample)
+        gens = {}
+
+        def build(key):
+            # Only the two function generators are kept: built under eval_shape, the model is
+            # traced abstractly instead of op by op (hundreds of tiny eager compiles per process)
+            _, gens["potential"], gens["postprocess"], _ = initialize_model(
+                key, self._model_fn, model_args=(template,), dynamic_args=True,
+                init_strategy=init_to_sample)
+
+        jax.eval_shape(build, jax.random.key(0))
+        potential_fn_gen, postprocess_fn_gen = gens["potential"], gens["postprocess"]
         init_kernel, sample_kernel = hmc(potential_fn_gen=potential_fn_gen, algo="NUTS")
         tr = handlers.trace(handlers.seed(self.model.object_prior, 0)).get_trace(self.scenario)
         transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}

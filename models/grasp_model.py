@@ -205,8 +205,14 @@ def joint_model(model: GraspModel, scenario: Scenario, obs: Observations):
 
 def latent_sites(model: GraspModel, scenario: Scenario) -> tuple[str, ...]:
     """Names of the latent sample sites of ``model.object_prior``, in model order."""
-    tr = handlers.trace(handlers.seed(model.object_prior, 0)).get_trace(scenario)
-    return tuple(k for k, v in tr.items() if v["type"] == "sample" and not v["is_observed"])
+    names = []
+
+    def trace():  # abstract (eval_shape): only the site names are wanted, not op-by-op compiles
+        tr = handlers.trace(handlers.seed(model.object_prior, 0)).get_trace(scenario)
+        names.extend(k for k, v in tr.items() if v["type"] == "sample" and not v["is_observed"])
+
+    jax.eval_shape(trace)
+    return tuple(names)
 
 
 def object_from_params(model: GraspModel, scenario: Scenario, params: dict) -> ObjectState:

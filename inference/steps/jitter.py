@@ -7,6 +7,8 @@ Scales: ``filter.sigma_1`` for the pose sites ``x0, y0, theta0``; for any other 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 
@@ -17,8 +19,12 @@ __all__ = ["jitter", "jitter_scales"]
 
 def jitter_scales(model, scenario, sites=None) -> dict:
     """Per-site jitter sd: ``filter.sigma_1`` for poses, ``0.1 x`` prior sd for other sites."""
+    return dict(_jitter_scales(model, scenario, tuple(sites or feynman_kac(model, scenario).sites)))
+
+
+@functools.cache  # model and scenario are frozen: one prior draw (and its compile) per pair
+def _jitter_scales(model, scenario, sites) -> tuple:
     fk = feynman_kac(model, scenario)
-    sites = sites or fk.sites
     out = {}
     others = [s for s in sites if s not in POSE_SITES]
     if others:
@@ -29,7 +35,7 @@ def jitter_scales(model, scenario, sites=None) -> dict:
             out[s] = float(scenario.filter.sigma_1[POSE_SITES.index(s)])
         else:
             out[s] = 0.1 * prior_sd[s]
-    return out
+    return tuple(out.items())
 
 
 def jitter(rng_key, particles: dict, scales: dict, sites):
