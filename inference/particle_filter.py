@@ -79,6 +79,9 @@ class _FilterEngine(SequentialEngine):
         self.attempt = type(self)._build(self.fk, self.n_particles, self.resampler, self.scales,
                                          scenario.filter)
 
+    def _config(self):
+        return (*super()._config(), self.resampler)
+
     def __repr__(self):
         return f"{type(self).__name__}({self.model.name!r}, n={self.n_particles})"
 

@@ -96,7 +96,19 @@ class SequentialEngine:
         self.fk = feynman_kac(model, scenario)
         self.sites = self.fk.sites
 
-    # hashing by identity keeps jit caches keyed on this engine object
+    # Equal configurations are one engine to the jit caches keyed on it (the loop's compiled
+    # episode): a new instance built from the same settings reuses what an earlier one compiled
+    # instead of tracing and compiling the whole episode again.  The engines hold no other state.
+    def _config(self) -> tuple:
+        """Everything the engine's computation depends on (subclasses extend it)."""
+        return (type(self), self.model, self.scenario, self.n_particles)
+
+    def __eq__(self, other):
+        return type(other) is type(self) and self._config() == other._config()
+
+    def __hash__(self):
+        return hash(self._config())
+
     def __repr__(self):
         return f"{type(self).__name__}({self.model.name!r}, name={self.name!r}, n={self.n_particles})"
 

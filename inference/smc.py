@@ -79,7 +79,12 @@ class SMCEngine(SequentialEngine):
             self.fk, self._inner, self.constrain, self.unconstrain, self.blank_info,
             n=self.n_particles, mcmc_steps=self.mcmc_steps, target_ess=scenario.smc.target_ess,
             target_acceptance=self.target_acceptance)
-        self._update = jax.jit(self._update)
+
+    # one compiled update per configuration (the engine is static and hashes by its settings)
+    _update = jax.jit(SequentialEngine._update, static_argnums=0)
+
+    def _config(self):
+        return (*super()._config(), self.kernel, self.mcmc_steps)
 
     def __repr__(self):
         return f"SMCEngine({self.model.name!r}, kernel={self.kernel!r}, n={self.n_particles})"

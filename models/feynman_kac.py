@@ -22,6 +22,7 @@ model split into prior and per-slot terms).  No engine builds them itself.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import jax
@@ -74,7 +75,7 @@ class FeynmanKac:
 
     def prior_draw(self, rng_key, n: int) -> dict:
         """``M0``: ``n`` draws of every latent site of ``model.object_prior`` (``Predictive``)."""
-        return Predictive(self.model.object_prior, num_samples=n)(rng_key, self.scenario)
+        return _prior_draw_fn(self.model.object_prior, self.scenario, int(n))(rng_key)
 
     def log_g(self, params: dict, obs: Observations, t):
         """``logG_t``: ``log P(T_t, S_t | G_t, O = params)`` of attempt ``t`` (one particle)."""
@@ -149,6 +150,13 @@ class FeynmanKac:
             lp = jnp.moveaxis(lp, dim, 0) if jnp.ndim(lp) >= -dim else jnp.broadcast_to(lp, (cap,))
             ll = ll + jnp.sum(lp.reshape(cap, -1), -1)
         return prior, ll
+
+
+@functools.cache
+def _prior_draw_fn(object_prior, scenario: Scenario, n: int):
+    """``key -> M0`` jitted once per (prior, scenario, n): called eagerly, ``Predictive``'s scan
+    over the draws is traced anew, so every engine's ``init`` (every episode) compiled it again."""
+    return jax.jit(lambda key: Predictive(object_prior, num_samples=n)(key, scenario))
 
 
 def feynman_kac(model: GraspModel, scenario: Scenario) -> FeynmanKac:
