@@ -32,6 +32,8 @@ entries are used.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from numpyro import handlers
@@ -79,9 +81,7 @@ class SMCEngine(SequentialEngine):
             self.fk, self._inner, self.constrain, self.unconstrain, self.blank_info,
             n=self.n_particles, mcmc_steps=self.mcmc_steps, target_ess=scenario.smc.target_ess,
             target_acceptance=self.target_acceptance)
-
-    # one compiled update per configuration (the engine is static and hashes by its settings)
-    _update = jax.jit(SequentialEngine._update, static_argnums=0)
+        self._update = _compiled_update(self)
 
     def _config(self):
         return (*super()._config(), self.kernel, self.mcmc_steps)
@@ -123,3 +123,9 @@ class SMCEngine(SequentialEngine):
             extra=dict(tempering=jnp.ones((k,), jnp.float32), acceptance_step=zeros, ess_step=zeros,
                        ess_final=ess),
         )
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_update(engine: SMCEngine):
+    """The jitted update, one per configuration: equal engines (same settings) share it."""
+    return jax.jit(functools.partial(SequentialEngine._update, engine))
