@@ -20,10 +20,11 @@ import pytest
 from jax_compiles import compile_counter
 
 # Set from measurement: the whole fast suite (`-n 2 -m "not slow"`, --dist loadfile, empty
-# compilation cache, 2026-12-17) asked XLA for 3161 executables; ~10% above that leaves room for
+# compilation cache, fresh clone, 2026-12-17) asked XLA for 2636 executables once engines of
+# equal settings shared their compiled functions (3161 before); ~14% above that leaves room for
 # the scheduling of files onto the two workers (files sharing an executable on one worker
 # compile it once) but not for a new family of configurations.
-COMPILE_BUDGET = 3500
+COMPILE_BUDGET = 3000
 MAX_WORKERS = 2  # more workers compile more duplicates; the budget was measured at -n 2
 
 _COUNTER = compile_counter()
