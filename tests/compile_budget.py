@@ -21,10 +21,11 @@ from jax_compiles import compile_counter
 
 # Set from measurement: the whole fast suite (`-n 2 -m "not slow"`, --dist loadfile, empty
 # compilation cache, fresh clone, 2026-12-17) asked XLA for 2636 executables once engines of
-# equal settings shared their compiled functions (3161 before); ~14% above that leaves room for
+# equal settings shared their compiled functions (3161 before); 25% above that leaves room for
 # the scheduling of files onto the two workers (files sharing an executable on one worker
-# compile it once) but not for a new family of configurations.
-COMPILE_BUDGET = 3000
+# compile it once; which files share a worker changes from run to run, and one run was measured)
+# but not for a new family of configurations.
+COMPILE_BUDGET = 3300
 MAX_WORKERS = 2  # more workers compile more duplicates; the budget was measured at -n 2
 
 _COUNTER = compile_counter()
