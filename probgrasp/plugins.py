@@ -21,8 +21,12 @@ A file is imported under a module name derived from its resolved path
 
 Every command that writes a run directory records what it loaded in ``OUT/plugins.json``
 (:func:`write_plugins_json`): a JSON list of ``{"spec", "path", "module", "sha256"}`` records
-(``path`` and ``sha256`` are ``None`` for a module).  ``probgrasp report RUN_DIR`` loads them
-again first (:func:`load_recorded_plugins`).
+(``path`` and ``sha256`` are ``None`` for a module).  A plugin is code, so a directory's
+records are loaded again (:func:`load_recorded_plugins`) only on the user's explicit word:
+``probgrasp report --trust-plugins``, or ``session plan`` / ``observe`` on the user's own
+session.  The recorded ``path`` is the absolute path of the user's own file (it is not read
+from inside the directory); a file whose sha256 differs from the recorded one, or a record
+without one, is always refused.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ import re
 import sys
 from pathlib import Path
 
-from probgrasp.rundir import RunDir
+from probgrasp.rundir import RunDir, RunDirError
 
 __all__ = ["PluginError", "load_plugin", "load_plugins", "load_entry_points", "write_plugins_json",
            "read_plugins_json", "load_recorded_plugins"]
@@ -145,9 +149,14 @@ def write_plugins_json(run_dir, records) -> Path:
 
 def read_plugins_json(run_dir) -> list[dict]:
     """The records of ``run_dir/plugins.json``; ``[]`` for a run directory without one."""
-    path = RunDir(run_dir).plugins_file
+    run = RunDir(run_dir)
+    path = run.plugins_file
     if not path.is_file():
         return []
+    try:
+        run.inside(path)
+    except RunDirError as e:
+        raise PluginError(str(e)) from None
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -160,16 +169,19 @@ def read_plugins_json(run_dir) -> list[dict]:
     return data
 
 
-def load_recorded_plugins(run_dir, *, replacements: bool = False, warn=None) -> list[dict]:
-    """Load the plugins recorded in ``run_dir/plugins.json`` again (``probgrasp report``).
+def load_recorded_plugins(run_dir, *, replacements: bool = False) -> list[dict]:
+    """Load the plugins recorded in ``run_dir/plugins.json`` again -- only on the user's explicit
+    word (``report --trust-plugins``, a session's ``plan`` / ``observe``): they are code.
 
     A recorded file is loaded from its resolved ``path`` (under the same module name as when
-    the run was made), a module by its name.  A file or module that is gone raises
-    :class:`PluginError` naming it -- unless ``replacements`` (the caller loaded ``--plugin``
-    options first, which may define the same models under a new path): then it is skipped.
-    A file whose content changed since the run is loaded, and ``warn(message)`` is called.
+    the run was made) only when its sha256 is the recorded one; a changed file, or a record
+    without a sha256, raises :class:`PluginError` naming it before anything is imported.  A
+    module is imported by its name.  A file or module that is gone raises :class:`PluginError`
+    naming it -- unless ``replacements`` (the caller loaded ``--plugin`` options first, which
+    may define the same models under a new path): then it is skipped.
     """
     loaded = []
+    where = RunDir(run_dir).plugins_file
     for r in read_plugins_json(run_dir):
         if r.get("path") is not None:
             path = Path(r["path"])
@@ -177,19 +189,25 @@ def load_recorded_plugins(run_dir, *, replacements: bool = False, warn=None) -> 
                 if replacements:
                     continue
                 raise PluginError(
-                    f"{RunDir(run_dir).plugins_file}: the run's plugin file {str(path)!r} "
+                    f"{where}: the run's plugin file {str(path)!r} "
                     f"(--plugin {r['spec']}) no longer exists; restore it or pass --plugin NEW_PATH"
                 )
+            if not path.is_absolute():
+                raise PluginError(f"{where}: plugin file {str(path)!r}: not an absolute path (not "
+                                  "written by probgrasp); refused")
+            sha = _sha256(path.resolve())
+            if not isinstance(r.get("sha256"), str) or sha != r["sha256"]:
+                raise PluginError(f"{where}: plugin file {path}: its sha256 is not the recorded one "
+                                  "(changed since the run was made, or none recorded); refused, not "
+                                  "loaded")
             record = load_plugin(str(path))
-            if r.get("sha256") and record["sha256"] != r["sha256"] and warn is not None:
-                warn(f"plugin file {path} changed since the run was made")
             loaded.append({**record, "spec": r["spec"]})
             continue
         if not _module_exists(r["module"]):
             if replacements:
                 continue
             raise PluginError(
-                f"{RunDir(run_dir).plugins_file}: the run's plugin module {r['module']!r} cannot be "
+                f"{where}: the run's plugin module {r['module']!r} cannot be "
                 "found (not installed?); install it or pass --plugin NAME"
             )
         loaded.append(load_plugin(r["module"]))

@@ -23,8 +23,8 @@ import os
 import shutil
 from pathlib import Path
 
-__all__ = ["RunDir", "RunDirError", "KINDS", "staged_run_dir", "check_destination", "check_writable",
-           "output_errors", "write_json", "read_json"]
+__all__ = ["RunDir", "RunDirError", "RunDirBusy", "KINDS", "staged_run_dir", "check_destination",
+           "check_writable", "output_errors", "write_json", "read_json"]
 
 # what made a run directory: the run's record (summary.json, or the one record of the runs without
 # one) says it as "kind", written by RunDir.write_record
@@ -46,6 +46,10 @@ _MODEL_RECORD_KEYS = ("model", "log_evidence", "log_bayes_factor", "posterior_pr
 class RunDirError(RuntimeError):
     """A run directory cannot be created, read or replaced, or a file in it is missing or
     corrupt; the message names the file and says why."""
+
+
+class RunDirBusy(RunDirError):
+    """Another process holds the directory's lock (:meth:`RunDir.lock`)."""
 
 
 def check_destination(out: Path, *, force: bool, resume: bool = False) -> None:
@@ -137,6 +141,14 @@ def staged_run_dir(out: Path, *, force: bool):
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _plain_name(name: str, field: str) -> str:
+    """``name`` as one path component (an engine name read from a record): no separator, no
+    ``..``."""
+    if not isinstance(name, str) or not name or name in (".", "..") or "/" in name or "\\" in name:
+        raise RunDirError(f"{field}: {name!r} is not a plain name (a path component)")
+    return name
+
+
 def write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file, then rename); NaN/inf are refused, not written."""
     from probgrasp.reports.io import atomic_write_text  # here: importing rundir starts no JAX
@@ -214,9 +226,21 @@ class RunDir:
         return self.steps_dir / str(int(t))
 
     @staticmethod
-    def step_files(step_dir) -> tuple[Path, Path]:
-        """``(state.pkl, belief.nc)`` inside a step directory, committed or staged."""
-        return Path(step_dir) / "state.pkl", Path(step_dir) / "belief.nc"
+    def step_files(step_dir) -> tuple[Path, Path, Path]:
+        """``(state.npz, state.json, belief.nc)`` inside a step directory, committed or staged:
+        the engine state's arrays, their description, the belief as a DataTree."""
+        step_dir = Path(step_dir)
+        return step_dir / "state.npz", step_dir / "state.json", step_dir / "belief.nc"
+
+    @staticmethod
+    def old_state_file(step_dir) -> Path:
+        """Where sessions before the data-only format kept a step's (pickled) state."""
+        return Path(step_dir) / "state.pkl"
+
+    def stale_partial_steps(self) -> list[Path]:
+        """``steps/.<t>.partial-<pid>`` left by a step that was killed before its rename; only
+        stale while nobody holds :meth:`lock` (every writer holds it)."""
+        return sorted(self.steps_dir.glob(".*.partial-*")) if self.steps_dir.is_dir() else []
 
     @property
     def timings_file(self) -> Path:
@@ -313,7 +337,7 @@ class RunDir:
         return self.partial_dir / f"{mode}-{engine}.json"
 
     def belief_dir(self, engine: str) -> Path:
-        return self.beliefs_dir / engine
+        return self.inside(self.beliefs_dir / _plain_name(engine, "engine"))
 
     def belief_file(self, engine: str, t: int) -> Path:
         """The belief of ``engine`` after ``t`` attempts (``t = 0``: the prior)."""
@@ -328,8 +352,49 @@ class RunDir:
                 t = int(path.name[len(_BELIEF_PREFIX):-len(_BELIEF_SUFFIX)])
             except ValueError:
                 continue  # not a belief of ours (a temporary file, a stray copy)
-            found.append((path.parent.name, t, path))
+            found.append((path.parent.name, t, self.inside(path)))
         return sorted(found, key=lambda e: (e[0], e[1]))
+
+    # -- paths stay inside ---------------------------------------------------------------------
+    def inside(self, path) -> Path:
+        """``path`` (a path of this layout, maybe read from a file of the directory), refused
+        with :class:`RunDirError` when it or a symlink on the way leads outside the directory:
+        a directory from someone else reads nothing outside itself."""
+        path = Path(path)
+        root = self.path.resolve()
+        target = (path if path.is_absolute() else Path.cwd() / path).resolve()
+        if target != root and root not in target.parents:
+            raise RunDirError(f"{path}: leads outside the run directory {self.path} (a '..' or a "
+                              "symlink out); refused")
+        return path
+
+    @contextlib.contextmanager
+    def lock(self, *, write: bool = True):
+        """Hold the directory's exclusive ``flock`` on ``.lock`` or raise :class:`RunDirBusy` at
+        once; light (no JAX), so a busy directory is refused before any heavy import.  Held,
+        it removes the stale partial steps (:meth:`stale_partial_steps`).  An unwritable
+        directory (``write``) is a :class:`RunDirError` naming it."""
+        import fcntl
+
+        if not self.path.is_dir():
+            raise RunDirError(f"{self.path}: no such directory")
+        if write and not os.access(self.path, os.W_OK):
+            raise RunDirError(f"{self.path}: cannot write: permission denied")
+        try:
+            fd = os.open(self.lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise RunDirError(f"{self.path}: cannot write {self.lock_file.name}: {_reason(e)}") from None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise RunDirBusy(f"{self.path}: busy: another probgrasp command is running on it "
+                                 f"(it holds {self.lock_file}); try again when it ends") from None
+            for stale in self.stale_partial_steps():
+                shutil.rmtree(stale, ignore_errors=True)
+            yield
+        finally:
+            os.close(fd)  # releases the lock (also when the process dies)
 
     # -- the kind --------------------------------------------------------------------------------
     def kind(self) -> str:
@@ -356,7 +421,7 @@ class RunDir:
         """The JSON in ``path``; None when absent and not ``required``."""
         if not required and not path.is_file():
             return None
-        return read_json(path)
+        return read_json(self.inside(path))
 
     def read_record(self, path, keys) -> dict:
         """A required JSON object holding every key of ``keys`` (RunDirError naming the file)."""
@@ -377,6 +442,7 @@ class RunDir:
         path = self.scenario_file
         if not path.is_file():
             raise RunDirError(f"{path}: missing")
+        self.inside(path)
         try:
             text = path.read_text()
         except (OSError, UnicodeDecodeError) as e:
@@ -387,7 +453,8 @@ class RunDir:
             if str(e).startswith("model: unknown model"):
                 # a well-formed scenario naming a model that no loaded plugin registers
                 raise RunDirError(f"{path}: {e} (a plugin model? load the plugin that registers "
-                                  "it with --plugin FILE.py|module.name)") from None
+                                  "it with --plugin FILE.py|module.name, or the recorded ones with "
+                                  "--trust-plugins)") from None
             raise RunDirError(f"{path}: corrupt scenario ({e})") from None
 
     def read_summary(self) -> dict:
@@ -470,7 +537,7 @@ class RunDir:
 
         summary = self.read_json(self.sweep_file)
         try:
-            table = pd.read_parquet(self.results_file)
+            table = pd.read_parquet(self.inside(self.results_file))
         except (OSError, ValueError) as e:
             raise RunDirError(f"{self.results_file}: missing or unreadable ({e})") from None
         return summary, table

@@ -9,18 +9,28 @@ A session directory::
 
     session.json          the committed state: scenario, engine, seed, observations, plan, history
     scenario.toml         the scenario (also what ``probgrasp report`` reads)
-    plugins.json          the plugins loaded when it was created (loaded again on every step)
-    steps/<t>/state.pkl   the engine state after t attempts (``jax.device_get`` of it, pickled)
+    plugins.json          the plugins loaded when it was created (see below)
+    steps/<t>/state.npz   the engine state after t attempts: its array leaves (``np.savez``)
+    steps/<t>/state.json  what state.npz holds: format, engine, leaf shapes and dtypes, the tree
     steps/<t>/belief.nc   the belief after t attempts as an ArviZ DataTree
     beliefs/<engine>/attempt-<t>.nc, summary.json
                           the run-directory view of the committed steps (for ``probgrasp report``)
 
-A step writes ``steps/<t>/`` whole (staged, then renamed) and only then replaces
-``session.json`` (an atomic rename): that rename is the commit, so a process killed at any
-moment leaves the session at the previous step or the next one.  The views are rebuilt from
-``session.json`` after every commit and before every read.  Every command that changes a session
-holds an exclusive ``flock`` on ``.lock`` for its whole run; a second one fails at once
-(:class:`SessionBusy`).  The state files are pickles: open only sessions you created.
+A step writes ``steps/<t>/`` whole (staged in ``steps/.<t>.partial-<pid>``, then renamed) and
+only then replaces ``session.json`` (an atomic rename): that rename is the commit, so a process
+killed at any moment leaves the session at the previous step or the next one.  The views are
+rebuilt from ``session.json`` after every commit and before every read.  Every command that
+changes a session holds an exclusive ``flock`` on ``.lock`` for its whole run
+(:meth:`probgrasp.rundir.RunDir.lock`, taken before JAX is imported); a second one fails at
+once, and the holder removes the staged steps a killed one left.
+
+Safe to open: the state files are data only (arrays read with ``allow_pickle=False`` and JSON;
+the tree is rebuilt from the engine's own ``init`` structure and the NamedTuple types of the
+engine's module, never from a type named by the file), so reading a session runs none of its
+files.  Its recorded plugins are code: they are loaded only by the commands that need the
+engine (``session plan`` / ``observe``), only when their sha256 still matches.  Sessions
+written before this format (``steps/<t>/state.pkl``) are refused; re-create them with
+``probgrasp session new`` and replay the readings (``session.json`` lists them).
 """
 
 from __future__ import annotations
@@ -28,8 +38,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import pickle
 import shutil
+import sys
 from pathlib import Path
 
 import jax
@@ -50,11 +60,16 @@ from probgrasp.models.observations import Observations
 from probgrasp.plugins import write_plugins_json
 from probgrasp.reports.datatree import package_versions, recorded_belief_datatree
 from probgrasp.reports.io import save_datatree
-from probgrasp.rundir import RunDir
+from probgrasp.rundir import RunDir, RunDirBusy, RunDirError
 from probgrasp.summary import recorded_summary
 
-__all__ = ["SessionBusy", "GraspSession", "read_session", "session_lock", "FORMAT"]
-FORMAT = 1
+__all__ = ["SessionBusy", "GraspSession", "read_session", "show_session", "session_lock", "save_state",
+           "load_state",
+           "FORMAT", "STATE_FORMAT", "CONVERT_HINT"]
+FORMAT = 2  # session.json; 1: the pickled states (steps/<t>/state.pkl), refused
+STATE_FORMAT = 1  # steps/<t>/state.json
+CONVERT_HINT = ("re-create it with `probgrasp session new` and replay its readings (session.json "
+                "lists them) with `probgrasp session observe`")
 _FAULT_ENV = "PROBGRASP_FAULT"  # fault injection for the crash tests: kill the process at a point
 
 
@@ -81,22 +96,149 @@ def _atomic_json(path: Path, data) -> None:
 
 @contextlib.contextmanager
 def session_lock(directory):
-    """Hold the session's exclusive lock (``DIR/.lock``) or raise :class:`SessionBusy` at once."""
-    import fcntl
-
-    directory = Path(directory)
-    lock = RunDir(directory).lock_file
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    """Hold the session's exclusive lock (:meth:`RunDir.lock`) or raise :class:`SessionBusy` at
+    once (:class:`SessionError` for a directory that cannot be written)."""
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise SessionBusy(f"session {directory}: busy: another probgrasp session command is "
-                              f"running on it (it holds {lock}); try again when it "
-                              "ends") from None
-        yield
-    finally:
-        os.close(fd)  # releases the lock (also when the process dies)
+        with RunDir(directory).lock():
+            yield
+    except RunDirBusy as e:
+        raise SessionBusy(f"session {e}") from None
+    except RunDirError as e:
+        raise SessionError(f"session {e}") from None
+
+
+# --- the engine state as data: arrays (npz) and a JSON description of the tree -------------------
+
+
+def _describe(node, leaves: list) -> dict:
+    """The tree ``node`` as JSON (dict / NamedTuple / tuple / list / None nodes); its array
+    leaves appended to ``leaves``."""
+    if node is None:
+        return {"t": "none"}
+    if isinstance(node, dict):
+        if not all(isinstance(k, str) for k in node):
+            raise SessionError(f"state: dict keys must be strings, got {list(node)!r}")
+        return {"t": "dict", "k": list(node), "c": [_describe(v, leaves) for v in node.values()]}
+    if isinstance(node, tuple) and hasattr(node, "_fields"):
+        return {"t": "namedtuple", "name": type(node).__qualname__, "f": list(node._fields),
+                "c": [_describe(v, leaves) for v in node]}
+    if isinstance(node, (tuple, list)):
+        return {"t": type(node).__name__, "c": [_describe(v, leaves) for v in node]}
+    py = next((t.__name__ for t in (bool, int, float) if type(node) is t), None)
+    arr = np.asarray(node)
+    leaf = {"t": "leaf", "i": len(leaves), "py": py}
+    if jax.dtypes.issubdtype(arr.dtype, jax.dtypes.prng_key):
+        leaf["prng"] = str(jax.random.key_impl(node))
+        arr = np.asarray(jax.random.key_data(node))
+    if arr.dtype == object:
+        raise SessionError(f"state: a leaf of type {type(node).__name__} is not an array")
+    leaves.append(arr)
+    return leaf
+
+
+def _namedtuples(engine, template) -> dict:
+    """The NamedTuple types a restored state may hold: those of the engine's ``init`` state and
+    those its module defines (an eager engine's state grows after ``update``), by name."""
+    found = {}
+    for cls in _tree_types(template) + list(vars(sys.modules[type(engine).__module__]).values()):
+        if isinstance(cls, type) and issubclass(cls, tuple) and hasattr(cls, "_fields"):
+            found.setdefault(cls.__qualname__, cls)
+    return found
+
+
+def _tree_types(node) -> list:
+    if isinstance(node, dict):
+        return [t for v in node.values() for t in _tree_types(v)]
+    if isinstance(node, (tuple, list)):
+        return [type(node), *(t for v in node for t in _tree_types(v))]
+    return []
+
+
+def _build(desc, leaves, types, where: str):
+    t = desc.get("t") if isinstance(desc, dict) else None
+    kids = desc.get("c", []) if isinstance(desc, dict) else []
+    if t == "none":
+        return None
+    if t == "leaf":
+        arr = leaves[desc["i"]]
+        if desc.get("prng"):
+            return jax.random.wrap_key_data(arr, impl=desc["prng"])
+        py = {"bool": bool, "int": int, "float": float}.get(desc.get("py"))
+        return py(arr.item()) if py else arr
+    if t == "dict":
+        return {k: _build(c, leaves, types, where) for k, c in zip(desc["k"], kids, strict=True)}
+    if t in ("tuple", "list"):
+        out = [_build(c, leaves, types, where) for c in kids]
+        return tuple(out) if t == "tuple" else out
+    if t == "namedtuple":
+        cls = types.get(desc.get("name"))
+        if cls is None or list(cls._fields) != desc.get("f"):
+            raise SessionError(f"{where}: holds a {desc.get('name')!r} that the engine's state "
+                               "does not have")
+        return cls(*(_build(c, leaves, types, where) for c in kids))
+    raise SessionError(f"{where}: unknown node {t!r}")
+
+
+def save_state(state, npz_path: Path, json_path: Path, engine_name: str) -> None:
+    """Write the engine ``state`` as data: its leaves in ``npz_path`` (``np.savez``), the tree and
+    the leaves' shapes and dtypes in ``json_path``; both fsynced (the caller renames the step)."""
+    leaves: list = []
+    tree = _describe(jax.device_get(state), leaves)
+    with open(npz_path, "wb") as f:
+        np.savez(f, **{f"leaf_{i}": a for i, a in enumerate(leaves)})
+        f.flush()
+        os.fsync(f.fileno())
+    doc = {"format": STATE_FORMAT, "kind": "probgrasp-engine-state", "engine": engine_name,
+           "n_leaves": len(leaves), "shapes": [list(a.shape) for a in leaves],
+           "dtypes": [a.dtype.str for a in leaves], "tree": tree}
+    with open(json_path, "w") as f:
+        json.dump(doc, f, allow_nan=False)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def load_state(engine, key, npz_path: Path, json_path: Path):
+    """The state :func:`save_state` wrote, rebuilt for ``engine`` (data only: no pickle, no type
+    named by the file); :class:`SessionError` naming the file when it is not what it should be.
+    Leaves where the tree is that of ``jax.eval_shape(engine.init, key)`` must match its shapes
+    and dtypes."""
+    try:
+        doc = json.loads(Path(json_path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SessionError(f"{json_path}: not a probgrasp engine state ({e})") from None
+    if not isinstance(doc, dict) or doc.get("kind") != "probgrasp-engine-state":
+        raise SessionError(f"{json_path}: not a probgrasp engine state")
+    if doc.get("format") != STATE_FORMAT:
+        raise SessionError(f"{json_path}: format {doc.get('format')!r} is not supported (this "
+                           f"probgrasp reads {STATE_FORMAT})")
+    if doc.get("engine") != engine.name:
+        raise SessionError(f"{json_path}: the state of engine {doc.get('engine')!r}, not {engine.name!r}")
+    try:
+        with np.load(npz_path, allow_pickle=False) as z:
+            n = int(doc["n_leaves"])
+            leaves = [z[f"leaf_{i}"] for i in range(n)]
+            if sorted(z.files) != sorted(f"leaf_{i}" for i in range(n)):
+                raise ValueError(f"holds {len(z.files)} arrays, {json_path.name} says {n}")
+    except (OSError, ValueError, KeyError, TypeError, EOFError) as e:
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if "pickled" in reason:  # numpy's own hint would be to load it unsafely: never
+            reason = "it holds pickled objects; a state is arrays only, refused"
+        raise SessionError(f"{npz_path}: not the arrays of an engine state ({reason})") from None
+    for i, a in enumerate(leaves):
+        if list(a.shape) != doc["shapes"][i] or a.dtype.str != doc["dtypes"][i]:
+            raise SessionError(f"{npz_path}: leaf {i} is {a.dtype.str}{list(a.shape)}, "
+                               f"{json_path.name} says {doc['dtypes'][i]}{doc['shapes'][i]}")
+    template = jax.eval_shape(engine.init, key)
+    state = _build(doc.get("tree"), leaves, _namedtuples(engine, template), str(json_path))
+    t_leaves, t_def = jax.tree_util.tree_flatten(template)
+    s_leaves, s_def = jax.tree_util.tree_flatten(state)
+    if s_def == t_def:  # the init structure (every jittable engine): shapes and dtypes fixed
+        for i, (a, b) in enumerate(zip(s_leaves, t_leaves, strict=True)):
+            a = np.asarray(a)
+            if a.shape != tuple(b.shape) or (not getattr(b, "weak_type", False) and a.dtype != b.dtype):
+                raise SessionError(f"{npz_path}: leaf {i} is {a.dtype}{list(a.shape)}; engine "
+                                   f"{engine.name} expects {b.dtype}{list(b.shape)}")
+    return state
 
 
 class GraspSession:
@@ -182,21 +324,26 @@ class GraspSession:
             scenario = Scenario.from_toml(rec["scenario"])
         except ScenarioError as e:
             raise SessionError(f"session {directory}: {run.session_file.name}: scenario: {e}") from None
-        state_path, _ = run.step_files(run.step_dir(rec["step"]))
-        try:
-            with open(state_path, "rb") as f:
-                state = pickle.load(f)
-        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as e:
-            raise SessionError(f"session {directory}: cannot read {state_path}: {e}") from None
+        from probgrasp.inference.engines import available_engines
+
+        if rec["engine"] not in available_engines():
+            raise SessionError(f"session {directory}: engine {rec['engine']!r} is not registered (a "
+                               "plugin's whose plugins.json record is gone?)")
+        step = run.inside(run.step_dir(rec["step"]))
+        npz, desc, _ = (run.inside(p) for p in run.step_files(step))
+        session = cls(scenario, rec["engine"], seed=rec["seed"], directory=directory,
+                      plugins=rec.get("plugins") or [], _restore=(None, None, [], None))
+        state = load_state(session.engine, session._k_init, npz, desc)
         cap = scenario.loop.max_attempts
         obs = Observations.empty(cap)
         for a in rec["history"]:
             obs = obs.append(a["grasp"], a["distance"], a["touched"])
             if a.get("stable") is not None:
                 obs = obs.with_outcome(a["attempt"] - 1, float(a["stable"]))
-        return cls(scenario, rec["engine"], seed=rec["seed"], directory=directory,
-                   plugins=rec.get("plugins") or [],
-                   _restore=(state, obs, list(rec["history"]), rec.get("pending_plan")))
+        session._state, session._obs = state, obs
+        session.history, session.pending_plan = list(rec["history"]), rec.get("pending_plan")
+        session._states = [None] * session.n_attempts + [(state, None)]
+        return session
 
     # -- state -----------------------------------------------------------------------------
     @property
@@ -326,11 +473,8 @@ class GraspSession:
         stage = final.parent / f".{final.name}.partial-{os.getpid()}"
         shutil.rmtree(stage, ignore_errors=True)
         stage.mkdir()
-        state_file, belief_file = RunDir.step_files(stage)
-        with open(state_file, "wb") as f:
-            pickle.dump(jax.device_get(state), f, protocol=pickle.HIGHEST_PROTOCOL)
-            f.flush()
-            os.fsync(f.fileno())
+        npz_file, desc_file, belief_file = RunDir.step_files(stage)
+        save_state(state, npz_file, desc_file, self.engine_name)
         save_datatree(recorded_belief_datatree(self.engine, self.model, self.scenario, self._obs, t,
                                                self.seed, self.engine.belief(state), info),
                       belief_file)
@@ -369,7 +513,7 @@ class GraspSession:
         run = RunDir(self.directory)
         run.belief_dir(self.engine_name).mkdir(parents=True, exist_ok=True)
         for t in range(self.n_attempts + 1):
-            src, dst = RunDir.step_files(run.step_dir(t))[1], run.belief_file(self.engine_name, t)
+            src, dst = RunDir.step_files(run.step_dir(t))[2], run.belief_file(self.engine_name, t)
             if dst.exists() and os.path.samefile(src, dst):
                 continue
             tmp = dst.parent / f".{dst.name}.tmp-{os.getpid()}"
@@ -388,9 +532,8 @@ class GraspSession:
     def show(self) -> dict:
         """History, current belief and status as plain JSON."""
         last = self.history[-1] if self.history else None
-        b = self.belief
         if last is None:
-            rec = belief_record(self.engine, self.model, self.scenario, b, jnp.zeros(3))
+            rec = belief_record(self.engine, self.model, self.scenario, self.belief, jnp.zeros(3))
         else:
             rec = last
         return {
@@ -398,11 +541,59 @@ class GraspSession:
             "scenario": self.scenario.name, "model": self.scenario.model, "engine": self.engine_name,
             "seed": self.seed, "attempts": self.history, "n_attempts": self.n_attempts,
             "max_attempts": self.scenario.loop.max_attempts, "pending_plan": self.pending_plan,
-            "belief": {"mean": rec["belief_mean"], "sd": rec["belief_sd"],
-                       "mass_theta0_positive": rec["mass_theta0_positive"],
-                       "log_evidence": rec["log_evidence"]},
+            "belief": _belief_block(rec),
             **self.status(),
         }
+
+
+def _belief_block(row: dict) -> dict:
+    return {"mean": row["belief_mean"], "sd": row["belief_sd"],
+            "mass_theta0_positive": row["mass_theta0_positive"], "log_evidence": row["log_evidence"]}
+
+
+def _prior_block(run: RunDir) -> dict:
+    """The prior's weighted moments from ``steps/0/belief.nc`` (numpy on the saved particles)."""
+    from probgrasp.reports.io import load_datatree
+
+    path = run.inside(RunDir.step_files(run.step_dir(0))[2])
+    try:
+        dt = load_datatree(path)
+        ps = dt["particles"].to_dataset()
+        sites = list(dt["posterior"].data_vars)
+        lw = np.asarray(ps["log_weight"].values, float).reshape(-1)
+        vals = {k: np.asarray(ps[k].values, float).reshape(-1) for k in sites}
+    except (OSError, ValueError, KeyError) as e:
+        raise SessionError(f"{path}: unreadable belief ({str(e).splitlines()[0]})") from None
+    w = np.exp(lw - lw.max())
+    w /= w.sum()
+    mean = {k: float(np.sum(w * v)) for k, v in vals.items()}
+    sd = {k: float(np.sqrt(max(np.sum(w * (v - mean[k]) ** 2), 0.0))) for k, v in vals.items()}
+    has_ev = bool(int(dt.attrs.get("has_evidence", 0)))
+    return {"mean": mean, "sd": sd,
+            "mass_theta0_positive": float(np.sum(w * (vals["theta0"] > 0))) if "theta0" in vals else None,
+            "log_evidence": float(np.mean(ps["log_evidence"].values)) if has_ev else None}
+
+
+def show_session(directory) -> dict:
+    """History, current belief and status of the session in ``directory`` as plain JSON, from its
+    files alone: no engine is built and no plugin is loaded (``probgrasp session show``)."""
+    import tomllib
+
+    directory = Path(directory)
+    rec = read_session(directory)
+    history = rec["history"]
+    try:  # the scenario as data: its model may be a plugin's, which show does not load
+        scen = tomllib.loads(rec["scenario"])
+    except (tomllib.TOMLDecodeError, TypeError) as e:
+        raise SessionError(f"session {directory}: session.json: scenario: {e}") from None
+    status = rec.get("status") or {}
+    return {
+        "session": str(directory), "scenario": scen.get("name"), "model": scen.get("model"),
+        "engine": rec["engine"], "seed": rec["seed"], "attempts": history, "n_attempts": len(history),
+        "max_attempts": (scen.get("loop") or {}).get("max_attempts"), "pending_plan": rec.get("pending_plan"),
+        "belief": _belief_block(history[-1]) if history else _prior_block(RunDir(directory)),
+        "stop": status.get("stop"), "reason": status.get("reason"),
+    }
 
 
 def read_session(directory) -> dict:
@@ -420,9 +611,16 @@ def read_session(directory) -> dict:
     need = ("format", "engine", "seed", "scenario", "step", "history")
     if not isinstance(rec, dict) or any(k not in rec for k in need):
         raise SessionError(f"session {directory}: {path.name} lacks one of {', '.join(need)}")
+    if rec["format"] == 1 or RunDir.old_state_file(RunDir(directory).step_dir(0)).exists():
+        raise SessionError(f"session {directory}: written by an older probgrasp (pickled engine "
+                           f"states, steps/<t>/state.pkl, never read: they could run code); {CONVERT_HINT}")
     if rec["format"] != FORMAT:
         raise SessionError(f"session {directory}: format {rec['format']} is not supported (this "
                            f"probgrasp writes {FORMAT})")
+    try:
+        RunDir(directory).belief_dir(rec["engine"])  # a plain name: it becomes a path
+    except RunDirError as e:
+        raise SessionError(f"session {directory}: {path.name}: {e}") from None
     if rec["step"] != len(rec["history"]):
         raise SessionError(f"session {directory}: {path.name} is inconsistent (step {rec['step']}, "
                            f"{len(rec['history'])} attempts)")

@@ -122,14 +122,17 @@ def test_demo_with_plugin_model_then_report_then_plugin_gone(outside):
     assert record["module"].startswith("probgrasp_plugin_finger_bias_plugin_")
     summary = json.loads((run / "summary.json").read_text())
     assert summary["model"] == "finger-bias" and {"bias1", "bias2"} <= set(summary["sites"])
-    # the report is rebuilt from the run directory alone: the plugin comes from plugins.json
+    # the report runs no recorded plugin unless asked: the model is unknown, one line
     (run / "report.html").unlink()
-    assert_ok(run_cli(outside, "report", "run"))
+    assert_one_line_error(run_cli(outside, "report", "run"), "unknown model 'finger-bias'",
+                          "--trust-plugins")
+    # asked: the plugin comes from plugins.json (its sha256 matches)
+    assert_ok(run_cli(outside, "report", "run", "--trust-plugins"))
     assert (run / "report.html").is_file()
     # the plugin file is gone: one line naming it, exit 2
     (outside / PLUGIN).unlink()
-    assert_one_line_error(run_cli(outside, "report", "run"), str((outside / PLUGIN).resolve()),
-                          "no longer exists")
+    assert_one_line_error(run_cli(outside, "report", "run", "--trust-plugins"),
+                          str((outside / PLUGIN).resolve()), "no longer exists")
 
 
 def test_demo_with_plugin_engine(outside):
@@ -148,7 +151,7 @@ def test_calibrate_with_plugin_model_and_engine(outside):
     sbc = json.loads((outside / "cal" / "sbc.json").read_text())
     assert sbc["engine"] == "prior-is" and {"bias1", "bias2"} <= set(sbc["sites"])
     assert json.loads((outside / "cal" / "plugins.json").read_text())[0]["spec"] == PLUGIN
-    assert_ok(run_cli(outside, "report", "cal"))
+    assert_ok(run_cli(outside, "report", "cal", "--trust-plugins"))
 
 
 @pytest.mark.slow
@@ -209,7 +212,7 @@ def test_readme_recipe_runs_through_demo_and_report(outside):
     assert_ok(proc)
     summary = json.loads((outside / "run" / "summary.json").read_text())
     assert summary["model"] == name
-    assert_ok(run_cli(outside, "report", "run"))
+    assert_ok(run_cli(outside, "report", "run", "--trust-plugins"))
 
 
 # --- in-process units --------------------------------------------------------------------------
@@ -402,12 +405,12 @@ def test_report_names_an_unregistered_model_not_a_corrupt_scenario(tmp_path, cli
 def test_report_names_a_missing_recorded_module(tmp_path, cli):
     (tmp_path / "plugins.json").write_text(json.dumps(
         [{"spec": "gone_pkg.plugin", "path": None, "module": "gone_pkg.plugin", "sha256": None}]))
-    assert_one_line_error(cli("report", tmp_path), "plugin module 'gone_pkg.plugin'")
+    assert_one_line_error(cli("report", tmp_path, "--trust-plugins"), "plugin module 'gone_pkg.plugin'")
 
 
 def test_corrupt_plugins_json_is_one_line(tmp_path, cli):
     (tmp_path / "plugins.json").write_text("{ not json")
-    assert_one_line_error(cli("report", tmp_path), "plugins.json")
+    assert_one_line_error(cli("report", tmp_path, "--trust-plugins"), "plugins.json")
     (tmp_path / "plugins.json").write_text('{"spec": "x"}')
-    assert_one_line_error(cli("report", tmp_path), "plugins.json", "expected a list")
+    assert_one_line_error(cli("report", tmp_path, "--trust-plugins"), "plugins.json", "expected a list")
     assert read_plugins_json(tmp_path / "elsewhere") == []

@@ -232,7 +232,7 @@ def test_session_in_python_rebuilds_bit_for_bit(tmp_path):
     mem.observe(d[0], d[1], touched1=t[0], touched2=t[1])
     mem.save(tmp_path / "m")
     assert read_session(tmp_path / "m")["step"] == 1
-    assert (tmp_path / "m" / "steps" / "1" / "state.pkl").is_file()
+    assert (tmp_path / "m" / "steps" / "1" / "state.npz").is_file()
     assert GraspSession.load(tmp_path / "m").plan() == again.plan()
 
 

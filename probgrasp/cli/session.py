@@ -3,10 +3,17 @@
 The measurements come from outside the package, so nothing a session writes claims to know the
 true pose or the true stability.  See :mod:`probgrasp.session` for the session
 directory and its crash and concurrency guarantees.
+
+``plan`` and ``observe`` take the session's lock before JAX is imported, so a busy or unwritable
+session is refused at once (one line, exit 2, before any heavy import).  They build the engine,
+so they load the session's recorded plugins (the user's own files, recorded when they created
+the session), each only when its sha256 still matches; ``show`` builds no engine and loads no
+plugin: it reads the session's files alone.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from pathlib import Path
@@ -32,7 +39,24 @@ app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
 def _load_session_plugins(directory: Path) -> None:
     from probgrasp.plugins import load_recorded_plugins
 
-    load_recorded_plugins(directory, warn=lambda msg: typer.echo(f"warning: {msg}", err=True))
+    load_recorded_plugins(directory)  # a changed file is refused (PluginError naming it)
+
+
+@contextlib.contextmanager
+def _locked(directory: Path):
+    """The session's lock, taken before any heavy import: a busy or unwritable session is one
+    line and exit 2 here, without importing what the error contract's check would import."""
+    from probgrasp.rundir import RunDir, RunDirError
+
+    run = RunDir(directory)
+    with contextlib.ExitStack() as stack:
+        if run.session_file.is_file():  # otherwise read_session names what is missing
+            try:
+                stack.enter_context(run.lock())
+            except RunDirError as e:
+                typer.echo(f"error: session {e}", err=True)
+                raise typer.Exit(2) from None
+        yield
 
 
 def _flag(text, option: str):
@@ -109,11 +133,11 @@ def session_plan(directory: Path = typer.Argument(help="a session directory", me
     """Print the next grasp as one JSON line {"attempt", "grasp", "p_stable", "stop", "reason"}
     (Alg. 2 on the current belief; stop: the last grasp is believed stable, was observed stable,
     or the attempt cap is reached -- then grasp is the one to lift at)."""
-    setup_jax()
-    _existing_session(directory)
-    from probgrasp.session import GraspSession, session_lock
+    with _locked(directory):
+        setup_jax()
+        _existing_session(directory)
+        from probgrasp.session import GraspSession
 
-    with session_lock(directory):
         _load_session_plugins(directory)
         plan = GraspSession.load(directory).plan()
     _echo_json({k: plan[k] for k in ("attempt", "grasp", "p_stable", "stop", "reason")})
@@ -132,15 +156,15 @@ def session_observe(
 ):
     """Record the readings of the planned grasp (or of --grasp) and update the belief; prints the
     attempt as one JSON line."""
-    setup_jax()
-    d1, d2 = _distance(d1, "--d1"), _distance(d2, "--d2")
-    t1, t2 = _flag(touched1, "--touched1"), _flag(touched2, "--touched2")
-    s_obs = _flag(stable, "--stable")
-    g = _grasp(grasp)
-    _existing_session(directory)
-    from probgrasp.session import GraspSession, session_lock
+    with _locked(directory):  # first: the options' parsers import the models (JAX)
+        setup_jax()
+        d1, d2 = _distance(d1, "--d1"), _distance(d2, "--d2")
+        t1, t2 = _flag(touched1, "--touched1"), _flag(touched2, "--touched2")
+        s_obs = _flag(stable, "--stable")
+        g = _grasp(grasp)
+        _existing_session(directory)
+        from probgrasp.session import GraspSession
 
-    with session_lock(directory):
         _load_session_plugins(directory)
         s = GraspSession.load(directory)
         row = s.observe(d1, d2, touched1=t1, touched2=t2, stable=None if s_obs is None else int(s_obs),
@@ -151,13 +175,12 @@ def session_observe(
 
 
 def session_show(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
-    """Print the session's history, current belief and status as JSON."""
+    """Print the session's history, current belief and status as JSON (from its files alone: no
+    engine is built, no plugin loaded)."""
     setup_jax()
-    _existing_session(directory)
-    from probgrasp.session import GraspSession
+    from probgrasp.session import show_session
 
-    _load_session_plugins(directory)
-    _echo_json(GraspSession.load(directory).show(), indent=1)
+    _echo_json(show_session(directory), indent=1)
 
 
 for _fn, _name in ((session_new, "new"), (session_plan, "plan"), (session_observe, "observe"),
