@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from probgrasp.inference.engines import available_engines
 from probgrasp.inference.session import (
     SessionError,
     belief_record,
@@ -85,6 +86,14 @@ def _fault(point: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _atomic_json(path: Path, data) -> None:
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
     with open(tmp, "w") as f:
@@ -92,6 +101,7 @@ def _atomic_json(path: Path, data) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    _fsync_dir(path.parent)
 
 
 @contextlib.contextmanager
@@ -125,11 +135,12 @@ def _describe(node, leaves: list) -> dict:
     if isinstance(node, (tuple, list)):
         return {"t": type(node).__name__, "c": [_describe(v, leaves) for v in node]}
     py = next((t.__name__ for t in (bool, int, float) if type(node) is t), None)
-    arr = np.asarray(node)
     leaf = {"t": "leaf", "i": len(leaves), "py": py}
-    if jax.dtypes.issubdtype(arr.dtype, jax.dtypes.prng_key):
+    if jax.dtypes.issubdtype(getattr(node, "dtype", None), jax.dtypes.prng_key):  # a typed key
         leaf["prng"] = str(jax.random.key_impl(node))
         arr = np.asarray(jax.random.key_data(node))
+    else:
+        arr = np.asarray(node)
     if arr.dtype == object:
         raise SessionError(f"state: a leaf of type {type(node).__name__} is not an array")
     leaves.append(arr)
@@ -234,7 +245,7 @@ def load_state(engine, key, npz_path: Path, json_path: Path):
     s_leaves, s_def = jax.tree_util.tree_flatten(state)
     if s_def == t_def:  # the init structure (every jittable engine): shapes and dtypes fixed
         for i, (a, b) in enumerate(zip(s_leaves, t_leaves, strict=True)):
-            a = np.asarray(a)
+            a = a if hasattr(a, "dtype") else np.asarray(a)  # a typed key has no numpy form
             if a.shape != tuple(b.shape) or (not getattr(b, "weak_type", False) and a.dtype != b.dtype):
                 raise SessionError(f"{npz_path}: leaf {i} is {a.dtype}{list(a.shape)}; engine "
                                    f"{engine.name} expects {b.dtype}{list(b.shape)}")
@@ -324,8 +335,6 @@ class GraspSession:
             scenario = Scenario.from_toml(rec["scenario"])
         except ScenarioError as e:
             raise SessionError(f"session {directory}: {run.session_file.name}: scenario: {e}") from None
-        from probgrasp.inference.engines import available_engines
-
         if rec["engine"] not in available_engines():
             raise SessionError(f"session {directory}: engine {rec['engine']!r} is not registered (a "
                                "plugin's whose plugins.json record is gone?)")
@@ -452,7 +461,8 @@ class GraspSession:
         if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):
             raise SessionError(f"session {directory}: already exists and is not empty")
         if self.directory is not None:
-            shutil.copytree(self.directory, directory, ignore=shutil.ignore_patterns(".lock", ".*tmp*"))
+            shutil.copytree(self.directory, directory,
+                            ignore=shutil.ignore_patterns(".lock", ".*tmp*", ".*.partial-*"))
             self.directory = directory
         else:
             directory.mkdir(parents=True, exist_ok=True)
@@ -481,6 +491,7 @@ class GraspSession:
         if final.exists():  # left by a step killed before its commit: never committed
             shutil.rmtree(final)
         os.replace(stage, final)
+        _fsync_dir(final.parent)  # the rename itself durable before session.json names the step
 
     def _record(self) -> dict:
         return {

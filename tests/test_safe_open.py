@@ -18,6 +18,7 @@ import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
+from typing import NamedTuple
 
 import pytest
 
@@ -231,3 +232,64 @@ def test_paths_leading_outside_are_refused(session, tmp_path, cli):
     rec = json.loads((session / "session.json").read_text())
     (session / "session.json").write_text(json.dumps({**rec, "engine": "../../x"}))
     one_line_error(cli("session", "show", session), "plain name")
+
+
+# --- the state format, on a toy engine (fast: no inference) --------------------------------------
+
+
+class _Grown(NamedTuple):
+    table: object
+    passes: int
+
+
+class _ToyState(NamedTuple):
+    key: object
+    particles: dict
+    grown: object  # None after init, a _Grown after update (as an eager engine's state may grow)
+    log_evidence: float
+
+
+class _ToyEngine:
+    name = "toy"
+
+    def init(self, rng_key):
+        import jax.numpy as jnp
+
+        return _ToyState(rng_key, {"x0": jnp.zeros(4, jnp.float32)}, None, 0.0)
+
+    def grown(self, state):
+        import numpy as np
+
+        return state._replace(grown=_Grown(np.arange(6.0).reshape(2, 3), 2), log_evidence=-1.5)
+
+
+def test_state_round_trips_as_data_and_is_checked_against_the_engine(tmp_path):
+    import jax
+    import numpy as np
+
+    from probgrasp.inference.session import SessionError
+    from probgrasp.session import load_state, save_state
+
+    engine, key = _ToyEngine(), jax.random.key(7)
+    npz, desc = tmp_path / "state.npz", tmp_path / "state.json"
+    for state in (engine.init(key), engine.grown(engine.init(key))):
+        save_state(state, npz, desc, "toy")
+        back = load_state(engine, key, npz, desc)
+        assert type(back) is _ToyState and type(back.log_evidence) is float
+        assert (back.grown is None) == (state.grown is None)
+        np.testing.assert_array_equal(jax.random.key_data(back.key), jax.random.key_data(key))
+        for a, b in zip(jax.tree.leaves(state._replace(key=None)), jax.tree.leaves(back._replace(key=None)),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a state of the engine's tree with the wrong shape: refused against eval_shape(init)
+    save_state(engine.init(key)._replace(particles={"x0": np.zeros(5, np.float32)}), npz, desc, "toy")
+    with pytest.raises(SessionError, match="expects float32"):
+        load_state(engine, key, npz, desc)
+    # a type the engine's state does not have (named by the file): refused, never looked up
+    doc = json.loads(desc.read_text())
+    doc["tree"]["name"] = "Popen"
+    desc.write_text(json.dumps(doc))
+    with pytest.raises(SessionError, match="'Popen'"):
+        load_state(engine, key, npz, desc)
+    with pytest.raises(SessionError, match="engine 'toy'"):
+        load_state(SimpleNamespace(name="other", init=engine.init), key, npz, desc)
