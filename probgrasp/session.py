@@ -43,13 +43,11 @@ import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from probgrasp.inference.engines import available_engines
 from probgrasp.inference.session import (
     SessionError,
-    belief_record,
     believed_stable_after,
     built_engine,
     observe_attempt,
@@ -539,22 +537,6 @@ class GraspSession:
             if t > self.n_attempts:
                 old.unlink()
         run.write_record("session", self.summary())
-
-    def show(self) -> dict:
-        """History, current belief and status as plain JSON."""
-        last = self.history[-1] if self.history else None
-        if last is None:
-            rec = belief_record(self.engine, self.model, self.scenario, self.belief, jnp.zeros(3))
-        else:
-            rec = last
-        return {
-            "session": str(self.directory) if self.directory else None,
-            "scenario": self.scenario.name, "model": self.scenario.model, "engine": self.engine_name,
-            "seed": self.seed, "attempts": self.history, "n_attempts": self.n_attempts,
-            "max_attempts": self.scenario.loop.max_attempts, "pending_plan": self.pending_plan,
-            "belief": _belief_block(rec),
-            **self.status(),
-        }
 
 
 def _belief_block(row: dict) -> dict:

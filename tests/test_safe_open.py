@@ -293,3 +293,16 @@ def test_state_round_trips_as_data_and_is_checked_against_the_engine(tmp_path):
         load_state(engine, key, npz, desc)
     with pytest.raises(SessionError, match="engine 'toy'"):
         load_state(SimpleNamespace(name="other", init=engine.init), key, npz, desc)
+
+
+def test_show_of_a_new_session_reads_the_prior_from_its_files(tmp_path, cli):
+    import math
+
+    d = tmp_path / "new"
+    assert cli("session", "new", d, "--engine", "pf-bayes", "--particles", 64).returncode == 0
+    res = cli("session", "show", d)
+    assert res.returncode == 0, res.stderr
+    shown = json.loads(res.stdout)
+    assert shown["n_attempts"] == 0 and shown["stop"] is False
+    assert set(shown["belief"]["mean"]) == {"x0", "y0", "theta0"}
+    assert all(math.isfinite(v) and v > 0 for v in shown["belief"]["sd"].values())
