@@ -222,9 +222,12 @@ def load_state(engine, key, npz_path: Path, json_path: Path):
                            f"probgrasp reads {STATE_FORMAT})")
     if doc.get("engine") != engine.name:
         raise SessionError(f"{json_path}: the state of engine {doc.get('engine')!r}, not {engine.name!r}")
+    n = doc.get("n_leaves")
+    if not (isinstance(n, int) and isinstance(doc.get("tree"), dict)
+            and all(isinstance(doc.get(k), list) and len(doc[k]) == n for k in ("shapes", "dtypes"))):
+        raise SessionError(f"{json_path}: n_leaves, shapes, dtypes or tree missing or inconsistent")
     try:
         with np.load(npz_path, allow_pickle=False) as z:
-            n = int(doc["n_leaves"])
             leaves = [z[f"leaf_{i}"] for i in range(n)]
             if sorted(z.files) != sorted(f"leaf_{i}" for i in range(n)):
                 raise ValueError(f"holds {len(z.files)} arrays, {json_path.name} says {n}")
@@ -238,7 +241,10 @@ def load_state(engine, key, npz_path: Path, json_path: Path):
             raise SessionError(f"{npz_path}: leaf {i} is {a.dtype.str}{list(a.shape)}, "
                                f"{json_path.name} says {doc['dtypes'][i]}{doc['shapes'][i]}")
     template = jax.eval_shape(engine.init, key)
-    state = _build(doc.get("tree"), leaves, _namedtuples(engine, template), str(json_path))
+    try:
+        state = _build(doc["tree"], leaves, _namedtuples(engine, template), str(json_path))
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise SessionError(f"{json_path}: tree: malformed ({type(e).__name__}: {e})") from None
     t_leaves, t_def = jax.tree_util.tree_flatten(template)
     s_leaves, s_def = jax.tree_util.tree_flatten(state)
     if s_def == t_def:  # the init structure (every jittable engine): shapes and dtypes fixed

@@ -293,6 +293,14 @@ def test_state_round_trips_as_data_and_is_checked_against_the_engine(tmp_path):
         load_state(engine, key, npz, desc)
     with pytest.raises(SessionError, match="engine 'toy'"):
         load_state(SimpleNamespace(name="other", init=engine.init), key, npz, desc)
+    doc["tree"]["name"] = "_ToyState"
+    doc["tree"]["c"][0] = {"t": "leaf", "i": 99}  # a leaf the arrays do not hold
+    desc.write_text(json.dumps(doc))
+    with pytest.raises(SessionError, match="tree: malformed"):
+        load_state(engine, key, npz, desc)
+    desc.write_text(json.dumps({**doc, "shapes": doc["shapes"][:1]}))
+    with pytest.raises(SessionError, match="inconsistent"):
+        load_state(engine, key, npz, desc)
 
 
 def test_show_of_a_new_session_reads_the_prior_from_its_files(tmp_path, cli):
