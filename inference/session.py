@@ -129,11 +129,14 @@ def _assimilate(engine, model, scenario, state, obs: Observations, t: int, k_upd
 
 
 def _attempt_row(obs: Observations, t: int) -> dict:
+    def as_given(v) -> float:  # the shortest decimal of the float32: 0.948, not 0.9480000138282776
+        return float(np.format_float_positional(np.float32(v), unique=True, trim="0"))
+
     o = jax.device_get(obs)
     return {
         "attempt": t + 1,
-        "grasp": [float(v) for v in o.grasp[t]],
-        "distance": [float(v) for v in o.distance[t]],
+        "grasp": [as_given(v) for v in o.grasp[t]],
+        "distance": [as_given(v) for v in o.distance[t]],
         "touched": [bool(v) for v in o.touched[t]],
         "stable": int(o.outcome[t]) if bool(o.outcome_mask[t]) else None,
     }

@@ -90,17 +90,24 @@ _KIND_FIELDS = {
 }
 
 
+# engine kinds (inference/contract.py KINDS) whose beliefs have a sampling ESS: a weighted set's
+# Kish ESS of its weights; an exact engine's draws and MCMC draws have none (``ess`` is null)
+_ESS_KINDS = ("weighted",)
+
+
 class SummaryError(ValueError):
     """A summary is built with an unknown kind or without a field its kind needs."""
 
 
 def build_summary(kind: str, scenario, *, engine: str, seed: int, sites, attempts: list[AttemptRecord],
-                  stable: bool, versions: dict | None, **fields) -> Summary:
+                  stable: bool, versions: dict | None, engine_kind: str | None = None,
+                  **fields) -> Summary:
     """The ``summary.json`` of a run of ``kind`` (one of :data:`SUMMARY_KINDS`).
 
     ``fields``: exactly the kind's own fields (``_KIND_FIELDS``); ``final_belief`` is the last
-    attempt's belief (None without attempts).  Raises :class:`SummaryError` naming a missing or
-    unexpected field.
+    attempt's belief (None without attempts).  ``engine_kind``: the engine contract's ``kind``
+    where known; an attempt's ``ess`` is null for an engine without a sampling ESS (exact, MCMC).
+    Raises :class:`SummaryError` naming a missing or unexpected field.
     """
     if kind not in _KIND_FIELDS:
         raise SummaryError(f"kind: expected one of {', '.join(SUMMARY_KINDS)}, got {kind!r}")
@@ -109,6 +116,8 @@ def build_summary(kind: str, scenario, *, engine: str, seed: int, sites, attempt
         raise SummaryError(f"{kind} summary: missing {', '.join(sorted(want - set(fields)))}")
     if set(fields) - want:
         raise SummaryError(f"{kind} summary: unexpected {', '.join(sorted(set(fields) - want))}")
+    if engine_kind is not None and engine_kind not in _ESS_KINDS:
+        attempts = [{**a, "ess": None} for a in attempts]
     last = attempts[-1] if attempts else None
     out: Summary = {
         "kind": kind,
@@ -141,7 +150,8 @@ def recorded_summary(kind: str, engine, scenario, seed, sites, attempts, *, vers
     stable = bool(last is not None and (fired if fired is not None else
                                         last["p_stable"] > scenario.stability.threshold))
     return build_summary(kind, scenario, engine=engine.name, seed=seed, sites=sites, attempts=attempts,
-                         stable=stable, versions=versions, has_evidence=bool(engine.has_evidence),
+                         stable=stable, versions=versions, engine_kind=engine.kind,
+                         has_evidence=bool(engine.has_evidence),
                          threshold=scenario.stability.threshold,
                          observations_file=None if observations_file is None else str(observations_file),
                          log_evidence=last["log_evidence"] if last else None, **session_fields)

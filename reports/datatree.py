@@ -214,6 +214,7 @@ def belief_to_datatree(
         simulated runs).  ``None`` for measurements from outside: no true pose is stored and the
         tree's ``data_source`` attribute is ``"recorded"`` (figures then draw no truth).
     """
+    records = None
     if not isinstance(engine, str):  # an engine object: read the contract
         if info is not None and sample_stats is None:
             from probgrasp.inference.contract import sample_stats as info_stats
@@ -221,6 +222,7 @@ def belief_to_datatree(
             sample_stats = info_stats(engine, info)
         kind = engine.kind if kind is None else kind
         has_evidence = engine.has_evidence if has_evidence is None else has_evidence
+        records = ",".join(sorted(engine.records))
         engine = engine.name
     kind = "weighted" if kind is None else kind
     has_evidence = bool(has_evidence)
@@ -359,6 +361,7 @@ def belief_to_datatree(
         "log_evidence": float(np.mean(np.asarray(belief.log_evidence))),
         "weighted": int(not _is_uniform(lw)),
         "data_source": "simulated" if true_pose is not None else "recorded",
+        **({} if records is None else {"records": records}),  # EngineInfo fields it fills, comma-separated
         **{f"version_{k}": v for k, v in package_versions().items()},
     }
     attrs.update({k: _as_attr(v) for k, v in (extra_attrs or {}).items()})
@@ -402,7 +405,7 @@ def episode_to_datatrees(episode, *, engine, scenario: Scenario, seed: int, mode
         out.append(belief_to_datatree(
             b, engine=engine.name, kind=engine.kind, has_evidence=engine.has_evidence,
             scenario=scenario, obs=episode.obs, attempt=t, seed=seed, model=model,
-            plan=plan, sample_stats=stats))
+            plan=plan, sample_stats=stats, extra_attrs={"records": ",".join(sorted(engine.records))}))
     return out
 
 

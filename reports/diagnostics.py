@@ -1,19 +1,26 @@
 """Convergence diagnostics of one belief DataTree (arviz-stats), with warning flags.
 
-:func:`diagnose` returns the ``arviz_stats.summary`` table of the posterior draws (mean, sd,
-equal-tailed interval, R-hat, bulk / tail ESS, MCSE) and a list of :class:`Flag` s:
+:func:`diagnose` returns the summary table of the belief (mean, sd and equal-tailed interval
+from the *weighted particles*, by :func:`probgrasp.inference.belief.belief_summary`, the same
+numbers as ``summary.json`` and the report's timeline; R-hat, bulk / tail ESS and MCSE from
+``arviz_stats.summary`` of the posterior draws where chains exist), the engine-contract fields
+the engine records (reduced over replicates, :data:`REDUCE`) and a list of :class:`Flag` s:
 
 ``r_hat``            rank-normalised split R-hat > ``RHAT_MAX`` = 1.01 (Vehtari et al. 2021), only
                      where chains exist (:func:`chain_structure`: MCMC chains or independent
                      replicates; one weighted particle set has none); an undefined R-hat (a
                      chain whose draws do not vary: stuck or collapsed) is flagged too.
-``ess``              bulk or tail ESS < ``ESS_MIN`` = 400 (100 per chain for 4 chains, the same
-                     paper's advice) where chains exist; for weighted particles the ESS before
-                     resampling, or the number of distinct ancestors, below it.
+``ess``              bulk or tail ESS < ``ESS_MIN_PER_CHAIN`` = 100 per chain (the same paper's
+                     advice: 400 for 4 chains) where chains exist.
 ``divergences``      any NUTS divergent transition (``sample_stats.diverging``).
-``weight_collapse``  the engine reported a collapse (``collapsed``) or the Kish ESS of its
-                     weights fell below ``COLLAPSE_FRACTION`` = 1 % of the particles (at least
-                     ``COLLAPSE_MIN`` = 5): a handful of particles carry the whole belief.
+``weight_collapse``  weighted particles: the engine reported a collapse (``collapsed``), or the
+                     ESS before resampling (where the engine records none, the Kish ESS of the
+                     stored weights) or the number of distinct ancestors is below the engine
+                     contract's :func:`probgrasp.inference.contract.collapse_threshold` of the
+                     particle count N (1 % of N, at least 20): a handful of particles carry the
+                     whole belief.
+``unexplained``      the engine recorded that no particle explains the new reading.
+``converged``        the engine recorded that its inner loop did not reach its goal.
 ``smc_acceptance``   in some tempering step the mean MCMC acceptance is < ``SMC_ACCEPT_MIN`` =
                      0.05: the move step no longer moves particles, so resampling duplicates
                      pile up and the population degenerates (the paper's SMC has no such step;
@@ -25,9 +32,14 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import arviz_stats as azs
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import xarray as xr
+
+from probgrasp.inference.belief import Belief, belief_summary, flat_particles
+from probgrasp.inference.contract import INFO_FIELDS, collapse_threshold
+from probgrasp.reports.format import LABELS
 
 __all__ = [
     "Flag",
@@ -35,23 +47,26 @@ __all__ = [
     "diagnose",
     "chain_structure",
     "summary_table",
+    "belief_of",
+    "weighted_table",
     "RHAT_MAX",
-    "ESS_MIN",
-    "COLLAPSE_FRACTION",
-    "COLLAPSE_MIN",
+    "ESS_MIN_PER_CHAIN",
+    "REDUCE",
     "SMC_ACCEPT_MIN",
     "CI_PROB",
     "CI_KIND",
 ]
 
 RHAT_MAX = 1.01
-ESS_MIN = 400
-COLLAPSE_FRACTION = 0.01
-COLLAPSE_MIN = 5
+ESS_MIN_PER_CHAIN = 100
 SMC_ACCEPT_MIN = 0.05
 CI_PROB = 0.94
 CI_KIND = "eti"  # equal-tailed: well defined for the two-mode theta0 posteriors of the paper
 _ACCEPT_NAMES = ("acceptance_step",)  # per tempering step (engine contract extra, dims ("step",))
+# how a recorded EngineInfo field of several replicates is shown: the worst replicate
+REDUCE = {"log_evidence_increment": "mean", "ess_before_resampling": "min", "distinct_ancestors": "min",
+          "distinct_particles": "min", "max_weight": "max", "acceptance": "min", "steps": "max",
+          "unexplained": "any", "collapsed": "any", "converged": "all"}
 
 
 class Flag(NamedTuple):
@@ -111,22 +126,63 @@ def chain_structure(dt: xr.DataTree) -> tuple[bool, str | None]:
 
 
 def _recorded(ss, name):
+    """A recorded ``sample_stats`` field reduced over replicates (:data:`REDUCE`), or None."""
     if ss is None or name not in ss:
         return None
-    v = np.asarray(ss[name].values, float)
+    v = np.asarray(ss[name].values)
+    how = REDUCE.get(name, "min")
+    if how in ("any", "all"):
+        return bool(np.any(v) if how == "any" else np.all(v))
+    v = np.asarray(v, float)
     v = v[np.isfinite(v)]
-    return float(np.min(v)) if v.size else None
+    if not v.size:
+        return None
+    return float({"mean": np.mean, "min": np.min, "max": np.max}[how](v))
+
+
+def belief_of(dt: xr.DataTree) -> Belief | None:
+    """The weighted particle set a belief DataTree stores (its ``particles`` group), or None."""
+    if "particles" not in dt.children:
+        return None
+    ds = dt["particles"].to_dataset()
+    c = int(ds.sizes["chain"])
+    return Belief({s: jnp.asarray(ds[s].values) for s in _sites(dt)}, jnp.asarray(ds["log_weight"].values),
+                  jnp.asarray(ds["log_evidence"].values).reshape(c) if "log_evidence" in ds else jnp.zeros(c),
+                  jnp.asarray(ds["collapsed"].values).reshape(c) if "collapsed" in ds else jnp.zeros(c, bool))
+
+
+def _weighted_quantile(x, w, q):
+    order = np.argsort(x)
+    cw = np.cumsum(w[order])
+    return float(x[order][min(int(np.searchsorted(cw, q * cw[-1])), x.size - 1)])
+
+
+def weighted_table(belief: Belief, sites, ci_prob: float = CI_PROB) -> pd.DataFrame:
+    """Mean, sd (:func:`probgrasp.inference.belief.belief_summary`, the numbers of
+    ``summary.json``) and the equal-tailed ``ci_prob`` interval of the pooled weighted particles."""
+    summ = belief_summary(belief)
+    parts, lw = flat_particles(belief)
+    w = np.exp(np.asarray(lw, float))
+    tail = (1 - ci_prob) / 2
+    rows = {}
+    for s in sites:
+        x = np.asarray(parts[s], float)
+        rows[s] = {"mean": float(summ["mean"][s]), "sd": float(summ["sd"][s]),
+                   f"{CI_KIND}{int(ci_prob * 100)}_lb": _weighted_quantile(x, w, tail),
+                   f"{CI_KIND}{int(ci_prob * 100)}_ub": _weighted_quantile(x, w, 1 - tail)}
+    return pd.DataFrame.from_dict(rows, orient="index")
 
 
 def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIND) -> DiagnosticsResult:
     """Summary table and flags for one engine's belief DataTree (``reports.datatree`` layout).
 
-    Chain diagnostics (R-hat, bulk/tail ESS, MCSE, from ``arviz_stats.summary``) only where
-    :func:`chain_structure` says chains exist; otherwise the table holds the statistics alone and
-    ``stats["no_chain_diagnostics"]`` says why.  The weighted-particle numbers come from the
-    engine contract's ``sample_stats`` (``ess_before_resampling``, ``distinct_ancestors``,
-    ``max_weight``, ``collapsed``); only the Kish ESS of the stored weights is computed here
-    (ArviZ has no function for weighted particle sets).
+    The mean, sd and interval are the weighted particles' (:func:`weighted_table`; the posterior
+    draws' where a tree stores no particles); chain diagnostics (R-hat, bulk/tail ESS, MCSE,
+    from ``arviz_stats.summary`` of the draws) only where :func:`chain_structure` says chains
+    exist, otherwise ``stats["no_chain_diagnostics"]`` says why.  ``stats`` holds every
+    engine-contract field the engine recorded (``sample_stats``, reduced by :data:`REDUCE`);
+    only the Kish ESS of the stored weights is computed here, for engines that record no ESS
+    before resampling (ArviZ has no function for weighted particle sets).
     """
     if "posterior" not in dt.children:
         raise ValueError("datatree: no 'posterior' group")
@@ -138,15 +194,21 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
         table = azs.summary(dt, var_names=sites, ci_prob=ci_prob, ci_kind=ci_kind, round_to="none",
                             kind="all" if chains else "stats")
     table = pd.DataFrame(table)
+    belief = belief_of(dt)
+    if belief is not None:  # one set of numbers per belief: the weighted particles' moments
+        moments = weighted_table(belief, sites, ci_prob)
+        for col in moments.columns:
+            table[col] = moments[col]
+    kind = str(dt.attrs.get("kind", "weighted"))
     flags: list[Flag] = []
     stats: dict = {"n_chains": int(dt["posterior"].sizes["chain"]),
                    "n_draws": int(dt["posterior"].sizes["draw"]),
-                   "kind": str(dt.attrs.get("kind", "weighted")),
-                   "chain_diagnostics": chains}
+                   "kind": kind, "chain_diagnostics": chains}
     if why_not:
         stats["no_chain_diagnostics"] = why_not
 
     if chains:
+        ess_min = ESS_MIN_PER_CHAIN * stats["n_chains"]
         for site, row in table.iterrows():
             if not np.isfinite(row["r_hat"]):
                 flags.append(Flag("r_hat", f"{site}: R-hat undefined (a chain's draws do not vary: "
@@ -154,46 +216,49 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
             elif row["r_hat"] > RHAT_MAX:
                 flags.append(Flag("r_hat", f"{site}: R-hat {row['r_hat']:.3f} > {RHAT_MAX}", site))
             low = min(row["ess_bulk"], row["ess_tail"])
-            if not np.isfinite(low) or low < ESS_MIN:
-                flags.append(Flag("ess", f"{site}: ESS bulk {row['ess_bulk']:.0f} / tail "
-                                  f"{row['ess_tail']:.0f} < {ESS_MIN}", site))
+            if not np.isfinite(low) or low < ess_min:
+                flags.append(Flag("ess", f"{site}: {LABELS['ess_bulk']} {row['ess_bulk']:.0f} / tail "
+                                  f"{row['ess_tail']:.0f} < {ess_min} ({ESS_MIN_PER_CHAIN} per chain)", site))
 
     ss = _stats_ds(dt)
-    parts = dt["particles"].to_dataset() if "particles" in dt.children else None
-    n_particles = int(parts.sizes["particle"]) if parts is not None else stats["n_draws"]
-    kish = []
-    ess_before = _recorded(ss, "ess_before_resampling")
-    if ess_before is not None:
-        kish.append(ess_before)
-        stats["ess_before_resampling"] = ess_before
-    elif ss is not None and "ess" in ss:
-        kish.append(float(np.nanmin(ss["ess"].values)))
-    if parts is not None and "log_weight" in parts and int(dt.attrs.get("weighted", 1)):
-        lw = parts["log_weight"].values
-        kish.append(float(np.min(1.0 / np.sum(np.exp(2 * lw), axis=-1))))
-    for name in ("distinct_ancestors", "distinct_particles", "max_weight"):
+    records = dt.attrs.get("records")  # what the engine fills (engine contract); else what is stored
+    recorded = INFO_FIELDS if records is None else [f for f in str(records).split(",") if f in INFO_FIELDS]
+    if int(dt.attrs.get("attempt", -1)) == 0:
+        recorded = []  # the prior: no update made it, so nothing was recorded
+    stats["recorded"] = list(recorded)
+    for name in recorded:
         v = _recorded(ss, name)
         if v is not None:
-            stats[name] = v if name != "max_weight" else float(np.nanmax(ss[name].values))
-    if kish:
-        stats["min_kish_ess"] = min(kish)
-        if min(kish) < ESS_MIN:
-            what = ("ESS before resampling" if ess_before is not None and min(kish) == ess_before
-                    else "Kish ESS of the weights")
-            flags.append(Flag("ess", f"{what} {min(kish):.0f} < {ESS_MIN}"))
-    anc = stats.get("distinct_ancestors")
-    if anc is not None and anc < ESS_MIN:
-        flags.append(Flag("ess", f"only {anc:.0f} distinct ancestors of {n_particles} particles"))
-
-    collapsed = False
-    for ds in (ss, parts):
-        if ds is not None and "collapsed" in ds:
-            collapsed |= bool(np.any(ds["collapsed"].values))
-    floor = max(COLLAPSE_MIN, COLLAPSE_FRACTION * n_particles)
-    if collapsed or (kish and min(kish) < floor):
-        why = "engine reported a collapse" if collapsed else f"Kish ESS {min(kish):.1f} < {floor:g}"
-        flags.append(Flag("weight_collapse", f"weight collapse: {why}"))
-    stats["collapsed"] = collapsed
+            stats[name] = v
+    parts = dt["particles"].to_dataset() if "particles" in dt.children else None
+    n_particles = int(parts.sizes["particle"]) if parts is not None else stats["n_draws"]
+    if kind == "weighted":
+        thr = collapse_threshold(n_particles)
+        stats["collapse_threshold"] = thr
+        ess_key = "ess_before_resampling"
+        if stats.get(ess_key) is None and parts is not None and int(dt.attrs.get("weighted", 1)):
+            lw = parts["log_weight"].values
+            ess_key, stats["kish_ess"] = "kish_ess", float(np.min(1.0 / np.sum(np.exp(2 * lw), axis=-1)))
+        why = []
+        if stats.get(ess_key) is not None and stats[ess_key] < thr:
+            why.append(f"{LABELS[ess_key]} {stats[ess_key]:.1f} < {thr:g}")
+        anc = stats.get("distinct_ancestors")
+        if anc is not None and anc < thr:
+            why.append(f"{anc:.0f} {LABELS['distinct_ancestors']} < {thr:g}")
+        collapsed = bool(_recorded(ss, "collapsed"))
+        if parts is not None and "collapsed" in parts:
+            collapsed |= bool(np.any(parts["collapsed"].values))
+        if why or (collapsed and not stats.get("unexplained")):
+            what = "; ".join(why) if why else "the engine reported a collapse"
+            flags.append(Flag("weight_collapse", f"weight collapse: {what} (collapse threshold of "
+                              f"{n_particles} particles: 1% of N, at least 20)"))
+    if stats.get("unexplained"):
+        flags.append(Flag("unexplained", f"{LABELS['unexplained']}: no particle explains the new "
+                          "reading (the engine's 'unexplained')"))
+    if stats.get("converged") is False:
+        steps = stats.get("steps")
+        flags.append(Flag("converged", "the engine's inner loop did not converge"
+                          + (f" ({LABELS['steps']}: {steps:.0f})" if steps is not None else "")))
 
     if ss is not None and "diverging" in ss:
         n_div = int(np.sum(ss["diverging"].values))

@@ -8,9 +8,29 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["MISSING", "num", "vec", "fixed", "format_value", "site_txt"]
+__all__ = ["MISSING", "LABELS", "num", "vec", "fixed", "format_value", "site_txt"]
 
 MISSING = "—"
+
+# one name per quantity, in every table, figure and flag: the engine contract's EngineInfo
+# fields (``inference/contract.py``) and the few numbers the report layer computes itself
+LABELS = {
+    "log_evidence_increment": "log-evidence increment",
+    "ess_before_resampling": "ESS before resampling",
+    "distinct_ancestors": "distinct ancestors",
+    "distinct_particles": "distinct particles",
+    "max_weight": "max weight",
+    "acceptance": "acceptance",
+    "steps": "inner steps",
+    "unexplained": "unexplained reading",
+    "collapsed": "collapsed",
+    "converged": "converged",
+    "kish_ess": "Kish ESS of the stored weights",  # engines that record no ESS before resampling
+    "min_smc_acceptance": "min acceptance (tempering step)",
+    "divergences": "divergences",
+    "ess_bulk": "ESS bulk",
+    "ess_tail": "ESS tail",
+}
 
 
 def num(v, digits=3) -> str:

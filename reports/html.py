@@ -15,8 +15,9 @@ from pathlib import Path
 
 import jinja2
 
+from probgrasp.inference.contract import COLLAPSE_FRACTION, COLLAPSE_MIN_PARTICLES
 from probgrasp.reports import diagnostics as diag
-from probgrasp.reports.format import MISSING, num, vec
+from probgrasp.reports.format import LABELS, MISSING, num, vec
 from probgrasp.reports.tables import (
     CHAIN_DISAGREE,
     HEALTH_CAPTION,
@@ -53,9 +54,10 @@ def _markdown(ctx, figures) -> str:
             ctx["timeline_intro"], ""]
     cells = [[c["text"] + (f" ({c['note']})" if c["note"] else "") for c in row] for row in tl["rows"]]
     out += _md_table([c["md"] for c in tl["columns"]], cells)
-    out += ["", "## Diagnostics per engine", ""]
+    out += ["", "## Diagnostics per engine", "", ctx["diagnostics_intro"], ""]
     for eng in ctx["diagnostics"]:
-        out += [f"### {eng['name']} ({eng['kind']}; {eng['n_flags']} flags)", ""]
+        n = eng["n_flags"]
+        out += [f"### {eng['name']} ({eng['kind']}; {n} flag{'s' if n != 1 else ''})", ""]
         out += [f"{why}" for why in eng["no_chain"]] + ([""] if eng["no_chain"] else [])
         out += _md_table(["attempt", "site", *eng["columns"]],
                          [[str(r["attempt"]), r["site"], *r["cells"]] for r in eng["rows"]])
@@ -77,14 +79,30 @@ def _markdown(ctx, figures) -> str:
     return "\n".join(out) + "\n"
 
 
+_DIAGNOSTICS_INTRO = (
+    f"Mean, sd and {int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()} interval of each belief's "
+    "weighted particles (the same numbers as the timeline and summary.json). R-hat and bulk / "
+    "tail ESS (arviz-stats, on the equally weighted posterior draws) need chains (MCMC chains, or "
+    "independent replicates of a particle engine): one weighted particle set has none, and its "
+    f"health is its {LABELS['ess_before_resampling']} and the number of "
+    f"{LABELS['distinct_ancestors']} that survive resampling (engine contract). The table beside "
+    "shows every engine-contract field the engine records. Flags: R-hat > "
+    f"{diag.RHAT_MAX}, {LABELS['ess_bulk']} or tail < {diag.ESS_MIN_PER_CHAIN} per chain, any "
+    f"divergence, weight collapse (the engine's flag, or {LABELS['ess_before_resampling']} or "
+    f"{LABELS['distinct_ancestors']} below the engine contract's collapse threshold: "
+    f"{COLLAPSE_FRACTION:.0%} of the N particles, at least {COLLAPSE_MIN_PARTICLES}), an "
+    f"{LABELS['unexplained']}, an inner loop that did not converge, SMC acceptance < "
+    f"{diag.SMC_ACCEPT_MIN} in some tempering step. Where chains exist and their mass on θ0 > 0 "
+    f"differs by more than {CHAIN_DISAGREE}, the per-chain masses are listed.")
 _TIMELINE_INTRO = (
     "Each row is one grasp attempt: the grasp executed (world frame; x, y in units, θ in deg), "
     "the planner's expected P(S) for it (planned P(S), under the belief before the grasp), "
     "the finger readings, the belief after updating on them, the P(S) of the same grasp under "
     "that updated belief (the stopping test: the loop stops once it exceeds the threshold), "
-    "the health of the particle set after the update where the engine records it (Kish ESS of "
-    "the weights before resampling and the number of distinct ancestors; after resampling "
-    "every weight is 1/N), "
+    "the health of the particle set after the update where the engine records it "
+    f"({LABELS['ess_before_resampling']}: "
+    "the Kish ESS of the weights after weighing by this attempt, and the number of distinct "
+    "ancestors; after resampling every weight is 1/N), "
     "and whether the executed grasp was truly stable (simulated ground truth).")
 _RECORDED_TIMELINE_INTRO = (
     "Each row is one recorded grasp attempt, in the order it was made: the grasp executed (world "
@@ -159,8 +177,7 @@ def run_report(summary, scenario, beliefs, *, comparison=None, timings=None, fig
         "comparison_intro": _COMPARISON_INTRO, "figures": embedded,
         "versions": s.get("versions") or {}, "figure_failures": list(figure_failures),
         "ci_label": f"{int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()}",
-        "thresholds": {"rhat": diag.RHAT_MAX, "ess": diag.ESS_MIN, "disagree": CHAIN_DISAGREE,
-                       "collapse": f"{diag.COLLAPSE_FRACTION:.0%}", "smc": diag.SMC_ACCEPT_MIN},
+        "diagnostics_intro": _DIAGNOSTICS_INTRO,
     }
     html = _env().get_template("report.html.j2").render(**ctx)
     return html, _markdown(ctx, figures)

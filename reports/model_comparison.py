@@ -18,8 +18,8 @@ from pathlib import Path
 
 from probgrasp.reports.format import fixed
 
-__all__ = ["comparison_json", "plot_model_compare", "plot_model_evidence",
-           "model_comparison_report", "COMPARE_COLUMNS"]
+__all__ = ["comparison_json", "plot_model_compare", "plot_model_evidence", "main_table",
+           "model_comparison_report", "COMPARE_COLUMNS", "MAIN_COLUMNS", "STACKING_NOTE"]
 
 # arviz_stats.compare columns kept in the JSON and the report
 COMPARE_COLUMNS = ("rank", "elpd", "se", "elpd_diff", "dse", "p", "weight", "p_worse", "diag_diff",
@@ -124,11 +124,31 @@ def plot_model_evidence(doc: dict, path: Path) -> Path:
     return Path(path)
 
 
-_COLUMNS = (("model", "model"), ("log_evidence", "log evidence"), ("log_evidence_sd", "MC sd (replicate)"),
-            ("log_evidence_se", "se (pooled)"), ("log_bayes_factor", "log BF vs best"),
-            ("posterior_probability", "P(model | T)"), ("elpd_loo", "elpd LOO"),
-            ("elpd_loo_se", "elpd LOO se"), ("pareto_k_max", "max Pareto k"),
-            ("collapsed_replicates", "collapsed replicates"))
+# the main table (report and terminal): (record key, header)
+MAIN_COLUMNS = (("model", "model"), ("log_evidence", "log evidence"),
+                ("log_evidence_sd", "MC sd (replicate)"), ("log_evidence_se", "se (pooled)"),
+                ("log_bayes_factor", "log BF vs best"), ("posterior_probability", "P(model | T)"),
+                ("elpd_loo", "elpd LOO"), ("elpd_loo_se", "elpd LOO se"),
+                ("pareto_k_max", "max Pareto k"), ("collapsed_replicates", "collapsed replicates"))
+
+STACKING_NOTE = (
+    "Two different weights: P(model | T) is the posterior probability of each model from its "
+    "evidence under a uniform prior over the compared models (which model generated the "
+    "readings, if one of them did); the PSIS-LOO table's weight is the stacking weight of "
+    "arviz_stats.compare, the mixture of the models' predictive distributions that best "
+    "predicts each attempt left out (Yao et al. 2018). Stacking is not a probability that a "
+    "model is true: it often puts all its weight on one model when the others add nothing to "
+    "the prediction, and with few attempts it rests on very few points.")
+
+
+def main_table(records) -> tuple[list[str], list[list[str]]]:
+    """``(header, rows)`` of the main table, one row per model record, cells formatted by
+    :func:`probgrasp.reports.format.fixed`; the report and ``probgrasp compare-models`` print it."""
+    header = [h for _, h in MAIN_COLUMNS]
+    rows = [[str(r.get(k, "")) if k in ("model", "collapsed_replicates") else fixed(r.get(k))
+             for k, _ in MAIN_COLUMNS] for r in records]
+    return header, rows
+
 
 _CSS = ("body{font-family:system-ui,sans-serif;max-width:1100px;margin:1.5em auto;padding:0 1em;"
         "color:#222}table{border-collapse:collapse;margin:.8em 0}td,th{border:1px solid #ccc;"
@@ -182,9 +202,7 @@ def model_comparison_report(doc: dict, fig_dir: Path, *, scenario_toml: str | No
             raise ValueError(f"{p}: corrupt PNG")
         embedded.append((name, cap, base64.b64encode(data).decode()))
 
-    header = [h for _, h in _COLUMNS]
-    rows = [[str(r.get(k, "")) if k in ("model", "collapsed_replicates") else fixed(r.get(k))
-             for k, _ in _COLUMNS] for r in records]
+    header, rows = main_table(records)
     ct = doc.get("compare_table") or []
     ct_cols = [c for c in COMPARE_COLUMNS if any(c in row for row in ct)]
     ct_rows = [[row["model"]] + [fixed(row.get(c)) if not isinstance(row.get(c), str) else row[c]
@@ -209,7 +227,8 @@ def model_comparison_report(doc: dict, fig_dir: Path, *, scenario_toml: str | No
     md = [f"# {title}", "", lead, "", *_table_md(header, rows), ""]
     md += [f"- {n}" for n in notes] + [""]
     if ct_rows:
-        md += ["## PSIS-LOO (arviz_stats.compare)", "", *_table_md(["model", *ct_cols], ct_rows), ""]
+        md += ["## PSIS-LOO (arviz_stats.compare)", "", *_table_md(["model", *ct_cols], ct_rows), "",
+               STACKING_NOTE, ""]
     md += [f"- **{k}**: {v}" for k, v in facts] + [""]
     md += [f"![{n}](figures/{n})" for n, _, _ in embedded]
 
@@ -218,7 +237,8 @@ def model_comparison_report(doc: dict, fig_dir: Path, *, scenario_toml: str | No
             _table_html(header, rows)]
     body += [f'<p class="note">{html.escape(n)}</p>' for n in notes]
     if ct_rows:
-        body += ["<h2>PSIS-LOO (arviz_stats.compare)</h2>", _table_html(["model", *ct_cols], ct_rows)]
+        body += ["<h2>PSIS-LOO (arviz_stats.compare)</h2>", _table_html(["model", *ct_cols], ct_rows),
+                 f"<p>{html.escape(STACKING_NOTE)}</p>"]
     body += ["<ul>"] + [f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in facts] + ["</ul>"]
     for n, cap, data in embedded:
         body.append(f'<figure><img alt="{html.escape(n)}" src="data:image/png;base64,{data}">'

@@ -8,8 +8,9 @@ by :mod:`probgrasp.reports.format`; :mod:`probgrasp.reports.html` renders them.
 
 from __future__ import annotations
 
+from probgrasp.inference.contract import INFO_FIELDS
 from probgrasp.reports import diagnostics as diag
-from probgrasp.reports.format import MISSING, format_value, num, site_txt, vec
+from probgrasp.reports.format import LABELS, MISSING, format_value, num, site_txt, vec
 
 __all__ = ["timeline", "scenario_facts", "chain_masses", "diagnostics_tables", "comparison_tables",
            "headline", "HEALTH_CAPTION", "CHAIN_DISAGREE", "RECORDED_KINDS"]
@@ -19,15 +20,14 @@ RECORDED_KINDS = ("infer", "session")
 
 # arviz-stats summary columns: (column, header); lb/ub are found by suffix (eti94_lb, ...)
 _STAT_COLUMNS = (("mean", "mean"), ("sd", "sd"), ("lb", "{ci} low"), ("ub", "{ci} high"))
-_CHAIN_COLUMNS = (("r_hat", "R-hat"), ("ess_bulk", "ESS bulk"), ("ess_tail", "ESS tail"),
+_CHAIN_COLUMNS = (("r_hat", "R-hat"), ("ess_bulk", LABELS["ess_bulk"]), ("ess_tail", LABELS["ess_tail"]),
                   ("mcse_mean", "MCSE mean"))
-# engine-level numbers of diagnose(): (stats key, header); shown where some attempt has them
-_HEALTH_COLUMNS = (("ess_before_resampling", "ESS before resampling"),
-                   ("distinct_ancestors", "distinct ancestors"),
-                   ("distinct_particles", "distinct particles"), ("max_weight", "max weight"),
-                   ("min_smc_acceptance", "min acceptance (tempering step)"),
-                   ("divergences", "divergences"))
-HEALTH_CAPTION = "Weighted-particle health (engine contract; the worst replicate)"
+# engine-level numbers of diagnose() shown per attempt (where some attempt has them): the
+# fallback ESS, the contract's EngineInfo fields in their order, then the report's own
+_HEALTH_KEYS = ("kish_ess", *INFO_FIELDS, "min_smc_acceptance", "divergences")
+_COUNT_KEYS = ("distinct_ancestors", "distinct_particles", "divergences", "steps")
+HEALTH_CAPTION = ("Engine diagnostics per attempt: the engine-contract fields the engine records "
+                  "(the worst replicate)")
 CHAIN_DISAGREE = 0.2  # per-chain P(theta0 > 0) further apart: listed (3 MC sd at 100 draws)
 _KIND_TXT = {"weighted": "weighted particles", "mcmc": "MCMC", "exact": "exact reference draws"}
 
@@ -69,12 +69,12 @@ def timeline(summary) -> dict:
         ("p", "P(S) of this grasp, updated belief", "expected P(S) of the grasp just made under the "
          "belief updated on its readings (the stopping test)",
          lambda a: cell(num(a.get("p_stable"))), "p_stable"),
-        ("ess", "ESS before resampling", "Kish ESS 1/sum(w^2) of the particle weights after "
+        ("ess", LABELS["ess_before_resampling"], "Kish ESS 1/sum(w^2) of the particle weights after "
          "weighing by this attempt, before resampling (after it, every weight is 1/N)",
          lambda a: cell(num(a.get("ess_before_resampling"), 1),
                         "bad" if a.get("collapsed") else None,
                         "collapsed" if a.get("collapsed") else None), "ess_before_resampling"),
-        ("anc", "distinct ancestors", "particles before the update that have descendants after it",
+        ("anc", LABELS["distinct_ancestors"], "particles before the update that have descendants after it",
          lambda a: cell(num(a.get("distinct_ancestors"), 0)), "distinct_ancestors"),
     ]
     if summary["kind"] in RECORDED_KINDS:
@@ -121,7 +121,7 @@ def chain_masses(dt) -> list[float] | None:
 
 
 def diagnostics_tables(beliefs) -> list[dict]:
-    """Per engine: the summary table, the weighted-particle health table and the notes.
+    """Per engine: the summary table, the engine's recorded diagnostics per attempt and the notes.
 
     ``beliefs``: ``(engine, attempt, DataTree)`` of every saved belief, sorted by engine and
     attempt (``RunDir.load_beliefs``).
@@ -129,7 +129,8 @@ def diagnostics_tables(beliefs) -> list[dict]:
     Chain diagnostics (R-hat, bulk/tail ESS, MCSE) appear only where
     ``diagnose(dt).stats["chain_diagnostics"]`` holds (MCMC chains, replicates); otherwise the
     reason sentence is printed and the engine-contract numbers (ESS before resampling,
-    distinct ancestors, max weight) carry the belief's health.
+    distinct ancestors, max weight) carry the belief's health.  Every flag is one bullet, so
+    ``n_flags`` is the number of bullets.
     """
     ci = f"{int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()}"
     engines: dict[str, dict] = {}
@@ -139,9 +140,8 @@ def diagnostics_tables(beliefs) -> list[dict]:
         eng = engines.setdefault(name, {"name": name, "items": [], "flags": [], "n_flags": 0,
                                         "kind": _KIND_TXT.get(r.stats.get("kind"), r.stats.get("kind"))})
         eng["items"].append((attempt, r, chain_masses(dt) if r.stats.get("chain_diagnostics") else None))
-        if r.flags:
-            eng["flags"].append(f"attempt {attempt}: " + "; ".join(f.message for f in r.flags))
-        eng["n_flags"] += len(r.flags)
+        eng["flags"] += [f"attempt {attempt}: {f.message}" for f in r.flags]  # one bullet per flag
+        eng["n_flags"] = len(eng["flags"])
     for eng in engines.values():
         items = eng.pop("items")
         chains = any(r.stats.get("chain_diagnostics") for _, r, _ in items)
@@ -168,21 +168,17 @@ def diagnostics_tables(beliefs) -> list[dict]:
         for why, ts in reasons.items():
             where = "" if len(ts) == len(items) else " at attempt " + ", ".join(map(str, ts))
             eng["no_chain"].append(f"No R-hat or bulk ESS{where}: {why}.")
-        # weighted-particle health per attempt (engine-contract sample stats)
-        hcols = [(k, h) for k, h in _HEALTH_COLUMNS if any(r.stats.get(k) is not None for _, r, _ in items)]
-        if not any(k == "ess_before_resampling" for k, _ in hcols) and not chains and any(
-                r.stats.get("min_kish_ess") is not None for _, r, _ in items):
-            hcols.insert(0, ("min_kish_ess", "Kish ESS of the weights"))
-        eng["health_columns"] = [h for _, h in hcols]
+        # the engine's recorded diagnostics per attempt (engine contract sample stats)
+        hkeys = [k for k in _HEALTH_KEYS if any(r.stats.get(k) is not None for _, r, _ in items)]
+        eng["health_columns"] = [LABELS[k] for k in hkeys]
         eng["health_rows"] = []
         for attempt, r, _ in items:
-            vals = [r.stats.get(k) for k, _ in hcols]
+            vals = [r.stats.get(k) for k in hkeys]
             if any(v is not None for v in vals):
                 eng["health_rows"].append(
                     {"attempt": attempt, "n": r.stats.get("n_draws"),
-                     "cells": [num(v, 0) if k in ("distinct_ancestors", "distinct_particles", "divergences")
-                               else num(v, 1) if k.endswith("ess") or k == "ess_before_resampling"
-                               else num(v) for (k, _), v in zip(hcols, vals, strict=True)]})
+                     "cells": [num(v, 0) if k in _COUNT_KEYS else num(v, 1) if "ess" in k else num(v)
+                               for k, v in zip(hkeys, vals, strict=True)]})
         # chains that disagree about the theta0 mode
         eng["chain_notes"] = []
         for attempt, _, masses in items:

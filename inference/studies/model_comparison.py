@@ -344,7 +344,7 @@ def compare_models(models, scenario: Scenario, obs: Observations, engine_name: s
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                table = azs.compare(loos)
+                table = azs.compare(loos, round_to="none")  # the records' own elpd, unrounded
         except (ValueError, ZeroDivisionError, FloatingPointError, KeyError) as e:  # n = 1 attempt
             err = f"arviz_stats.compare failed: {e}"
     notes = [evidence_note(make_engine(engine_name, models[0], scenario,

@@ -110,19 +110,15 @@ def _print_table(doc: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from probgrasp.reports.model_comparison import main_table
+
     t = Table(title=f"{doc['scenario']}: {doc['n_attempts']} attempt(s), engine {doc['engine']}, "
                     f"{doc['replicates']} replicate(s), uniform model prior")
-    for col in ("model", "log evidence", "MC sd", "log BF vs best", "P(model)", "elpd LOO", "LOO se",
-                "max Pareto k"):
+    header, rows = main_table(doc["records"])  # the report's table, the same cells
+    for col in header:
         t.add_column(col)
-
-    def f(v, d=3):
-        return "–" if v is None else f"{v:.{d}f}"
-
-    for r in doc["records"]:
-        t.add_row(r["model"], f(r["log_evidence"]), f(r["log_evidence_sd"]), f(r["log_bayes_factor"]),
-                  f(r["posterior_probability"]), f(r["elpd_loo"]), f(r["elpd_loo_se"]),
-                  f(r["pareto_k_max"], 2))
+    for row in rows:
+        t.add_row(*row)
     Console(width=160).print(t)
     for n in doc["notes"]:
         typer.echo(f"note: {n}")

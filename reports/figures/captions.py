@@ -53,20 +53,22 @@ CAPTIONS = {
     ),
     "ess_tempering": (
         "Left: health of each engine's belief after each attempt (minimum over replicates): "
-        "for weighted particle sets the Kish ESS 1/sum(w^2) of the weights before resampling "
+        "for weighted particle sets the ESS before resampling (Kish ESS 1/sum(w^2) of the weights) "
         "(solid) and the number of distinct ancestors that survive resampling (dotted); for "
         "MCMC engines the arviz-stats bulk ESS (dashed); exact engines need none. Grey dotted "
-        "line: the ESS < 400 flag. Right: tempering schedule (inverse temperature per step) "
+        "line: the engine contract's collapse threshold (1% of the N particles, at least 20). "
+        "Right: tempering schedule (inverse temperature per step) "
         "of every engine that records one, per attempt. Look for: ESS or ancestors collapsing "
         "to a few particles; tempering needing many small steps (a sharply informative "
         "measurement)."
     ),
     "ess": (
         "Health of each engine's belief after each attempt (minimum over replicates): for "
-        "weighted particle sets the Kish ESS 1/sum(w^2) of the weights before resampling "
+        "weighted particle sets the ESS before resampling (Kish ESS 1/sum(w^2) of the weights) "
         "(solid) and the number of distinct ancestors that survive resampling (dotted); for "
         "MCMC engines the arviz-stats bulk ESS (dashed); exact engines need none. Grey dotted "
-        "line: the ESS < 400 flag. No engine of this run records a tempering schedule. Look "
+        "line: the engine contract's collapse threshold (1% of the N particles, at least 20). "
+        "No engine of this run records a tempering schedule. Look "
         "for: ESS or ancestors collapsing to a few particles."
     ),
     "trace": (

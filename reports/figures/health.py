@@ -8,9 +8,11 @@ import matplotlib.ticker
 import numpy as np
 from matplotlib.figure import Figure
 
+from probgrasp.inference.contract import collapse_threshold
 from probgrasp.models import POSE_SITES
 from probgrasp.reports.belief_trees import is_exact
 from probgrasp.reports.figures.style import engine_color
+from probgrasp.reports.format import LABELS
 
 _TEMPER_NAMES = ("tempering", "tempering_param", "lmbda", "lambda", "beta", "temperature",
                  "tempering_schedule")
@@ -39,17 +41,16 @@ def _ess_series(dt) -> dict:
     if is_exact(dt) or int(dt.attrs.get("attempt", 1)) == 0:
         return {}
     out = {}
-    for key, label in (("ess_before_resampling", "ESS before resampling"),
-                       ("distinct_ancestors", "distinct ancestors")):
+    for key in ("ess_before_resampling", "distinct_ancestors"):
         v = _stat_min(dt, key)
         if v is not None:
-            out[label] = v
+            out[LABELS[key]] = v
     if not out:
         if str(dt.attrs.get("kind", "")) == "mcmc":
             out["bulk ESS"] = _ess_bulk(dt)
         elif int(dt.attrs.get("weighted", 0)) and "particles" in dt.children:
             lw = dt["particles"]["log_weight"].values
-            out["Kish ESS of the weights"] = float(np.min(1 / np.sum(np.exp(2 * lw), -1)))
+            out[LABELS["kish_ess"]] = float(np.min(1 / np.sum(np.exp(2 * lw), -1)))
     return out
 
 
@@ -73,8 +74,8 @@ def ess_panels(runs: dict) -> tuple[bool, bool]:
     return has_ess, has_temper
 
 
-_ESS_STYLE = {"ESS before resampling": "o-", "distinct ancestors": "^:", "bulk ESS": "s--",
-              "Kish ESS of the weights": "d-"}
+_ESS_STYLE = {LABELS["ess_before_resampling"]: "o-", LABELS["distinct_ancestors"]: "^:", "bulk ESS": "s--",
+              LABELS["kish_ess"]: "d-"}
 
 
 def ess_tempering(runs: dict) -> Figure:
@@ -95,8 +96,7 @@ def ess_tempering(runs: dict) -> Figure:
     panels = list(axes[0])
     a = panels.pop(0) if has_ess else None
     b = panels.pop(0) if has_temper else None
-    from probgrasp.reports.diagnostics import ESS_MIN
-
+    thresholds = set()
     for i, (name, dts) in enumerate(runs.items()):
         if a is not None:
             series: dict[str, tuple[list, list]] = {}
@@ -105,6 +105,9 @@ def ess_tempering(runs: dict) -> Figure:
                     ts, vs = series.setdefault(label, ([], []))
                     ts.append(int(dt.attrs.get("attempt", 0)))
                     vs.append(max(v, 0.5))  # log axis
+            if series and any(str(dt.attrs.get("kind", "")) == "weighted" for dt in dts):
+                thresholds |= {collapse_threshold(int(dt["particles"].sizes["particle"]))
+                               for dt in dts if "particles" in dt.children}
             for label, (ts, vs) in series.items():
                 a.plot(ts, vs, _ESS_STYLE.get(label, "o-"), color=engine_color(name, i),
                        label=f"{name}: {label}")
@@ -115,7 +118,8 @@ def ess_tempering(runs: dict) -> Figure:
                     tt = int(dt.attrs.get("attempt", 0))
                     b.plot(np.arange(1, v.size + 1), v, ".-", label=f"{name} attempt {tt}")
     if a is not None:
-        a.axhline(ESS_MIN, color="grey", ls=":", label=f"ESS < {ESS_MIN} flag")
+        for thr in sorted(thresholds):  # the engine contract's collapse threshold of N particles
+            a.axhline(thr, color="grey", ls=":", label=f"collapse threshold {thr:g}")
         a.set_xlabel("attempt")
         a.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
         a.set_ylabel("particles (min over replicates)")
