@@ -220,7 +220,7 @@ def test_weight_collapse_and_smc_acceptance_flags(obs):
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # the NaN R-hat is a flag, not a NumPy warning
         res = diag.diagnose(_dt0(collapsed, engine="pf-bayes"))
-    assert "weight_collapse" in res.codes() and res.stats["min_kish_ess"] == pytest.approx(1.0, abs=1e-3)
+    assert "weight_collapse" in res.codes() and res.stats["kish_ess"] == pytest.approx(1.0, abs=1e-3)
     # every replicate's draws are one particle's copies: R-hat is undefined and says so
     assert {f.site for f in res.flags if f.code == "r_hat"} == set(SITES), res.flags
 
@@ -571,8 +571,9 @@ def test_diagnostics_without_chains_give_the_reason_and_the_particle_health(run_
     heads, rows = _html_table(pf, "<h3>")
     assert heads == [["attempt", "site", "mean", "sd", "94% ETI low", "94% ETI high"]]
     (health_heads,), health = _html_table(pf, "</table>")
-    assert health_heads[:4] == ["attempt", "ESS before resampling", "distinct ancestors", "max weight"]
-    assert health == [["1", "42.5", "18", "0.25"], ["2", "43.5", "19", "0.25"]]
+    # the contract fields the tree stores, in the contract's order (collapsed: the belief's flag)
+    assert health_heads == ["attempt", "ESS before resampling", "distinct ancestors", "max weight", "collapsed"]
+    assert health == [["1", "42.5", "18", "0.25", "no"], ["2", "43.5", "19", "0.25", "no"]]
     smc = html[html.index("<h3>smc-like"):html.index('id="figures"')]
     (heads,), _ = _html_table(smc, "<h3>")
     assert {"R-hat", "ESS bulk", "ESS tail", "MCSE mean"} <= set(heads)
