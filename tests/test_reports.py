@@ -572,7 +572,8 @@ def test_diagnostics_without_chains_give_the_reason_and_the_particle_health(run_
     assert heads == [["attempt", "site", "mean", "sd", "94% ETI low", "94% ETI high"]]
     (health_heads,), health = _html_table(pf, "</table>")
     # the contract fields the tree stores, in the contract's order (collapsed: the belief's flag)
-    assert health_heads == ["attempt", "ESS before resampling", "distinct ancestors", "max weight", "collapsed"]
+    assert health_heads == ["attempt", "ESS before resampling", "distinct ancestors", "max weight",
+                            "collapsed"]
     assert health == [["1", "42.5", "18", "0.25", "no"], ["2", "43.5", "19", "0.25", "no"]]
     smc = html[html.index("<h3>smc-like"):html.index('id="figures"')]
     (heads,), _ = _html_table(smc, "<h3>")
