@@ -32,6 +32,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import arviz_stats as azs
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
@@ -157,11 +158,17 @@ def _weighted_quantile(x, w, q):
     return float(x[order][min(int(np.searchsorted(cw, q * cw[-1])), x.size - 1)])
 
 
+@jax.jit
+def _pooled(belief: Belief):
+    # one compiled function per belief shape (eager ops would compile one executable each)
+    parts, lw = flat_particles(belief)
+    return belief_summary(belief), parts, lw
+
+
 def weighted_table(belief: Belief, sites, ci_prob: float = CI_PROB) -> pd.DataFrame:
     """Mean, sd (:func:`probgrasp.inference.belief.belief_summary`, the numbers of
     ``summary.json``) and the equal-tailed ``ci_prob`` interval of the pooled weighted particles."""
-    summ = belief_summary(belief)
-    parts, lw = flat_particles(belief)
+    summ, parts, lw = jax.device_get(_pooled(belief))
     w = np.exp(np.asarray(lw, float))
     tail = (1 - ci_prob) / 2
     rows = {}

@@ -73,7 +73,8 @@ def timeline(summary) -> dict:
          "weighing by this attempt, before resampling (after it, every weight is 1/N)",
          lambda a: cell(num(a.get("ess_before_resampling"), 1),
                         "bad" if a.get("collapsed") else None,
-                        "collapsed" if a.get("collapsed") else None), "ess_before_resampling"),
+                        (LABELS["unexplained"] if a.get("unexplained") else LABELS["collapsed"])
+                        if a.get("collapsed") else None), "ess_before_resampling"),
         ("anc", LABELS["distinct_ancestors"], "particles before the update that have descendants after it",
          lambda a: cell(num(a.get("distinct_ancestors"), 0)), "distinct_ancestors"),
     ]
