@@ -7,7 +7,8 @@ module         what it holds
                (``posterior``, ``particles``, ``sample_stats`` from the engine contract,
                ``observed_data``, ``log_likelihood``, ``prior``, predictive groups, ``planner``)
 ``io``         ``save_datatree`` / ``load_datatree`` (netCDF, atomic), ``atomic_write_text``
-``diagnostics``  ``diagnose``: ``arviz_stats.summary`` plus flags (R-hat, ESS, collapse, acceptance)
+``diagnostics``  ``diagnose``: the weighted moments of a belief, arviz-stats chain diagnostics, the
+               recorded engine-contract fields and flags (R-hat, ESS, collapse, acceptance)
 ``belief_trees``  reading a belief DataTree: scenario, true pose, draws, weighted particles, observations
 ``references``  the dense-grid reference posterior of each belief's saved observations
 ``figures``    package, one module per kind of figure: the paper's Fig. 3/4 panels, the stability

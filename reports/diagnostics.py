@@ -205,7 +205,8 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
     if belief is not None:  # one set of numbers per belief: the weighted particles' moments
         moments = weighted_table(belief, sites, ci_prob)
         for col in moments.columns:
-            table[col] = moments[col]
+            if col in ("mean", "sd") or col in table.columns:  # an hdi interval stays arviz-stats'
+                table[col] = moments[col]
     kind = str(dt.attrs.get("kind", "weighted"))
     flags: list[Flag] = []
     stats: dict = {"n_chains": int(dt["posterior"].sizes["chain"]),
