@@ -4,8 +4,8 @@ The timeline, the diagnostics table and ``summary.json`` show the same moments o
 headline counts the bullets it lists; flag thresholds follow the engine contract's
 ``collapse_threshold(N)``; a quantity has one name (``format.LABELS``); recorded ``EngineInfo``
 fields are shown; an exact engine reports no sampling ESS; readings are written as given; the
-PSIS-LOO table shows the main table's elpd.  Synthetic beliefs of 2 x 1000 particles at the
-paper scenario's capacity (as ``test_reports``), one in-process ``probgrasp infer`` run.
+PSIS-LOO table shows the main table's elpd.  One in-process ``probgrasp infer`` run; the
+synthetic beliefs take its trees' shapes, so they reuse its compiled functions.
 """
 
 import json
@@ -18,28 +18,42 @@ import numpy as np
 import pytest
 
 from probgrasp.cli import main
-from probgrasp.inference.belief import Belief, belief_summary
+from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import INFO_FIELDS, blank_info, collapse_threshold
-from probgrasp.models import Observations, Scenario, get_model
+from probgrasp.models import get_model, load_scenario
 from probgrasp.reports import diagnostics as diag
+from probgrasp.reports.belief_trees import observations_of
 from probgrasp.reports.datatree import belief_to_datatree
 from probgrasp.reports.format import LABELS, num
-from probgrasp.reports.synthetic import importance_belief
+from probgrasp.reports.io import load_datatree
 from probgrasp.reports.tables import diagnostics_tables, headline, timeline
 
-SC = Scenario()
+SC = load_scenario("paper")
 MODEL = get_model("paper")
 SITES = ("x0", "y0", "theta0")
 HEADER = "x,y,theta,d1,d2,touched1,touched2"
 READINGS = [(0.0, 0.0, 0.0, 0.948, 1.09), (0.2, -0.1, 30.0, 1.3, 0.7)]
 
 
-@pytest.fixture(scope="module")
-def obs():
-    from probgrasp.sim import contact
+def _csv(path):
+    path.write_text(HEADER + "\n" + "".join(",".join(map(repr, r)) + ",1,1\n" for r in READINGS))
+    return path
 
-    c = contact(SC.shape, SC.gripper_model, jnp.zeros(3), jnp.asarray(SC.object.true_pose))
-    return Observations.empty(SC.loop.max_attempts).append(jnp.zeros(3), c.distance, c.touched)
+
+@pytest.fixture(scope="module")
+def infer_run(tmp_path_factory):
+    """``probgrasp infer`` on two readings (pf-bayes at the paper's 500 particles, as test_session)."""
+    tmp = tmp_path_factory.mktemp("infer")
+    rc = main(["infer", "--observations", str(_csv(tmp / "seq.csv")), "--engine", "pf-bayes",
+               "--out", str(tmp / "run")])
+    assert rc == 0
+    return tmp / "run"
+
+
+@pytest.fixture(scope="module")
+def tree(infer_run):
+    """The run's belief after attempt 1: its shapes are the CLI's, so nothing compiles again."""
+    return load_datatree(infer_run / "beliefs" / "pf-bayes" / "attempt-1.nc")
 
 
 def _engine(kind="weighted", records=()):
@@ -47,46 +61,14 @@ def _engine(kind="weighted", records=()):
                            extra_dims={})
 
 
-def _dt(belief, obs, engine=None, info=None, attempt=1):
-    return belief_to_datatree(belief, engine=engine or _engine(), info=info, scenario=SC, obs=obs,
-                              attempt=attempt, seed=0, model=MODEL, true_pose=None)
+def _dt(belief, tree, engine=None, info=None, attempt=1):
+    return belief_to_datatree(belief, engine=engine or _engine(), info=info, scenario=SC,
+                              obs=observations_of(tree, SC), attempt=attempt, seed=0, model=MODEL,
+                              true_pose=None)
 
 
 def _info(**fields):
     return jax.tree_util.tree_map(np.asarray, blank_info(**fields))
-
-
-@pytest.fixture(scope="module")
-def weighted(obs):
-    return importance_belief(jax.random.PRNGKey(0), MODEL, SC, obs, 2, 1000)
-
-
-# --- one set of moments -------------------------------------------------------------------------
-
-
-def test_diagnostics_table_moments_are_the_summary_moments(weighted, obs):
-    # the table read the resampled posterior draws before: at 2 x 400 draws their mean differs
-    # from the weighted mean by ~ sd / sqrt(ESS); now both are belief_summary of the particles
-    summ = jax.device_get(belief_summary(weighted))
-    res = diag.diagnose(_dt(weighted, obs))
-    for s in SITES:
-        assert res.summary.loc[s, "mean"] == pytest.approx(float(summ["mean"][s]), rel=1e-5, abs=1e-6)
-        assert res.summary.loc[s, "sd"] == pytest.approx(float(summ["sd"][s]), rel=1e-5)
-        lb, ub = (res.summary.loc[s, c] for c in ("eti94_lb", "eti94_ub"))
-        assert lb < res.summary.loc[s, "mean"] < ub
-
-
-# --- one CLI run: timeline = diagnostics, flags = bullets, readings as given -----------------------
-
-
-@pytest.fixture(scope="module")
-def infer_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("infer")
-    path = tmp / "seq.csv"
-    path.write_text(HEADER + "\n" + "".join(",".join(map(repr, r)) + ",1,1\n" for r in READINGS))
-    rc = main(["infer", "--observations", str(path), "--engine", "pf-bayes", "--out", str(tmp / "run")])
-    assert rc == 0
-    return tmp / "run"
 
 
 def _md_rows(md, header_start):
@@ -99,6 +81,21 @@ def _md_rows(md, header_start):
             break
         rows.append(dict(zip(head, (c.strip() for c in line.strip("|").split("|")), strict=True)))
     return rows
+
+
+# --- one set of moments, one count of flags, readings as given -----------------------------------
+
+
+def test_diagnostics_table_moments_are_the_summary_moments(infer_run, tree):
+    # the table read the resampled posterior draws before: their mean differs from the weighted
+    # mean by ~ sd / sqrt(ESS); now both are belief_summary of the weighted particles
+    a = json.loads((infer_run / "summary.json").read_text())["attempts"][0]
+    res = diag.diagnose(tree)
+    for s in SITES:
+        assert res.summary.loc[s, "mean"] == pytest.approx(a["belief_mean"][s], rel=1e-5, abs=1e-6)
+        assert res.summary.loc[s, "sd"] == pytest.approx(a["belief_sd"][s], rel=1e-5)
+        lb, ub = (res.summary.loc[s, c] for c in ("eti94_lb", "eti94_ub"))
+        assert lb < res.summary.loc[s, "mean"] < ub
 
 
 def test_infer_report_timeline_equals_diagnostics_and_counts_its_bullets(infer_run):
@@ -145,14 +142,15 @@ def test_infer_report_shows_the_recorded_fields_and_one_ess_name(infer_run):
 # --- flags ----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n, ess, flagged", [(1000, 500.0, False), (1000, 43.0, False), (1000, 30.0, False),
-                                             (1000, 12.0, True), (4000, 30.0, True)])
-def test_ess_flag_threshold_is_the_contracts_collapse_threshold(obs, n, ess, flagged):
+@pytest.mark.parametrize("n, ess, flagged", [(500, 250.0, False), (500, 43.0, False), (500, 22.0, False),
+                                             (500, 12.0, True), (2500, 22.0, True)])
+def test_ess_flag_threshold_is_the_contracts_collapse_threshold(tree, n, ess, flagged):
+    # N = 500: the old fixed 400 flagged ESS 250 and 43; the contract's threshold is 20 (25 at 2500)
     rng = np.random.default_rng(0)
-    parts = {s: jnp.asarray(rng.normal(size=(2, n)), jnp.float32) for s in SITES}
-    b = Belief(parts, jnp.full((2, n), -jnp.log(n)), jnp.zeros(2), jnp.zeros(2, bool))
+    parts = {s: jnp.asarray(rng.normal(size=(1, n)), jnp.float32) for s in SITES}
+    b = Belief(parts, jnp.full((1, n), -jnp.log(n)), jnp.zeros(1), jnp.zeros(1, bool))
     info = _info(ess_before_resampling=jnp.float32(ess), distinct_ancestors=jnp.float32(n / 2))
-    res = diag.diagnose(_dt(b, obs, _engine(records={"ess_before_resampling", "distinct_ancestors"}), info))
+    res = diag.diagnose(_dt(b, tree, _engine(records={"ess_before_resampling", "distinct_ancestors"}), info))
     assert res.stats["collapse_threshold"] == collapse_threshold(n)
     assert ("weight_collapse" in res.codes()) is flagged, res.flags
     if flagged:
@@ -160,21 +158,20 @@ def test_ess_flag_threshold_is_the_contracts_collapse_threshold(obs, n, ess, fla
         assert f"{LABELS['ess_before_resampling']} {ess:.1f} < {collapse_threshold(n):g}" in msg
 
 
-def test_headline_counts_one_bullet_per_flag(weighted, obs):
-    # one attempt with several flags: an unexplained reading, no convergence, a collapse
-    lw = jnp.full(weighted.shape, -1e4).at[:, 0].set(0.0)
-    collapsed = weighted._replace(log_weights=lw, collapsed=jnp.ones(2, bool))
+def test_headline_counts_one_bullet_per_flag(tree):
+    # one attempt with three flags: an unexplained reading, no convergence, a collapse
+    b = diag.belief_of(tree)
+    collapsed = b._replace(log_weights=jnp.full(b.shape, -1e4).at[:, 0].set(0.0), collapsed=jnp.ones(1, bool))
     eng = _engine(records={"unexplained", "converged", "steps", "collapsed"})
-    dts = [("fake", 0, _dt(weighted, obs, eng, attempt=0)),
-           ("fake", 1, _dt(collapsed, obs, eng, _info(unexplained=jnp.bool_(True), converged=jnp.bool_(False),
-                                                        steps=jnp.int32(7), collapsed=jnp.bool_(True))))]
+    info = _info(unexplained=jnp.bool_(True), converged=jnp.bool_(False), steps=jnp.int32(7),
+                 collapsed=jnp.bool_(True))
+    dts = [("fake", 0, _dt(b, tree, eng, attempt=0)), ("fake", 1, _dt(collapsed, tree, eng, info))]
     (eng_table,) = diagnostics_tables(dts)
-    codes = diag.diagnose(dts[1][2]).codes()
-    assert {"unexplained", "converged", "weight_collapse", "r_hat"} <= codes
-    assert eng_table["n_flags"] == len(eng_table["flags"]) >= 4
+    assert diag.diagnose(dts[1][2]).codes() == {"unexplained", "converged", "weight_collapse"}
+    assert eng_table["n_flags"] == len(eng_table["flags"]) == 3
     s = {"kind": "infer", "scenario_name": "paper", "engine": "fake", "n_attempts": 1, "stable": False}
-    _, badges, md = headline(s, eng_table["n_flags"], [eng_table])
-    assert f"{len(eng_table['flags'])} diagnostic flags" in md
+    _, _, md = headline(s, eng_table["n_flags"], [eng_table])
+    assert "3 diagnostic flags" in md
     # the recorded fields are shown, those the engine does not record are not
     cols = eng_table["health_columns"]
     assert {LABELS[k] for k in ("unexplained", "converged", "steps", "collapsed")} <= set(cols)
@@ -183,7 +180,7 @@ def test_headline_counts_one_bullet_per_flag(weighted, obs):
     assert row[cols.index(LABELS["converged"])] == "no" and row[cols.index(LABELS["steps"])] == "7"
 
 
-def test_labels_cover_the_contract_and_tables_use_them(weighted, obs):
+def test_labels_cover_the_contract_and_tables_use_them():
     assert set(INFO_FIELDS) <= set(LABELS) and set(diag.REDUCE) == set(INFO_FIELDS)
     tl = timeline({"kind": "infer", "sites": list(SITES), "attempts": [
         {"attempt": 1, "grasp": [0, 0, 0], "distance": [1, 1], "touched": [True, True],
@@ -201,17 +198,14 @@ def test_exact_engine_summary_has_no_sampling_ess(tmp_path):
     from probgrasp.models import read_observations
     from probgrasp.summary import recorded_summary
 
-    path = tmp_path / "seq.csv"
-    path.write_text(HEADER + "\n" + "".join(",".join(map(repr, r)) + ",1,1\n" for r in READINGS))
-    sc = SC
-    engine = make_engine("grid", MODEL, sc)
-    run = infer_recording(read_observations(path), engine, MODEL, sc, seed=0)
+    engine = make_engine("grid", MODEL, SC)
+    run = infer_recording(read_observations(_csv(tmp_path / "seq.csv")), engine, MODEL, SC, seed=0)
     assert all(a["ess"] is not None for a in run.attempts)  # the belief record has a Kish ESS
-    summary = recorded_summary("infer", engine, sc, 0, SITES, run.attempts)
+    summary = recorded_summary("infer", engine, SC, 0, SITES, run.attempts)
     assert [a["ess"] for a in summary["attempts"]] == [None, None]
     assert summary["attempts"][0]["distance"] == [0.948, 1.09]
     weighted_engine = SimpleNamespace(name="w", kind="weighted", has_evidence=True)
-    kept = recorded_summary("infer", weighted_engine, sc, 0, SITES, run.attempts)
+    kept = recorded_summary("infer", weighted_engine, SC, 0, SITES, run.attempts)
     assert [a["ess"] for a in kept["attempts"]] == [a["ess"] for a in run.attempts]
 
 
