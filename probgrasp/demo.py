@@ -20,8 +20,9 @@ from probgrasp.summary import build_summary
 __all__ = ["run_demo", "episode_summary"]
 
 
-def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> dict:
-    """The machine-readable ``summary.json`` of one episode (plain Python types only)."""
+def episode_summary(episode, scenario, engine_name, seed, sites, versions, engine_kind=None) -> dict:
+    """The machine-readable ``summary.json`` of one episode (plain Python types only);
+    ``engine_kind``: the engine contract's ``kind`` (no ``ess`` without a sampling ESS)."""
     ep = jax.tree_util.tree_map(np.asarray, episode._replace(beliefs=None, plans=None))
     n = int(ep.n_attempts)
     attempts = []
@@ -44,7 +45,8 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> di
             }
         )
     return build_summary("demo", scenario, engine=engine_name, seed=seed, sites=sites, attempts=attempts,
-                         stable=bool(ep.stable), versions=versions, true_pose=list(scenario.object.true_pose),
+                         stable=bool(ep.stable), versions=versions, engine_kind=engine_kind,
+                         true_pose=list(scenario.object.true_pose),
                          truly_stable=bool(ep.truly_stable), planner=scenario.planner.kind,
                          stop_rule=scenario.stability.stop, final_pose_error=ep.final_pose_error.tolist())
 
@@ -69,7 +71,7 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     wall = time.perf_counter() - t0
     run = RunDir(stage)
     run.write_text(run.scenario_file, scenario.to_toml())
-    summary = episode_summary(episode, scenario, engine_name, seed, sites, versions)
+    summary = episode_summary(episode, scenario, engine_name, seed, sites, versions, engine.kind)
     run.belief_dir(engine_name).mkdir(parents=True, exist_ok=True)
     if progress:
         progress("saving beliefs")
