@@ -7,9 +7,10 @@ in ``Episode.info`` (its fields stacked over the attempt axis).
 One attempt (:func:`attempt_step`) is: plan (Alg. 2, phases 2/5) -> grasp at the *true* pose
 with ``sim.sense`` (phase 3) -> append to the history -> ``engine.update`` -> ``P(S|G,O)`` of
 the grasp just made under the updated belief (Alg. 1 line 13, phase 4) -> stop when it exceeds
-``stability.threshold`` (line 14) or after ``loop.max_attempts``.  The ground-truth outcome of
-every attempt (``sim.grasp_outcome`` with ``sim.stability_tolerance``) is recorded but never
-shown to the engine.
+``stability.threshold`` (line 14) or after ``loop.max_attempts``.  The simulated outcome of a
+lift at every attempt's grasp (:func:`simulated_lift`: drawn from the scenario's declared outcome
+model at the *true* pose, the event every stated ``P(S)`` predicts) is recorded but never shown to
+the engine; the episode's ``truly_stable`` is that of the grasp it ends with.
 
 The same step function drives a ``lax.scan`` over the attempt slots with a ``done`` flag when
 ``engine.jittable`` (attempts after the stop are skipped with ``lax.cond`` and marked
@@ -36,8 +37,18 @@ from probgrasp.models.observations import Observations
 
 __all__ = [
     "Episode", "find_stable_grasp", "run_episodes", "default_batch_size", "default_devices",
-    "attempt_step", "narrative_stats",
+    "attempt_step", "narrative_stats", "simulated_lift", "LIFT_KEY",
 ]
+
+LIFT_KEY = 11  # fold_in of an attempt's update key: its simulated lift (the other draws unchanged)
+
+
+def simulated_lift(update_key, scenario, grasp, true_pose):
+    """The simulator's truth for a lift at ``grasp``: drawn from the declared outcome model
+    (:func:`probgrasp.sim.lift_outcome`) at ``true_pose`` with the key ``fold_in(update_key,
+    LIFT_KEY)``, so it never perturbs the engine's or the planner's draws."""
+    return sim.lift_outcome(jax.random.fold_in(update_key, LIFT_KEY), scenario.stability, grasp,
+                            true_pose)
 
 
 class Episode(NamedTuple):
@@ -91,12 +102,11 @@ def _plan_and_grasp(rng_key, model, scenario, particles, log_weights, obs, true_
     return plan, distance, touched, obs
 
 
-def _assess(model, scenario, belief: Belief, grasp, true_pose):
-    """Phase 4: ``P(S|G,O)`` of the grasp just made, the belief summary, the ground truth."""
+def _assess(update_key, model, scenario, belief: Belief, grasp, true_pose):
+    """Phase 4: ``P(S|G,O)`` of the grasp just made, the belief summary, the simulated lift."""
     parts, lw = flat_particles(belief)
     p = expected_stability(model, scenario, parts, lw, grasp)
-    tol = sim.stability_tolerance(scenario.stability.widths, scenario.stability.threshold)
-    truth = sim.grasp_outcome(scenario.shape, scenario.gripper_model, grasp, true_pose, tol)
+    truth = simulated_lift(update_key, scenario, grasp, true_pose)
     summ = belief_summary(belief)
     sites = latent_sites(model, scenario)
     rec = {
@@ -134,7 +144,7 @@ def attempt_step(rng_key, carry: _Carry, t, *, engine, model, scenario, true_pos
                                                   true_pose)
     state, info = engine.update(k_upd, carry.state, obs)
     new_belief = engine.belief(state)
-    rec = assess(model, scenario, new_belief, plan.grasp, true_pose)
+    rec = assess(k_upd, model, scenario, new_belief, plan.grasp, true_pose)
     new_parts, new_lw = flat_particles(new_belief)
     done, p_next = stop_rule(k_upd, model, scenario, new_parts, new_lw, rec["p_stable"], plan.grasp)
     rec = dict(rec, stop=done, p_next=p_next, grasp=plan.grasp, planned_p=plan.p_stable,
@@ -254,7 +264,7 @@ def default_devices() -> int:
 @functools.lru_cache(maxsize=32)
 def _eager_pieces(model, scenario):
     plan = jax.jit(_plan_and_grasp, static_argnums=(1, 2))
-    assess = jax.jit(_assess, static_argnums=(0, 1))
+    assess = jax.jit(_assess, static_argnums=(1, 2))
     return plan, assess
 
 

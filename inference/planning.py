@@ -25,7 +25,8 @@ from the belief (systematic), so their cost does not grow with the engine's popu
 candidate x touch x particle term is one batched array expression (no Python loops).
 
 Stop rules (``stability.stop``), :func:`stop_rule` (the one implementation the loop and the
-sessions call): ``threshold`` is the paper's ``P(S) > stability.threshold``.
+sessions call; an observed lift outcome overrides either): ``threshold`` is the paper's
+``P(S) > stability.threshold``.
 ``decision`` lifts when the expected value of lifting now, ``EV(p) = reward p - cost_fail (1-p)``,
 is positive and at least that of one more attempt, ``EV(p_next) - cost_attempt``, where
 ``p_next = E_T[max_G' P(S|G', O | T)]`` is the expected best stability after one more touch at
@@ -243,7 +244,8 @@ def decision_stop(scenario, p_stable, p_next):
     return (now > 0) & (now >= again)
 
 
-def stop_rule(update_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
+def stop_rule(update_key, model, scenario, particles: dict, log_weights, p_stable, grasp,
+              observed=None):
     """The stop test after an attempt at ``grasp`` with ``P(S) = p_stable`` under the updated
     belief; returns ``(stop, p_next)``.
 
@@ -251,9 +253,19 @@ def stop_rule(update_key, model, scenario, particles: dict, log_weights, p_stabl
     NaN; ``"decision"``: lifting now is worth more than nothing and than one more attempt, with
     ``p_next`` from :func:`expected_next_stability` under ``fold_in(update_key, STOP_KEY)``
     (``update_key``: the key of the attempt's engine update).  Traceable (the rule is static).
+
+    ``observed``: the lift outcome observed at this grasp (1 held, 0 failed, -1 or ``None`` not
+    lifted).  An observed outcome is a fact and overrides the belief: a lift seen to hold stops,
+    one seen to fail never stops at this grasp (the next plan comes from the belief conditioned on
+    the failure).
     """
     if scenario.stability.stop == "threshold":
-        return p_stable > scenario.stability.threshold, jnp.full_like(p_stable, jnp.nan)
-    p_next = expected_next_stability(jax.random.fold_in(update_key, STOP_KEY), model, scenario,
-                                     particles, log_weights, grasp)
-    return decision_stop(scenario, p_stable, p_next), p_next
+        stop, p_next = p_stable > scenario.stability.threshold, jnp.full_like(p_stable, jnp.nan)
+    else:
+        p_next = expected_next_stability(jax.random.fold_in(update_key, STOP_KEY), model, scenario,
+                                         particles, log_weights, grasp)
+        stop = decision_stop(scenario, p_stable, p_next)
+    if observed is not None:
+        observed = jnp.asarray(observed)
+        stop = jnp.where(observed >= 0, observed == 1, stop)
+    return stop, p_next

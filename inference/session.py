@@ -79,10 +79,13 @@ def _assessor(model, scenario):
 
 def believed_stable_after(model, scenario, belief, k_loop, t: int, last) -> bool:
     """The scenario's stop rule (:func:`probgrasp.inference.planning.stop_rule`) on attempt slot
-    ``t`` (0-based, its record ``last``) under the belief after it, with the loop's keys."""
+    ``t`` (0-based, its record ``last``) under the belief after it, with the loop's keys; a lift
+    outcome observed at that attempt overrides the belief (a failed lift never stops there)."""
     parts, lw = flat_particles(belief)
+    observed = -1 if last.get("stable") is None else int(last["stable"])
     stop, _ = _stop_rule(attempt_keys(k_loop, t)[1], model, scenario, parts, lw,
-                         jnp.asarray(last["p_stable"], jnp.float32), jnp.asarray(last["grasp"], jnp.float32))
+                         jnp.asarray(last["p_stable"], jnp.float32), jnp.asarray(last["grasp"], jnp.float32),
+                         jnp.asarray(observed, jnp.int32))
     return bool(stop)
 
 
@@ -176,7 +179,9 @@ def infer_recording(recording, engine, model, scenario, *, seed: int, progress=N
         state, info, belief, rec = _assimilate(engine, model, scenario, state, obs, t, k_upd)
         beliefs.append(belief)
         infos.append(info)
-        attempts.append({**_attempt_row(obs, t), "planned": False, "planned_p_stable": None, **rec})
+        row = {**_attempt_row(obs, t), "planned": False, "planned_p_stable": None, **rec}
+        row["believed_stable"] = believed_stable_after(model, scenario, belief, k_loop, t, row)
+        attempts.append(row)
         if progress:
             progress(t + 1, n)
     return RecordedRun(engine, model, scenario, obs, seed, beliefs, infos, attempts)

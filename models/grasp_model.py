@@ -9,7 +9,8 @@ A :class:`GraspModel` bundles three NumPyro functions:
     ``P(T|G,O)``: per attempt (``plate("attempt")``) and finger (``plate("finger")``), a touch
     flag and a contact distance around the simulated ``d*(G, O)``.
 ``stability_model(scenario, obj, grasp, outcome=None, mask=None)``
-    ``P(S|G,O)``: ``S ~ Bernoulli(p(G, O))``; observed when outcomes are known.
+    ``P(S|G,O)``: ``S ~ Bernoulli(p(G, O))`` with ``p`` the scenario's declared outcome model
+    (:mod:`probgrasp.sim.outcome`, also the simulator's truth); observed when outcomes are known.
 
 :func:`joint_model` composes them; it is the single model every engine uses (PF weights, NUTS,
 SMC, grid).  Treatment of misses (beyond the paper): the touch flag ``touched`` is observed for
@@ -36,6 +37,7 @@ from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
 from probgrasp.sim.contact import contact
 from probgrasp.sim.geometry import relative_pose
+from probgrasp.sim.outcome import stable_log_prob
 
 __all__ = [
     "ATTEMPT_PLATES",
@@ -46,7 +48,7 @@ __all__ = [
     "tactile_model",
     "touch_and_distance",
     "stability_model",
-    "gaussian_stability_prob",
+    "declared_stability_log_prob",
     "joint_model",
     "PAPER_MODEL",
     "log_joint",
@@ -116,18 +118,14 @@ def tactile_model(scenario: Scenario, obj: ObjectState, obs: Observations):
     return touch_and_distance(scenario, obj, obs, lambda d_star: dist.Normal(d_star, sd))
 
 
-def gaussian_stability_prob(scenario: Scenario, obj: ObjectState, grasp):
-    """Factorised ``P(S|x,x0) P(S|y,y0) P(S|theta,theta0)`` with Gaussian bumps (Fig. 3b).
+def declared_stability_log_prob(scenario: Scenario, obj: ObjectState, grasp):
+    """``log P(S=1|G,O)`` of the scenario's declared outcome model (``stability.outcome``).
 
-    Returns the log-probability of a stable grasp; the argument is the gripper pose in the
-    object frame (angle wrapped with the 180-degree grasp symmetry).
+    The one definition of "stable" (:mod:`probgrasp.sim.outcome`), shared with the simulator's
+    truth; the argument is the gripper pose in the object frame (angle wrapped with the
+    180-degree grasp symmetry).
     """
-    rel = relative_pose(grasp, obj.pose)
-    wx, wy, wt = scenario.stability.widths
-    # three named terms rather than a reduction over the stacked axis: XLA fuses them into one
-    # elementwise loop (1.8x faster over the planner's grasp x particle pairs)
-    return -0.5 * (jnp.square(rel[..., 0] / wx) + jnp.square(rel[..., 1] / wy)
-                   + jnp.square(rel[..., 2] / wt))
+    return stable_log_prob(scenario.stability, relative_pose(grasp, obj.pose))
 
 
 def _bernoulli_from_logp(logp):
@@ -136,10 +134,9 @@ def _bernoulli_from_logp(logp):
     return dist.Bernoulli(probs=p)
 
 
-def stability_model(scenario: Scenario, obj: ObjectState, grasp, outcome=None, mask=None,
-                    log_prob_fn: Callable = gaussian_stability_prob):
-    """``S ~ Bernoulli(P(S|G,O))``; ``grasp`` is ``(..., 3)``, one ``S`` per grasp."""
-    logp = log_prob_fn(scenario, obj, grasp)
+def stability_model(scenario: Scenario, obj: ObjectState, grasp, outcome=None, mask=None):
+    """``S ~ Bernoulli(P(S|G,O))`` of the declared outcome model; one ``S`` per grasp ``(..., 3)``."""
+    logp = declared_stability_log_prob(scenario, obj, grasp)
     with handlers.mask(mask=True if mask is None else mask):
         return numpyro.sample("stable", _bernoulli_from_logp(logp), obs=outcome)
 
@@ -158,16 +155,17 @@ class GraspModel:
             return touch_and_distance(scenario, obj, obs,
                                       lambda d_star: dist.Normal(d_star + BIAS, sd))
 
-    The components: ``object_prior(scenario) -> ObjectState`` (latent sites, e.g. the size),
-    ``tactile_model(scenario, obj, obs)``, ``stability_log_prob(scenario, obj, grasp)`` returning
-    ``log P(S=1|G,O)``.
+    The components: ``object_prior(scenario) -> ObjectState`` (latent sites, e.g. the size) and
+    ``tactile_model(scenario, obj, obs)``.  ``P(S|G,O)`` is not a model component: it is the
+    scenario's declared outcome model (``stability.outcome``, :func:`stability_model`), the same
+    for every model and for the simulator's truth, so that a stated ``P(S)`` always predicts the
+    event that is scored.
     """
 
     name: str
     description: str
     object_prior: Callable = object_prior
     tactile_model: Callable = tactile_model
-    stability_log_prob: Callable = gaussian_stability_prob
 
     def latent_sites(self, scenario: Scenario) -> tuple[str, ...]:
         return latent_sites(self, scenario)
@@ -187,10 +185,7 @@ def likelihood_model(model: GraspModel, scenario: Scenario, obj: ObjectState, ob
     model.tactile_model(scenario, obj, obs)
     if obs.outcome is not None:
         with numpyro.plate("outcome", obs.mask.shape[-1]):
-            stability_model(
-                scenario, obj, obs.grasp, outcome=obs.outcome, mask=obs.outcome_mask,
-                log_prob_fn=model.stability_log_prob,
-            )
+            stability_model(scenario, obj, obs.grasp, outcome=obs.outcome, mask=obs.outcome_mask)
 
 
 def joint_model(model: GraspModel, scenario: Scenario, obs: Observations):
@@ -260,7 +255,7 @@ def stability_log_prob(model: GraspModel, scenario: Scenario, params: dict, gras
 
     def query(scenario, grasp):
         obj = model.object_prior(scenario)
-        stability_model(scenario, obj, grasp, log_prob_fn=model.stability_log_prob)
+        stability_model(scenario, obj, grasp)
 
     seeded = handlers.seed(handlers.substitute(query, data=params), 0)
     site = handlers.trace(seeded).get_trace(scenario, grasp)["stable"]
@@ -279,7 +274,7 @@ def stability_prob_matrix(model: GraspModel, scenario: Scenario, params: dict, g
 
     def query(scenario, grasp):
         obj = model.object_prior(scenario)
-        stability_model(scenario, obj, grasp, log_prob_fn=model.stability_log_prob)
+        stability_model(scenario, obj, grasp)
 
     seeded = handlers.seed(handlers.substitute(query, data=params), 0)
     site = handlers.trace(seeded).get_trace(scenario, grasp[..., None, :])["stable"]

@@ -12,7 +12,6 @@ from __future__ import annotations
 from types import ModuleType
 
 from probgrasp.models.alternatives import (
-    LOGISTIC_PLATEAU_MODEL,
     PER_FINGER_BIAS_MODEL,
     STUDENT_T_MODEL,
     UNKNOWN_SIZE_MODEL,
@@ -94,7 +93,7 @@ def available_models() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-for _m in (PAPER_MODEL, STUDENT_T_MODEL, LOGISTIC_PLATEAU_MODEL, UNKNOWN_SIZE_MODEL,
+for _m in (PAPER_MODEL, STUDENT_T_MODEL, UNKNOWN_SIZE_MODEL,
            PER_FINGER_BIAS_MODEL):
     register(_m)
 

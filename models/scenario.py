@@ -20,6 +20,8 @@ from pathlib import Path
 
 import tomli_w
 
+from probgrasp.sim.outcome import OUTCOMES
+
 __all__ = [
     "ScenarioError",
     "STOP_RULES",
@@ -51,15 +53,20 @@ class ScenarioError(ValueError):
 MAX_LENGTH = 1e3
 
 
-def _f(default, *, check=None, doc="", n=None, optional=False):
+_DEFAULT = object()
+
+
+def _f(default, *, check=None, doc="", n=None, optional=False, missing=_DEFAULT):
     """A scenario field with a validity check (``pos``, ``nonneg``, ``prob``, ``int>=1`` ...).
 
-    ``optional``: a field added after scenario files were written; a file without it loads its
-    default (which keeps the behaviour the file was written for) instead of failing as truncated.
+    ``optional``: a field added after scenario files were written; a file without it loads
+    ``missing`` (default: the field's default), the value that keeps the behaviour the file was
+    written for, instead of failing as truncated.
     """
     factory = (lambda: default) if isinstance(default, tuple) else None
     kw = {"default_factory": factory} if factory else {"default": default}
-    return field(metadata={"check": check, "doc": doc, "n": n, "optional": optional}, **kw)
+    return field(metadata={"check": check, "doc": doc, "n": n, "optional": optional,
+                           "missing": missing}, **kw)
 
 
 @dataclass(frozen=True)
@@ -119,13 +126,25 @@ PLANNER_KINDS = ("paper", "info-gain", "lookahead")
 
 @dataclass(frozen=True)
 class StabilitySpec:
-    widths: tuple = _f(
-        (0.5, 0.15, 6.0), check="pos", n=3, doc="per-axis sd of P(S|G,O) = prod exp(-r^2/2s^2) "
-        "(Fig. 3b; not given by the paper). Wide in x (x0 cannot be observed), narrow in y and "
-        "theta so the first, uncorrected grasp is unstable"
+    outcome: str = _f(
+        "tolerance", check=OUTCOMES, optional=True, missing="soft",
+        doc="the one outcome model P(S|G,O) that the model, planner, stop rule and simulator's "
+        "truth share (sim/outcome.py): 'tolerance' (default: the lift holds inside the tolerance "
+        "ellipsoid, with slip probability `slip`), 'soft' (the paper's Fig. 3b bump, a lift a "
+        "coin of that probability), 'plateau' (logistic edges of softness `softness`). A file "
+        "written before this field existed meant 'soft'"
     )
+    widths: tuple = _f(
+        (0.5, 0.15, 6.0), check="pos", n=3, doc="per-axis scale w of P(S|G,O): the soft bump's sd "
+        "prod exp(-r^2/2w^2) (Fig. 3b; not given by the paper); the tolerance ellipsoid is its "
+        "half-maximum (r = 1.177 w per axis); the plateau's half-widths. Wide in x (x0 cannot be "
+        "observed), narrow in y and theta so the first, uncorrected grasp is unstable"
+    )
+    slip: float = _f(0.02, check="prob_open", optional=True,
+                     doc="tolerance outcome only: probability that a lift goes the other way "
+                     "than the tolerance region says (a slip inside, a lucky hold outside)")
     softness: tuple = _f(
-        (0.1, 0.03, 1.5), check="pos", n=3, doc="logistic-plateau model only: edge softness"
+        (0.1, 0.03, 1.5), check="pos", n=3, doc="plateau outcome only: edge softness"
     )
     threshold: float = _f(0.5, check="prob_open", doc="stop when P(S) exceeds this (paper)")
     stop: str = _f("threshold", check=STOP_RULES, optional=True,
@@ -199,7 +218,12 @@ class NUTSSpec:
 
 @dataclass(frozen=True)
 class Scenario:
-    """All numbers of one experiment.  ``Scenario()`` is the paper's scenario."""
+    """All numbers of one experiment.
+
+    ``Scenario()`` holds the paper's numbers with the default outcome model of a real gripper
+    (``stability.outcome = "tolerance"``, the shipped ``tolerance`` scenario);
+    ``load_scenario("paper")`` is the paper's scenario, with its soft score.
+    """
 
     name: str = _f("paper", doc="scenario name")
     description: str = _f(
@@ -353,6 +377,8 @@ def _from_plain(cls, data, prefix, partial=True):
                     f"{prefix}{f.name}: missing (a scenario file lists every field; is it truncated? "
                     "start from a copy of models/scenarios/paper.toml)"
                 )
+            if f.metadata.get("missing", _DEFAULT) is not _DEFAULT:
+                kwargs[f.name] = f.metadata["missing"]
             continue
         value, name, hint = data[f.name], prefix + f.name, hints[f.name]
         if dataclasses.is_dataclass(hint):

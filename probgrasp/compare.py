@@ -120,11 +120,13 @@ def _summary(scenario, model, records, versions) -> dict:
                 return r["value"]
         return None
 
-    from probgrasp.sim import grasp_outcome, stability_tolerance
+    from probgrasp.inference.loop import simulated_lift
 
-    truth = np.asarray(grasp_outcome(
-        scenario.shape, scenario.gripper_model, obs.grasp[:n], np.asarray(scenario.object.true_pose),
-        stability_tolerance(scenario.stability.widths, scenario.stability.threshold)))
+    # a simulated lift at each recorded grasp, keyed like the loop's (attempt t's update key)
+    k_loop = jax.random.split(jax.random.key(scenario.seed))[1]
+    pose = np.asarray(scenario.object.true_pose)
+    truth = [bool(simulated_lift(jax.random.split(jax.random.fold_in(k_loop, t))[1], scenario,
+                                 obs.grasp[t], pose)) for t in range(n)]
     attempts = []
     for t in range(n):
         attempts.append({

@@ -133,13 +133,11 @@ def recorded_summary(kind: str, engine, scenario, seed, sites, attempts, *, vers
                      observations_file=None, **session_fields) -> Summary:
     """The ``summary.json`` of measurements from outside (``infer``, ``session``): no ground truth.
 
-    ``stable``: a session's stop-rule verdict on the last attempt where it recorded one, else
-    the P(S) threshold test.
+    ``stable``: the stop rule's verdict on the last attempt (``believed_stable``, recorded by
+    :func:`probgrasp.inference.session.infer_recording` and the session for every attempt).
     """
     last = attempts[-1] if attempts else None
-    fired = None if last is None else last.get("believed_stable")
-    stable = bool(last is not None and (fired if fired is not None else
-                                        last["p_stable"] > scenario.stability.threshold))
+    stable = bool(last is not None and last["believed_stable"])
     return build_summary(kind, scenario, engine=engine.name, seed=seed, sites=sites, attempts=attempts,
                          stable=stable, versions=versions, has_evidence=bool(engine.has_evidence),
                          threshold=scenario.stability.threshold,

@@ -10,12 +10,14 @@ from probgrasp.sim.geometry import (
     wrap_deg,
     wrap_half_turn,
 )
-from probgrasp.sim.sensing import grasp_outcome, sense, stability_tolerance
+from probgrasp.sim.outcome import OUTCOMES, inside_tolerance, lift_outcome, stable_prob
+from probgrasp.sim.sensing import sense
 from probgrasp.sim.shapes import ConvexPolygon, ParallelJawGripper, Rectangle
 
 __all__ = [
     "Contact", "contact", "contact_distances", "long_side_distances", "compose", "inverse",
     "relative_pose", "rotation", "transform_points", "wrap_deg", "wrap_half_turn",
-    "grasp_outcome", "sense", "stability_tolerance", "ConvexPolygon", "ParallelJawGripper",
+    "OUTCOMES", "inside_tolerance", "lift_outcome", "stable_prob", "sense", "ConvexPolygon",
+    "ParallelJawGripper",
     "Rectangle",
 ]

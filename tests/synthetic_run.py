@@ -20,7 +20,7 @@ from probgrasp.reports.figures.landscape import expected_stability_fn
 from probgrasp.reports.io import save_datatree
 from probgrasp.reports.synthetic import FakePlan, importance_belief, nuts_belief, nuts_stats
 from probgrasp.rundir import RunDir
-from probgrasp.sim import grasp_outcome, sense, stability_tolerance
+from probgrasp.sim import lift_outcome, sense
 from probgrasp.summary import build_summary
 
 
@@ -41,7 +41,6 @@ def make_synthetic_run(run_dir, scenario: Scenario | None = None, *, engines=("p
     true_pose = jnp.asarray(scenario.object.true_pose)
     obs = Observations.empty(scenario.loop.max_attempts)
     p_fn = expected_stability_fn(model, scenario)
-    tol = stability_tolerance(jnp.asarray(scenario.stability.widths), scenario.stability.threshold)
     mcmc = None
     attempts, engine0 = [], engines[0]
     grasp = jnp.zeros(3)
@@ -92,7 +91,7 @@ def make_synthetic_run(run_dir, scenario: Scenario | None = None, *, engines=("p
             break
         d, touched = sense(k_s, scenario.shape, scenario.gripper_model, grasp, true_pose,
                            scenario.sensor.noise_sd, scenario.sensor.contact_error)
-        outcome = bool(grasp_outcome(scenario.shape, scenario.gripper_model, grasp, true_pose, tol))
+        outcome = bool(lift_outcome(jax.random.fold_in(k_s, 1), scenario.stability, grasp, true_pose))
         attempts.append({"attempt": t + 1, "grasp": np.asarray(grasp).tolist(),
                          "planned_p_stable": plan.p_stable if t else None,
                          "distance": np.asarray(d).tolist(), "touched": np.asarray(touched).tolist(),

@@ -87,7 +87,6 @@ def test_compare_offline_nuts_and_closed_loop():
         assert abs(by[("nuts", t, "mean_error", "y0")]) < 0.6 * by[("reference", t, "sd", "y0")]
         assert by[("nuts", t, "info_converged", None)] in (0.0, 1.0)  # the contract's verdict
     # the closed loop's records are what the loop did: recomputed here from the same seeds
-    from probgrasp import sim
     from probgrasp.inference.loop import run_episodes
 
     seeds = range(3)
@@ -97,10 +96,7 @@ def test_compare_offline_nuts_and_closed_loop():
     ep = run_episodes(jnp.stack([jax.random.key(s) for s in seeds]), make_engine("smc", model, sc),
                       model, sc, batch_size=1)
     n = np.asarray(ep.n_attempts)
-    last = np.asarray(ep.grasp)[np.arange(n.size), n - 1]
-    tol = sim.stability_tolerance(sc.stability.widths, sc.stability.threshold)
-    truth = np.asarray(jax.vmap(lambda g: sim.grasp_outcome(sc.shape, sc.gripper_model, g,
-                                                            jnp.asarray(sc.object.true_pose), tol))(last))
+    truth = np.asarray(ep.true_outcome)[np.arange(n.size), n - 1]  # the lift at the final grasp
     assert got["episodes"] == 3
     assert got["mean_attempts"] == pytest.approx(n.mean())
     assert got["share_truly_stable"] == pytest.approx(truth.mean())

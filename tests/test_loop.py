@@ -92,10 +92,14 @@ def test_recorded_truth_and_readings_match_the_simulator(batch):
     ep, poses, _ = batch
     ep = jax.tree.map(np.asarray, ep._replace(beliefs=None))
     made = ep.made
-    tol = sim.stability_tolerance(SC.stability.widths, SC.stability.threshold)
     pose = jnp.asarray(poses)[:, None, :]
-    truth = np.asarray(sim.grasp_outcome(SC.shape, SC.gripper_model, jnp.asarray(ep.grasp), pose, tol))
-    np.testing.assert_array_equal(truth[made], ep.true_outcome[made])
+    # the lift is drawn from the declared (tolerance) outcome: it agrees with the tolerance region
+    # except for slips, each with probability `slip` (bound: 4 binomial se above the expected count)
+    inside = np.asarray(sim.inside_tolerance(sim.relative_pose(jnp.asarray(ep.grasp), pose),
+                                             SC.stability.widths))[made]
+    slips, n, eps = np.sum(inside != ep.true_outcome[made]), inside.size, SC.stability.slip
+    assert SC.stability.outcome == "tolerance" and inside.any() and (~inside).any()
+    assert slips <= n * eps + 4 * np.sqrt(n * eps * (1 - eps)) + 1
     c = sim.contact(SC.shape, SC.gripper_model, jnp.asarray(ep.grasp), pose)
     both = made[..., None] & ep.touched & np.asarray(c.touched)
     err = np.abs(ep.distance - np.asarray(c.distance))[both]

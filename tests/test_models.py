@@ -100,6 +100,15 @@ def plateau_stab(rel):
     return np.sum(-np.logaddexp(0.0, -(half - np.abs(rel)) / soft))
 
 
+def tolerance_stab(rel):
+    # inside the soft bump's half-maximum ellipsoid: 1 - slip; outside: slip
+    inside = np.sum((rel / np.asarray(SC.stability.widths)) ** 2) <= 2 * np.log(2)
+    return np.log(1 - SC.stability.slip if inside else SC.stability.slip)
+
+
+HAND_STABILITY = {"soft": gauss_stab, "plateau": plateau_stab, "tolerance": tolerance_stab}
+
+
 @functools.cache
 def _jitted_log_joint(name, scenario):
     return jax.jit(log_joint_fn(get_model(name), scenario))  # one compile per model, shared
@@ -135,14 +144,15 @@ def test_student_t_log_joint_matches_scipy():
     assert got == pytest.approx(want, rel=RTOL)
 
 
-def test_observed_stability_outcome_gaussian_and_plateau():
+@pytest.mark.parametrize("outcome", sorted(HAND_STABILITY))
+def test_observed_stability_outcome_of_every_declared_model(outcome):
     sd = SC.sensor.noise_sd
+    sc = SC.replace(**{"stability.outcome": outcome})
     obs = obs_for(4).with_outcome(0, False).with_outcome(1, True)
-    outcomes = [(0, 0, None), (1, 1, None)]
-    for name, logp in (("paper", gauss_stab), ("logistic-plateau", plateau_stab)):
-        want = hand_log_joint(PARAMS, 4, lambda d, m: stats.norm.logpdf(d, m, sd),
-                              stability=[(a, o, logp) for a, o, _ in outcomes])
-        assert model_log_joint(name, PARAMS, obs) == pytest.approx(want, rel=RTOL), name
+    logp = HAND_STABILITY[outcome]
+    want = hand_log_joint(PARAMS, 4, lambda d, m: stats.norm.logpdf(d, m, sd),
+                          stability=[(0, 0, logp), (1, 1, logp)])
+    assert model_log_joint("paper", PARAMS, obs, sc) == pytest.approx(want, rel=RTOL)
 
 
 def test_unknown_size_log_joint_matches_scipy():
@@ -157,22 +167,26 @@ def test_unknown_size_log_joint_matches_scipy():
     assert latent_sites(get_model("unknown-size"), sc) == ("x0", "y0", "theta0", "length", "width")
 
 
-def test_stability_prob_matches_hand_formula():
-    g = np.array([0.3, -0.1, -10.0])
+@pytest.mark.parametrize("outcome", sorted(HAND_STABILITY))
+@pytest.mark.parametrize("g", [[0.3, -0.1, -10.0], [0.1, -0.1, -5.0]])  # outside, inside the tolerance
+def test_stability_prob_matches_hand_formula(outcome, g):
+    g = np.asarray(g)
+    sc = SC.replace(**{"stability.outcome": outcome})
     pose = np.array([PARAMS["x0"], PARAMS["y0"], PARAMS["theta0"]])
-    prob = stability_prob_fn(get_model("paper"), SC)
+    prob = stability_prob_fn(get_model("paper"), sc)
     p = prob({k: jnp.asarray(v) for k, v in PARAMS.items()}, jnp.asarray(g))
-    assert float(p) == pytest.approx(np.exp(gauss_stab(rel_pose_np(g, pose))), rel=1e-5)
+    assert float(p) == pytest.approx(np.exp(HAND_STABILITY[outcome](rel_pose_np(g, pose))), rel=1e-5)
     # the 180-degree grasp symmetry
-    p2 = stability_prob_fn(get_model("paper"), SC)(PARAMS, jnp.asarray(g + [0, 0, 180.0]))
+    p2 = stability_prob_fn(get_model("paper"), sc)(PARAMS, jnp.asarray(g + [0, 0, 180.0]))
     assert float(p2) == pytest.approx(float(p), rel=1e-4)
 
 
-@pytest.mark.parametrize("name", ["paper", "logistic-plateau", "unknown-size"])
-def test_stability_prob_matrix_matches_per_pair_model(name):
+@pytest.mark.parametrize("name,scenario", [("paper", "paper"), ("paper", "logistic-plateau"),
+                                           ("paper", "tolerance"), ("unknown-size", "unknown-size")])
+def test_stability_prob_matrix_matches_per_pair_model(name, scenario):
     """The planner's broadcast evaluation equals the per-particle, per-grasp NumPyro query."""
     model = get_model(name)
-    sc = SC if name == "paper" else load_scenario(name)
+    sc = load_scenario(scenario)
     draws = prior_predictive(model, sc, jnp.zeros((1, 3)), jax.random.key(3), num_samples=64)
     params = {k: jnp.asarray(draws[k]) for k in latent_sites(model, sc)}
     grasps = jnp.asarray(np.random.default_rng(4).normal(0, [0.4, 0.4, 15.0], (2, 5, 3)), jnp.float32)

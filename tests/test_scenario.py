@@ -8,7 +8,8 @@ import pytest
 from probgrasp.models import MeasurementError, Observations, Scenario, ScenarioError, load_scenario
 from probgrasp.models.scenario import builtin_scenarios
 
-SHIPPED = ("paper", "precise-sensor", "three-directions", "student-t", "logistic-plateau", "unknown-size")
+SHIPPED = ("paper", "tolerance", "precise-sensor", "three-directions", "student-t", "logistic-plateau",
+           "unknown-size")
 
 
 def test_every_shipped_scenario_is_there():
@@ -25,17 +26,28 @@ def test_round_trip_through_toml(name, tmp_path):
     assert hash(sc) == hash(Scenario.from_toml(sc.to_toml()))  # hashable: usable as static config
 
 
-def test_paper_file_equals_defaults():
-    assert load_scenario("paper") == Scenario()
+def test_paper_file_equals_defaults_but_the_papers_outcome_model():
+    # the defaults are the paper's numbers with the tolerance outcome of a real gripper
+    tolerance = load_scenario("tolerance")
+    assert tolerance.replace(name="paper", description=Scenario().description) == Scenario()
+    assert load_scenario("paper") == Scenario().replace(**{"stability.outcome": "soft"})
+
+
+def test_a_file_written_before_the_outcome_field_means_the_papers_soft_score():
+    data = load_scenario("tolerance").to_dict()
+    del data["stability"]["outcome"], data["stability"]["slip"]
+    sc = Scenario.from_dict(data, partial=False)
+    assert sc.stability.outcome == "soft" and sc.stability.slip == Scenario().stability.slip
 
 
 def test_variants_differ_from_paper_only_where_they_say():
-    base = Scenario().to_dict()
+    base = load_scenario("paper").to_dict()
     diffs = {
+        "tolerance": {("stability", "outcome")},
         "precise-sensor": {("sensor", "noise_sd")},
         "three-directions": {("offline_grasps",)},
         "student-t": {("model",)},
-        "logistic-plateau": {("model",)},
+        "logistic-plateau": {("stability", "outcome")},
         "unknown-size": {("model",)},
     }
     for name, allowed in diffs.items():

@@ -81,6 +81,6 @@ def fig3_likelihoods(scenario: Scenario, model=None) -> Figure:
     b.set_ylim(0, 1.05)
     handles = b.get_lines() + top.get_lines()
     b.legend(handles, [h.get_label() for h in handles], loc="upper right")
-    b.set_title("(b) stability model P(S | G, O)", pad=28)
+    b.set_title(f"(b) outcome model P(S | G, O): {scenario.stability.outcome}", pad=28)
     fig.tight_layout()
     return fig
