@@ -37,6 +37,7 @@ from probgrasp.inference.belief import Belief, belief_summary, flat_particles
 from probgrasp.inference.contract import INFO_FIELDS, sample_stats
 from probgrasp.inference.engines import make_engine
 from probgrasp.inference.studies.common import compile_clock, iid_draws
+from probgrasp.inference.studies.reliability import final_p_stable, reliability, reliability_records
 from probgrasp.models.grasp_model import latent_sites
 from probgrasp.models.observations import Observations
 from probgrasp.models.registry import get_model
@@ -379,8 +380,10 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
                         engine_overrides: dict | None = None) -> list[dict]:
     """Each engine drives the closed loop (``inference.loop``) once per seed.
 
-    Records per engine (``attempt = 0``): ``mean_attempts``, ``share_stable`` (stopped on
-    ``P(S) > threshold``), ``share_truly_stable`` (ground truth of the final grasp),
+    Records per engine (``attempt = 0``): ``mean_attempts``, ``share_stable`` (the stop rule
+    fired: believed stable), ``share_truly_stable`` (the simulated lift at the final grasp held),
+    ``mean_p_stable_final`` (the stated ``P(S)`` of the final grasp), the reliability table of
+    the two (:mod:`~probgrasp.inference.studies.reliability`, records with a ``bin``),
     ``final_pose_error`` per site (mean absolute), ``wall_s``.
     """
     from probgrasp.inference.loop import find_stable_grasp, run_episodes
@@ -399,6 +402,7 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
             ep = run_episodes(keys, engine, model, scenario, batch_size=1)
             n_att, stable = np.asarray(ep.n_attempts), np.asarray(ep.stable)
             truly, err = np.asarray(ep.truly_stable), np.asarray(ep.final_pose_error)
+            p_final = final_p_stable(ep.p_stable, n_att)
         else:
             eps = []
             for j, s in enumerate(seeds):
@@ -411,6 +415,7 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
             stable = np.asarray([e.stable for e in eps])
             truly = np.asarray([e.truly_stable for e in eps])
             err = np.stack([np.asarray(e.final_pose_error) for e in eps])
+            p_final = final_p_stable(np.stack([np.asarray(e.p_stable) for e in eps]), n_att)
         wall = time.perf_counter() - t0
 
         def rec(metric, value, site=None, name=name):
@@ -423,6 +428,8 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
         rec("mean_attempts", n_att.mean())
         rec("share_stable", stable.mean())
         rec("share_truly_stable", truly.mean())
+        rec("mean_p_stable_final", p_final.mean())
+        records.extend(reliability_records(reliability(p_final, truly), **tag, engine=name, attempt=0))
         for k, s in enumerate(sites[: err.shape[-1]]):
             rec("final_pose_error", np.abs(err[:, k]).mean(), s)
         rec("wall_s", wall)

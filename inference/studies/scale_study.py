@@ -24,6 +24,7 @@ import numpy as np
 from numpyro import handlers
 
 from probgrasp.inference.studies.common import resolve_engine
+from probgrasp.inference.studies.reliability import final_p_stable, reliability, reliability_records
 from probgrasp.models.grasp_model import POSE_SITES
 from probgrasp.models.registry import get_model
 from probgrasp.models.scenario import Scenario
@@ -154,6 +155,8 @@ def summarise_episodes(data: dict, scenario: Scenario) -> dict:
     hist = {str(k): int(np.sum(stable & (n == k))) for k in range(1, a + 1)}
     first_unstable = ~np.asarray(data["true_outcome"], bool)[:, 0]
     share = (lambda m: float(np.mean(m))) if e else (lambda m: float("nan"))
+    p_final = (np.asarray(data["final_p_stable"], float) if "final_p_stable" in data
+               else final_p_stable(data["p_stable"], n))
     return {
         "episodes_run": int(e),
         "max_attempts": a,
@@ -167,6 +170,8 @@ def summarise_episodes(data: dict, scenario: Scenario) -> dict:
         "share_declared_stable": share(stable),
         "share_truly_stable": share(truly),
         "share_false_success": share(stable & ~truly),  # declared stable, truly not
+        "mean_p_stable_final": float(np.mean(p_final)) if e else float("nan"),  # stated P(S) at the end
+        "reliability": reliability(p_final, truly),
         "share_first_grasp_unstable": share(first_unstable),
         "collapsed_episodes": int(np.sum(collapsed)),
         "cap_reached": int(np.sum(~stable & (n >= a))),
@@ -192,7 +197,8 @@ def episode_rows(data: dict, start: int = 0) -> list[dict]:
         e = start + i
         for f, v in (("n_attempts", data["n_attempts"][i]), ("stable", data["stable"][i]),
                      ("truly_stable", data["truly_stable"][i]), ("collapsed", collapsed[i]),
-                     ("first_true_outcome", first[i])):
+                     ("first_true_outcome", first[i]),
+                     ("final_p_stable", final_p_stable(data["p_stable"], data["n_attempts"])[i])):
             rows.append({"episode": e, "metric": f, "site": None, "value": float(v)})
         for k, site in enumerate(POSE_SITES[: err.shape[-1]]):
             rows.append({"episode": e, "metric": "final_pose_error", "site": site,
@@ -220,7 +226,8 @@ def summarise_episode_rows(rows, scenario: Scenario) -> tuple[dict, list[dict]]:
             "final_pose_error": err,
             "collapsed": col[("collapsed", None)].astype(bool)[:, None],
             "made": np.ones((len(order), 1), bool),
-            "true_outcome": col[("first_true_outcome", None)].astype(bool)[:, None]}
+            "true_outcome": col[("first_true_outcome", None)].astype(bool)[:, None],
+            "final_p_stable": col[("final_p_stable", None)]}
     s = summarise_episodes(data, scenario)
     out = []
     for k, v in s.items():
@@ -231,4 +238,7 @@ def summarise_episode_rows(rows, scenario: Scenario) -> tuple[dict, list[dict]]:
     for name in ("final_error_mean", "final_error_sd", "final_error_abs_mean"):
         for site, v in zip(POSE_SITES, s[name], strict=False):
             out.append({"metric": name, "site": site, "value": float(v)})
+    # the results table has no bin column: a reliability bin rides in ``site`` ("0.5-0.6", "overall")
+    out += [{"metric": r["metric"], "site": r["bin"], "value": r["value"]}
+            for r in reliability_records(s["reliability"])]
     return s, out

@@ -73,7 +73,7 @@ __all__ = ["SweepError", "Sweep", "Unit", "TASKS", "TASK_OPTIONS", "parse_sweep"
            "RESULT_COLUMNS", "UNIT_FORMAT"]
 
 TASKS = ("offline", "closed-loop", "calibrate")
-UNIT_FORMAT = 1  # part of every unit id: bump when a unit's records change meaning
+UNIT_FORMAT = 2  # part of every unit id: bump when a unit's records change meaning
 # (name, type check, default, what it must be); defaults None are filled in later
 TASK_OPTIONS: dict[str, dict[str, tuple]] = {
     "offline": {"replicates": (int, 4, lambda v: v >= 2, "an integer >= 2 (R-hat needs chains)")},

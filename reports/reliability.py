@@ -1,0 +1,88 @@
+"""Reliability of decisions in a report: stated ``P(S)`` of the final grasp against the share held.
+
+Reads the reliability records of a closed loop (``reliability_<n|mean_p|share|se>`` with a
+``bin``, :mod:`probgrasp.inference.studies.reliability`) and draws them as a table (one row per
+engine and ``P(S)`` bin) and a reliability diagram (share held against mean ``P(S)`` per bin, with
+2-se binomial error bars and the diagonal of a calibrated belief).
+"""
+
+from __future__ import annotations
+
+import math
+
+import matplotlib.pyplot as plt
+from matplotlib.figure import Figure
+
+from probgrasp.reports.figures.style import ENGINE_COLORS
+from probgrasp.reports.format import format_value
+from probgrasp.reports.tables import _table
+
+__all__ = ["reliability_by_engine", "reliability_table", "fig_reliability"]
+
+_FIELDS = ("n", "mean_p", "share", "se")
+
+
+def reliability_by_engine(records) -> dict:
+    """``engine -> {bin label -> {"n", "mean_p", "share", "se"}}`` (``"overall"`` first), in
+    record order; ``{}`` when the records hold no reliability table."""
+    out: dict = {}
+    for r in records:
+        metric = r.get("metric", "")
+        if not (isinstance(metric, str) and metric.startswith("reliability_") and "bin" in r):
+            continue
+        field = metric.removeprefix("reliability_")
+        if field in _FIELDS:
+            out.setdefault(r["engine"], {}).setdefault(r["bin"], {})[field] = r["value"]
+    return out
+
+
+def _verdict(b, min_count=40, slack=0.02) -> str:
+    if not b.get("n") or b["n"] < min_count:
+        return "too few to judge"
+    gap = abs(b["share"] - b["mean_p"])
+    return "calibrated" if gap <= 2 * b["se"] + slack else f"off by {gap:.3f}"
+
+
+def reliability_table(records) -> dict | None:
+    """The reliability table (``reports.tables`` table format), or ``None`` without records."""
+    data = reliability_by_engine(records)
+    if not data:
+        return None
+    cols = [("", "engine"), ("", "P(S) bin"), ("", "episodes"), ("stated", "mean P(S)"),
+            ("observed", "share held"), ("observed", "± 2 se"), ("", "verdict")]
+    rows = []
+    for engine, bins in data.items():
+        for label, b in bins.items():
+            n = int(b.get("n", 0))
+            rows.append([engine, label, str(n),
+                         format_value(b.get("mean_p") if n else None),
+                         format_value(b.get("share") if n else None),
+                         format_value(2 * b["se"] if n and not math.isnan(b.get("se", math.nan)) else None),
+                         _verdict(b) if n else "—"])
+    return _table(cols, rows, 2)
+
+
+def fig_reliability(records) -> Figure | None:
+    """Reliability diagram: per engine, share of lifts held against mean stated ``P(S)`` per bin."""
+    data = reliability_by_engine(records)
+    if not data:
+        return None
+    fig, ax = plt.subplots(figsize=(5.2, 4.6))
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="calibrated")
+    for i, (engine, bins) in enumerate(data.items()):
+        pts = [b for label, b in bins.items() if label != "overall" and b.get("n", 0) > 0]
+        if not pts:
+            continue
+        x = [b["mean_p"] for b in pts]
+        y = [b["share"] for b in pts]
+        err = [2 * b["se"] for b in pts]
+        ax.errorbar(x, y, yerr=err, fmt="o-", ms=4, capsize=3, lw=1.2,
+                    color=ENGINE_COLORS.get(engine, f"C{i + 4}"), label=engine)
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("stated P(S) of the final grasp (bin mean)")
+    ax.set_ylabel("share of lifts that held (± 2 se)")
+    ax.set_title("Reliability of the stop decision")
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    return fig
