@@ -7,9 +7,10 @@ its grasp and ``p_next`` (the decision stop's expected best ``P(S)`` after one m
 loop's attempt keys are ``fold_in(key, t)``, so attempt ``t`` is the same whatever the stop rule:
 the threshold rule at any ``tau`` (first ``t`` with ``P(S)_t > tau``, else the cap) and the
 decision rule at any costs are read off these trajectories exactly, which gives the paper
-planner's threshold frontier at no extra cost.  Ground truth is the loop's, judged with the
-paper's tolerance (``threshold = 0.5``) whatever ``tau`` is, so a stricter stop does not also
-move the goalposts.
+planner's threshold frontier at no extra cost.  Ground truth is the loop's simulated lift at the
+true pose, drawn from the scenario's declared outcome model (``stability.outcome``; the event each
+stated ``P(S)`` predicts) whatever ``tau`` is, so a stricter stop does not also move the goalposts.
+Each row also gives the mean stated ``P(S)`` at the stop beside the share truly stable.
 
 ``--check`` also runs the threshold-0.5 and the default decision loops directly and asserts that
 they equal the read-off.
@@ -55,7 +56,7 @@ def _se(p, n):
     return math.sqrt(max(p * (1 - p), 0.0) / max(n, 1))
 
 
-def _row(n_att, declared, truly, x_only=None):
+def _row(n_att, declared, truly, p_stop, x_only=None):
     e = n_att.size
     fs = float(np.mean(declared & ~truly))
     ts = float(np.mean(truly))
@@ -66,27 +67,28 @@ def _row(n_att, declared, truly, x_only=None):
     return {**extra, "episodes": int(e), "mean_attempts": float(np.mean(n_att)),
             "se_attempts": float(np.std(n_att, ddof=1) / math.sqrt(e)) if e > 1 else float("nan"),
             "share_truly_stable": ts, "se_truly_stable": _se(ts, e),
+            "mean_p_stable": float(np.mean(p_stop)),
             "share_false_success": fs, "se_false_success": _se(fs, e),
             "share_declared": float(np.mean(declared))}
 
 
-def read_off(hit, truth, cap):
-    """A stop rule's first firing ``hit (E, A)`` on full trajectories: ``(n, declared, truly)``."""
+def read_off(hit, truth, p, cap):
+    """A stop rule's first firing ``hit (E, A)`` on full trajectories: ``(n, declared, truly,
+    P(S) at the stop)``."""
     declared = hit.any(-1)
     n = np.where(declared, hit.argmax(-1) + 1, cap)
-    truly = truth[np.arange(n.size), n - 1]
-    return n, declared, truly
+    idx = np.arange(n.size), n - 1
+    return n, declared, truth[idx], p[idx]
 
 
 def _x0_only(sc, grasps, poses):
-    """``(E, A)``: the grasp fails the paper's tolerance ellipsoid, but would pass it with its
+    """``(E, A)``: the grasp lies outside the tolerance ellipsoid, but would lie inside with its
     x offset (along the object's long side, which long-side touches cannot observe) zeroed."""
-    from probgrasp.sim.geometry import relative_pose
-
-    tol = np.asarray(sim.stability_tolerance(sc.stability.widths, 0.5))
-    rel = np.asarray(relative_pose(jnp.asarray(grasps), jnp.asarray(poses)[:, None, :])) / tol
-    full = np.sum(rel ** 2, -1) > 1
-    return full & (rel[..., 1] ** 2 + rel[..., 2] ** 2 <= 1)
+    rel = np.asarray(sim.relative_pose(jnp.asarray(grasps), jnp.asarray(poses)[:, None, :]))
+    w = sc.stability.widths
+    no_x = rel.copy()
+    no_x[..., 0] = 0.0
+    return ~np.asarray(sim.inside_tolerance(rel, w)) & np.asarray(sim.inside_tolerance(no_x, w))
 
 
 def _episodes(engine_name, sc, keys, poses, chunk):
@@ -116,12 +118,13 @@ def run_cell(engine_name, base, planner, pose, episodes, seed, chunk, check=Fals
     x_only = _x0_only(sc, full["grasp"], poses)
     rows = {}
     for tau in THRESHOLDS:
-        rows[f"threshold {tau}"] = _row(*read_off(full["p"] > tau, truth, cap), x_only)
+        rows[f"threshold {tau}"] = _row(*read_off(full["p"] > tau, truth, full["p"], cap), x_only)
     for ca in COST_ATTEMPT:
         dec = sc.replace(**{"stability.cost_attempt": ca})
         hit = decision_stop(dec, full["p"], full["p_next"])
-        rows[f"decision c={ca}"] = _row(*read_off(hit, truth, cap), x_only)
-    out = {"engine": engine_name, "planner": planner, "pose": pose, "episodes": episodes,
+        rows[f"decision c={ca}"] = _row(*read_off(hit, truth, full["p"], cap), x_only)
+    out = {"outcome": sc.stability.outcome, "engine": engine_name, "planner": planner, "pose": pose,
+           "episodes": episodes,
            "seed": seed, "rows": rows, "wall_s": t_full, "attempts_run": int(episodes * cap)}
     if check:
         for name, changes, hit in [
@@ -129,7 +132,7 @@ def run_cell(engine_name, base, planner, pose, episodes, seed, chunk, check=Fals
             ("decision", {"stability.stop": "decision"}, decision_stop(sc, full["p"], full["p_next"])),
         ]:
             direct = _episodes(engine_name, sc.replace(**changes), keys, poses, chunk)
-            n, d, tr = read_off(hit, truth, cap)
+            n, d, tr, _ = read_off(hit, truth, full["p"], cap)
             assert np.array_equal(direct["n"], n), (name, direct["n"], n)
             assert np.array_equal(direct["stable"], d) and np.array_equal(direct["truly"], tr), name
         out["checked"] = True
@@ -179,21 +182,21 @@ def _cells(results: dict) -> list[dict]:
     for k, r in results.items():
         if k == "planning_cost":
             continue
-        c = (r["engine"], r["pose"], r["planner"])
+        c = (r["outcome"], r["engine"], r["pose"], r["planner"])
         if c not in best or r["episodes"] > best[c]["episodes"]:
             best[c] = r
     return [best[c] for c in sorted(best)]
 
 
 def table(results: dict) -> str:
-    head = ["engine", "true pose", "planner", "stop", "episodes", "mean attempts",
-            "truly stable", "declared stable but not"]
+    head = ["outcome", "engine", "true pose", "planner", "stop", "episodes", "mean attempts",
+            "mean stated P(S)", "truly stable", "declared stable but not"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in _cells(results):
         for stop, v in r["rows"].items():
             lines.append("| " + " | ".join([
-                r["engine"], r["pose"], r["planner"], stop, str(v["episodes"]),
-                f"{v['mean_attempts']:.2f} ± {v['se_attempts']:.2f}",
+                r["outcome"], r["engine"], r["pose"], r["planner"], stop, str(v["episodes"]),
+                f"{v['mean_attempts']:.2f} ± {v['se_attempts']:.2f}", f"{v['mean_p_stable']:.3f}",
                 f"{v['share_truly_stable']:.1%} ± {v['se_truly_stable']:.1%}",
                 f"{v['share_false_success']:.1%} ± {v['se_false_success']:.1%}"]) + " |")
     pc = results.get("planning_cost")
@@ -212,7 +215,7 @@ def figure(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     cells = _cells(results)
-    combos = sorted({(r["engine"], r["pose"]) for r in cells})
+    combos = sorted({(r["engine"], r["pose"]) for r in cells})  # one outcome model per figure
     fig, axes = plt.subplots(1, len(combos), figsize=(4.2 * len(combos), 3.4), squeeze=False)
     marks = {"paper": "o", "info-gain": "s", "lookahead": "^"}
     colours = {"paper": "C0", "info-gain": "C2", "lookahead": "C3"}
@@ -252,13 +255,14 @@ def main(argv=None) -> int:
     p.add_argument("--poses", default="prior,paper")
     p.add_argument("--planners", default="paper,info-gain,lookahead")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenario", default="paper", help="shipped scenario (its outcome model is the truth)")
     p.add_argument("--chunk", type=int, default=250)
     p.add_argument("--check", action="store_true")
     p.add_argument("--fresh", action="store_true")
     p.add_argument("--cost", action="store_true", help="time one planner call per planner")
     p.add_argument("--figure", action="store_true")
     a = p.parse_args(argv)
-    base = load_scenario("paper")
+    base = load_scenario(a.scenario)
     results = json.loads(OUT_JSON.read_text()) if OUT_JSON.exists() and not a.fresh else {}
     if a.cost:
         results["planning_cost"] = planning_cost(base)
@@ -266,7 +270,7 @@ def main(argv=None) -> int:
     for engine in [e for e in a.engines.split(",") if e]:
         for pose in a.poses.split(","):
             for planner in a.planners.split(","):
-                key = f"{engine}/{pose}/{planner}/{a.episodes}/{a.seed}"
+                key = f"{base.stability.outcome}/{engine}/{pose}/{planner}/{a.episodes}/{a.seed}"
                 if key in results:
                     print(f"{key}: done, skipped")
                     continue

@@ -1,0 +1,51 @@
+"""An observed lift outcome is a fact: a failed lift never ends with "stop" at that grasp."""
+
+import json
+from types import SimpleNamespace
+
+import pytest
+
+from probgrasp.cli import main
+
+FAILED_AT = [0.2055, -0.343, 12.216]  # the issue's repro: the lift there failed
+
+
+@pytest.fixture
+def cli(capsys):
+    def run(*args):
+        capsys.readouterr()
+        rc = main([str(a) for a in args])
+        out = capsys.readouterr()
+        return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
+
+    return run
+
+
+@pytest.mark.parametrize("scenario", ["paper", "tolerance"])
+def test_a_failed_lift_is_not_answered_lift_there_again(tmp_path, cli, scenario):
+    s = tmp_path / "s7"
+    assert cli("session", "new", s, "--particles", 500, "--scenario", scenario).returncode == 0
+    assert cli("session", "observe", s, "--grasp", "0,0,0", "--d1", 0.95, "--d2", 1.58).returncode == 0
+    res = cli("session", "observe", s, "--grasp", ",".join(map(str, FAILED_AT)), "--d1", 1.09,
+              "--d2", 1.02, "--stable", 0)
+    assert res.returncode == 0, res.stderr
+    res = cli("session", "plan", s)
+    assert res.returncode == 0, res.stderr
+    plan = json.loads(res.stdout.strip().splitlines()[-1])
+    assert not plan["stop"], plan
+    assert plan["grasp"] != pytest.approx(FAILED_AT, abs=1e-3), plan
+
+
+def test_infer_ending_on_a_failed_lift_is_not_believed_stable(tmp_path, cli, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "rec.csv").write_text(
+        "x,y,theta,d1,d2,touched1,touched2,stable\n"
+        "0,0,0,0.95,1.58,1,1,\n"
+        f"{FAILED_AT[0]},{FAILED_AT[1]},{FAILED_AT[2]},1.09,1.02,1,1,0\n")
+    res = cli("infer", "--observations", "rec.csv", "--engine", "smc", "--particles", 500, "--out", "run")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    last = summary["attempts"][-1]
+    assert last["believed_stable"] is False and summary["stable"] is False, last
+    headline = (tmp_path / "run" / "report.md").read_text().split("\n## ")[0]
+    assert "not believed stable" in headline, headline
