@@ -44,7 +44,7 @@ def record() -> dict:
             made = np.asarray(ep.made)
             eps.append({
                 "n_attempts": int(ep.n_attempts),
-                "stable": bool(ep.stable),
+                "believed_stable": bool(ep.believed_stable),
                 "truly_stable": bool(ep.truly_stable),
                 "grasp": _floats(np.asarray(ep.grasp)[made]),
                 "p_stable": _floats(np.asarray(ep.p_stable)[made]),

@@ -98,7 +98,7 @@ def _episodes(engine_name, sc, keys, poses, chunk):
     for s in range(0, keys.shape[0], chunk):
         ep = run_episodes(keys[s:s + chunk], engine, model, sc, poses[s:s + chunk])
         out["n"].append(np.asarray(ep.n_attempts))
-        out["stable"].append(np.asarray(ep.stable))
+        out["stable"].append(np.asarray(ep.believed_stable))
         out["truly"].append(np.asarray(ep.truly_stable))
         out["p"].append(np.asarray(ep.p_stable))
         out["p_next"].append(np.asarray(ep.p_next))

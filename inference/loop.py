@@ -75,7 +75,7 @@ class Episode(NamedTuple):
     collapsed: jax.Array  # (A,) bool
     made: jax.Array  # (A,) bool
     n_attempts: jax.Array  # ()
-    stable: jax.Array  # () bool: the loop stopped on P(S) > threshold
+    believed_stable: jax.Array  # () bool: the stop rule fired at the last attempt (P(S) > threshold)
     truly_stable: jax.Array  # () bool: ground truth of the last attempt made
     final_pose_error: jax.Array  # (3,) final belief mean - true pose (angle wrapped)
     obs: Observations
@@ -209,7 +209,7 @@ def _finish(recs, carry, belief0, model, scenario, true_pose, keep_beliefs):
         touched=recs["touched"], p_stable=recs["p_stable"], true_outcome=recs["true_outcome"],
         mean=recs["mean"], sd=recs["sd"], mass_theta0_positive=recs["mass_theta0_positive"],
         ess=recs["ess"], collapsed=recs["collapsed"], made=made, n_attempts=n,
-        stable=recs["stop"][last] & (n > 0),  # the stop rule fired (stability.stop)
+        believed_stable=recs["stop"][last] & (n > 0),  # the stop rule fired (stability.stop)
         truly_stable=recs["true_outcome"][last] & (n > 0),
         final_pose_error=err, obs=carry.obs, beliefs=beliefs, plans=recs["plan"], info=recs["info"],
         p_next=recs["p_next"],
@@ -387,7 +387,7 @@ def narrative_stats(ep: Episode) -> dict:
         "share_2_or_3": float(np.mean((n == 2) | (n == 3))),
         "share_more": float(np.mean(n > 3)),
         "mean_attempts": float(np.mean(n)),
-        "share_stable": float(np.mean(np.asarray(ep.stable))),
+        "share_believed_stable": float(np.mean(np.asarray(ep.believed_stable))),
         "share_truly_stable": float(np.mean(np.asarray(ep.truly_stable))),
         "share_first_unstable": float(np.mean(~np.asarray(ep.true_outcome)[..., 0])),
     }

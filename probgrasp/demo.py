@@ -44,7 +44,8 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions) -> di
             }
         )
     return build_summary("demo", scenario, engine=engine_name, seed=seed, sites=sites, attempts=attempts,
-                         stable=bool(ep.stable), versions=versions, true_pose=list(scenario.object.true_pose),
+                         stable=bool(ep.believed_stable), versions=versions,
+                         true_pose=list(scenario.object.true_pose),
                          truly_stable=bool(ep.truly_stable), planner=scenario.planner.kind,
                          stop_rule=scenario.stability.stop, final_pose_error=ep.final_pose_error.tolist())
 

@@ -272,8 +272,8 @@ def comparison_tables(records) -> dict:
         crow = []
         for (_, engine, _), v in closed.items():
             err = v.get("final_pose_error") if isinstance(v.get("final_pose_error"), dict) else {}
-            crow.append([engine] + [format_value(v.get(k)) for k in ("episodes", "mean_attempts",
-                                                                     "share_stable", "share_truly_stable")]
+            crow.append([engine] + [format_value(v.get(k)) for k in (
+                "episodes", "mean_attempts", "share_believed_stable", "share_truly_stable")]
                         + [format_value(err.get(s)) for s in err_sites] + [format_value(v.get("wall_s"))])
         result["closed"] = _table(ccols, crow, 1)
     return result

@@ -305,11 +305,15 @@ def test_closed_loop_summary_counts_hand_built_episodes():
     collapsed[3, 5] = True  # after the stop: a padded slot, must not count
     true_outcome = np.zeros((4, a), bool)
     true_outcome[3, 0] = True
-    data = {"n_attempts": n, "stable": np.array([True, True, False, True]),
+    data = {"n_attempts": n, "believed_stable": np.array([True, True, False, True]),
             "truly_stable": np.array([True, False, False, True]),
             "final_pose_error": np.array([[0.1, 0, 1], [-0.1, 0, -1], [0.3, 0, 3], [0.1, 0, 1]]),
-            "collapsed": collapsed, "made": made, "true_outcome": true_outcome}
+            "collapsed": collapsed, "made": made, "true_outcome": true_outcome,
+            "p_stable": np.linspace(0.1, 0.9, 4 * a).reshape(4, a)}
     s = summarise_episodes(data, SCENARIO)
+    p_final = data["p_stable"][np.arange(4), n - 1]  # the final grasp's stated P(S)
+    assert s["mean_p_stable_final"] == pytest.approx(p_final.mean())
+    assert s["reliability"]["overall"]["n"] == 4
     assert s["attempts_histogram"] == {"1": 1, "2": 1, "3": 1, "4": 0, "5": 0, "6": 0}
     assert s["never_stable"] == 1 and s["cap_reached"] == 1 and s["collapsed_episodes"] == 1
     assert s["share_2_or_3"] == 0.5 and s["share_truly_stable"] == 0.5

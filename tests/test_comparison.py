@@ -100,4 +100,4 @@ def test_compare_offline_nuts_and_closed_loop():
     assert got["episodes"] == 3
     assert got["mean_attempts"] == pytest.approx(n.mean())
     assert got["share_truly_stable"] == pytest.approx(truth.mean())
-    assert got["share_stable"] == pytest.approx(np.mean(np.asarray(ep.stable)))
+    assert got["share_believed_stable"] == pytest.approx(np.mean(np.asarray(ep.believed_stable)))

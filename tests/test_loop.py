@@ -49,7 +49,7 @@ def test_paper_narrative_over_seeds(batch):
     assert paper["share_first_unstable"] > 0.95
     assert paper["share_2_or_3"] > 0.75
     assert paper["share_1"] < 0.05
-    assert paper["share_stable"] > 0.9
+    assert paper["share_believed_stable"] > 0.9
     assert paper["share_truly_stable"] > 0.85
     # the mirrored pose is the same problem reflected: same narrative (56 seeds: sd <= 0.07)
     assert mirror["share_2_or_3"] > 0.6 and mirror["share_truly_stable"] > 0.7
@@ -67,11 +67,11 @@ def test_episode_bookkeeping(batch, engine):
     last = np.maximum(n - 1, 0)
     rows = np.arange(n.size)
     thr = SC.stability.threshold
-    np.testing.assert_array_equal(ep.stable, ep.p_stable[rows, last] > thr)
+    np.testing.assert_array_equal(ep.believed_stable, ep.p_stable[rows, last] > thr)
     # the loop stops at the first P(S) > threshold, else runs to the cap
     for i in range(n.size):
         assert np.all(ep.p_stable[i, : n[i] - 1] <= thr)
-        assert ep.stable[i] or n[i] == A
+        assert ep.believed_stable[i] or n[i] == A
     # NaN only where the contract says "not recorded" (engine.records), never a numerical failure
     recorded = ep.info._replace(**{f: None for f in ep.info._fields
                                    if f != "extra" and f not in engine.records})
@@ -181,7 +181,7 @@ def test_single_episode_scan_and_eager_paths(engine, batch):
         run_episodes(keys[:2], engine, MODEL, SC, devices=3)
     n = int(eager.n_attempts)
     assert np.all(np.asarray(eager.made) == (np.arange(A) < n))
-    assert bool(eager.stable) == bool(eager.p_stable[n - 1] > SC.stability.threshold)
+    assert bool(eager.believed_stable) == bool(eager.p_stable[n - 1] > SC.stability.threshold)
 
 
 def test_boundary_errors(engine):

@@ -380,7 +380,7 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
                         engine_overrides: dict | None = None) -> list[dict]:
     """Each engine drives the closed loop (``inference.loop``) once per seed.
 
-    Records per engine (``attempt = 0``): ``mean_attempts``, ``share_stable`` (the stop rule
+    Records per engine (``attempt = 0``): ``mean_attempts``, ``share_believed_stable`` (the stop rule
     fired: believed stable), ``share_truly_stable`` (the simulated lift at the final grasp held),
     ``mean_p_stable_final`` (the stated ``P(S)`` of the final grasp), the reliability table of
     the two (:mod:`~probgrasp.inference.studies.reliability`, records with a ``bin``),
@@ -400,7 +400,7 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
         if engine.jittable:
             keys = jnp.stack([jax.random.key(s) for s in seeds])
             ep = run_episodes(keys, engine, model, scenario, batch_size=1)
-            n_att, stable = np.asarray(ep.n_attempts), np.asarray(ep.stable)
+            n_att, stable = np.asarray(ep.n_attempts), np.asarray(ep.believed_stable)
             truly, err = np.asarray(ep.truly_stable), np.asarray(ep.final_pose_error)
             p_final = final_p_stable(ep.p_stable, n_att)
         else:
@@ -412,7 +412,7 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
                     progress(f"{scenario.name}: closed loop {name} seed {s}",
                              i * len(seeds) + j + 1, len(engines) * len(seeds))
             n_att = np.asarray([e.n_attempts for e in eps])
-            stable = np.asarray([e.stable for e in eps])
+            stable = np.asarray([e.believed_stable for e in eps])
             truly = np.asarray([e.truly_stable for e in eps])
             err = np.stack([np.asarray(e.final_pose_error) for e in eps])
             p_final = final_p_stable(np.stack([np.asarray(e.p_stable) for e in eps]), n_att)
@@ -426,7 +426,7 @@ def compare_closed_loop(scenario, engines, *, seeds=tuple(range(16)), progress=N
 
         rec("episodes", len(seeds))
         rec("mean_attempts", n_att.mean())
-        rec("share_stable", stable.mean())
+        rec("share_believed_stable", stable.mean())
         rec("share_truly_stable", truly.mean())
         rec("mean_p_stable_final", p_final.mean())
         records.extend(reliability_records(reliability(p_final, truly), **tag, engine=name, attempt=0))

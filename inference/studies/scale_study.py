@@ -36,7 +36,7 @@ PAPER_CLAIM = "the system will thus usually make two or three grasps before find
 
 
 #: The per-episode arrays a chunk of episodes returns (:func:`run_episode_chunk`).
-EPISODE_FIELDS = ("n_attempts", "stable", "truly_stable", "final_pose_error", "collapsed", "made",
+EPISODE_FIELDS = ("n_attempts", "believed_stable", "truly_stable", "final_pose_error", "collapsed", "made",
                   "true_outcome", "p_stable")
 
 
@@ -146,7 +146,7 @@ def summarise_episodes(data: dict, scenario: Scenario) -> dict:
     """Summary figures of a batch of episodes (arrays with a leading episode axis)."""
     a = scenario.loop.max_attempts
     n = np.asarray(data["n_attempts"], int)
-    stable = np.asarray(data["stable"], bool)
+    stable = np.asarray(data["believed_stable"], bool)
     truly = np.asarray(data["truly_stable"], bool)
     err = np.asarray(data["final_pose_error"], float)
     made = np.asarray(data["made"], bool)
@@ -195,7 +195,7 @@ def episode_rows(data: dict, start: int = 0) -> list[dict]:
     rows = []
     for i in range(len(collapsed)):
         e = start + i
-        for f, v in (("n_attempts", data["n_attempts"][i]), ("stable", data["stable"][i]),
+        for f, v in (("n_attempts", data["n_attempts"][i]), ("believed_stable", data["believed_stable"][i]),
                      ("truly_stable", data["truly_stable"][i]), ("collapsed", collapsed[i]),
                      ("first_true_outcome", first[i]),
                      ("final_p_stable", final_p_stable(data["p_stable"], data["n_attempts"])[i])):
@@ -221,7 +221,7 @@ def summarise_episode_rows(rows, scenario: Scenario) -> tuple[dict, list[dict]]:
     col = {k: np.asarray([v[e] for e in order]) for k, v in by.items()}
     err = np.stack([col[("final_pose_error", s)] for s in POSE_SITES if ("final_pose_error", s) in col], -1)
     data = {"n_attempts": col[("n_attempts", None)].astype(int),
-            "stable": col[("stable", None)].astype(bool),
+            "believed_stable": col[("believed_stable", None)].astype(bool),
             "truly_stable": col[("truly_stable", None)].astype(bool),
             "final_pose_error": err,
             "collapsed": col[("collapsed", None)].astype(bool)[:, None],
