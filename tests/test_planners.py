@@ -14,11 +14,11 @@ import pytest
 from probgrasp.cli import main
 from probgrasp.inference import planning
 from probgrasp.inference.planner import expected_stability
-from probgrasp.models import Scenario, ScenarioError
+from probgrasp.models import Scenario, ScenarioError, load_scenario
 from probgrasp.models.registry import get_model
 from probgrasp.models.scenario import PLANNER_KINDS
 
-SC = Scenario()
+SC = load_scenario("paper")  # the paper's graded soft score: the planners' trade-offs are visible
 MODEL = get_model("paper")
 
 
