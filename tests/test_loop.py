@@ -49,7 +49,7 @@ def test_paper_narrative_over_seeds(batch):
     assert paper["share_first_unstable"] > 0.95
     assert paper["share_2_or_3"] > 0.75
     assert paper["share_1"] < 0.05
-    assert paper["share_stable"] > 0.9
+    assert paper["share_believed_stable"] > 0.9
     assert paper["share_truly_stable"] > 0.85
     # the mirrored pose is the same problem reflected: same narrative (56 seeds: sd <= 0.07)
     assert mirror["share_2_or_3"] > 0.6 and mirror["share_truly_stable"] > 0.7
@@ -67,11 +67,11 @@ def test_episode_bookkeeping(batch, engine):
     last = np.maximum(n - 1, 0)
     rows = np.arange(n.size)
     thr = SC.stability.threshold
-    np.testing.assert_array_equal(ep.stable, ep.p_stable[rows, last] > thr)
+    np.testing.assert_array_equal(ep.believed_stable, ep.p_stable[rows, last] > thr)
     # the loop stops at the first P(S) > threshold, else runs to the cap
     for i in range(n.size):
         assert np.all(ep.p_stable[i, : n[i] - 1] <= thr)
-        assert ep.stable[i] or n[i] == A
+        assert ep.believed_stable[i] or n[i] == A
     # NaN only where the contract says "not recorded" (engine.records), never a numerical failure
     recorded = ep.info._replace(**{f: None for f in ep.info._fields
                                    if f != "extra" and f not in engine.records})
@@ -92,10 +92,14 @@ def test_recorded_truth_and_readings_match_the_simulator(batch):
     ep, poses, _ = batch
     ep = jax.tree.map(np.asarray, ep._replace(beliefs=None))
     made = ep.made
-    tol = sim.stability_tolerance(SC.stability.widths, SC.stability.threshold)
     pose = jnp.asarray(poses)[:, None, :]
-    truth = np.asarray(sim.grasp_outcome(SC.shape, SC.gripper_model, jnp.asarray(ep.grasp), pose, tol))
-    np.testing.assert_array_equal(truth[made], ep.true_outcome[made])
+    # the lift is drawn from the declared (tolerance) outcome: it agrees with the tolerance region
+    # except for slips, each with probability `slip` (bound: 4 binomial se above the expected count)
+    inside = np.asarray(sim.inside_tolerance(sim.relative_pose(jnp.asarray(ep.grasp), pose),
+                                             SC.stability.widths))[made]
+    slips, n, eps = np.sum(inside != ep.true_outcome[made]), inside.size, SC.stability.slip
+    assert SC.stability.outcome == "tolerance" and inside.any() and (~inside).any()
+    assert slips <= n * eps + 4 * np.sqrt(n * eps * (1 - eps)) + 1
     c = sim.contact(SC.shape, SC.gripper_model, jnp.asarray(ep.grasp), pose)
     both = made[..., None] & ep.touched & np.asarray(c.touched)
     err = np.abs(ep.distance - np.asarray(c.distance))[both]
@@ -177,7 +181,7 @@ def test_single_episode_scan_and_eager_paths(engine, batch):
         run_episodes(keys[:2], engine, MODEL, SC, devices=3)
     n = int(eager.n_attempts)
     assert np.all(np.asarray(eager.made) == (np.arange(A) < n))
-    assert bool(eager.stable) == bool(eager.p_stable[n - 1] > SC.stability.threshold)
+    assert bool(eager.believed_stable) == bool(eager.p_stable[n - 1] > SC.stability.threshold)
 
 
 def test_boundary_errors(engine):
