@@ -34,6 +34,26 @@ What an engine declares (class or instance attributes)
     which only the first ``EngineInfo.steps`` entries are meaningful (jittable engines cannot
     return ragged arrays); :func:`sample_stats` trims it.
 
+How an engine is built
+----------------------
+A factory registered with :func:`probgrasp.inference.engines.register_engine` is called as
+``factory(model, scenario, **overrides)``.  Every command-line option reaches it through
+``scenario``, the one documented path: ``--particles N`` sets ``scenario.filter.n_particles``
+and ``scenario.smc.n_particles`` (a weighted engine reads its particle count there), ``--seed``,
+``--model``, ``--planner`` and ``--stop`` their fields.  ``overrides`` are keyword arguments a
+Python caller passes (``make_engine("smc", model, sc, n_particles=500)``, the studies'
+``engine_overrides``); the command line passes none.  A factory refuses a configuration it
+cannot run with ``ValueError`` naming the field.
+
+:func:`~probgrasp.inference.engines.make_engine` enforces this contract where the engine is
+built (:class:`EngineContractError`, one line naming the engine and the field): the declared
+attributes (:func:`check_declared`), and for an engine from outside the package the first
+results -- ``init``, ``belief`` and ``update`` on a one-attempt buffer traced abstractly
+(``jax.eval_shape``, nothing compiled) for a jittable engine; ``init`` and ``belief`` run, and
+``update`` checked on its first real call (``infer``, a session, the closed loop), for an
+eager one (:func:`check_belief`, :func:`check_info`).  A factory's exception is reported as
+that engine's error.
+
 What an engine provides
 -----------------------
 ``init(rng_key) -> state``
@@ -41,11 +61,24 @@ What an engine provides
 ``update(rng_key, state, obs) -> (state, EngineInfo)``
     Assimilate every attempt of the history ``obs`` (a fixed-capacity
     :class:`probgrasp.models.Observations`) that the state has not seen yet -- normally the
-    newest, slot ``obs.count - 1``.  A concrete buffer is validated first
-    (:func:`probgrasp.models.observations.validate_buffer`).  Numerical failure is reported in
-    the info (``collapsed``, ``converged``), never as NaN in the belief.
+    newest, slot ``obs.count - 1``.  When nothing is pending (every recorded attempt already
+    assimilated) it returns the same belief and an info of the same structure with nothing
+    done (``log_evidence_increment`` 0, ``steps`` 0: :func:`blank_info`); engines that redo
+    the whole history (the grid, NUTS) return the same posterior again.  Numerical failure is
+    reported in the info (``collapsed``, ``converged``), never as NaN in the belief.
 ``belief(state) -> Belief``
-    The particles with leading ``(chain, draw)`` shape (:class:`probgrasp.inference.belief.Belief`).
+    The particles with leading ``(chain, draw)`` shape on every site, ``log_weights``
+    ``(chain, draw)``, ``log_evidence`` and ``collapsed`` ``(chain,)``
+    (:class:`probgrasp.inference.belief.Belief`).
+
+Who validates what
+------------------
+The physics of a reading (a distance within the gripper's stroke, no distance on a finger that
+did not touch) is checked where it comes in, before any buffer is built
+(:mod:`probgrasp.models.physics`: ``infer``, a session, the Python API, the server).  An
+engine's ``update`` validates a *concrete* buffer's values
+(:func:`probgrasp.models.observations.validate_buffer`: finite, non-negative); a traced buffer
+cannot be checked, and a bad value there shows as weight collapse (``collapsed``).
 
 What callers may rely on
 ------------------------
@@ -63,10 +96,17 @@ from __future__ import annotations
 from typing import Any, Literal, NamedTuple, Protocol, runtime_checkable
 
 import jax.numpy as jnp
+import numpy as np
+
+from probgrasp.inference.belief import Belief
 
 __all__ = [
     "EngineInfo",
     "Engine",
+    "EngineContractError",
+    "check_declared",
+    "check_belief",
+    "check_info",
     "KINDS",
     "INFO_FIELDS",
     "info_to_json",
@@ -88,8 +128,10 @@ class EngineInfo(NamedTuple):
     """What one ``update`` did; one type with the same field names for every engine.
 
     Every field is a scalar per update (an array of shape ``()``; stacked replicates or
-    episodes add leading axes).  ``NaN`` in a float field means "not recorded by this engine"
-    (see ``Engine.records``), never a numerical failure.
+    episodes add leading axes): ``steps`` an integer (``int32``), ``unexplained``,
+    ``collapsed`` and ``converged`` booleans, the others floats (``float32``).  ``NaN`` in a
+    float field means "not recorded by this engine" (see ``Engine.records``), never a
+    numerical failure.
     """
 
     log_evidence_increment: Any  # log p(T_new | T_old) estimate; not an evidence where has_evidence is False
@@ -107,6 +149,119 @@ class EngineInfo(NamedTuple):
 
 INFO_FIELDS = tuple(f for f in EngineInfo._fields if f != "extra")
 _FLAG_FIELDS = ("collapsed", "converged", "unexplained")
+_INT_FIELDS = ("steps",)
+
+
+class EngineContractError(ValueError):
+    """An engine breaks this contract; the message is ``engine 'NAME': <field>: <what>``."""
+
+
+def _who(engine, name=None) -> str:
+    return f"engine {name or getattr(engine, 'name', None) or type(engine).__name__!r}"
+
+
+def check_declared(engine, name: str | None = None) -> None:
+    """The declared attributes: ``name`` a non-empty str, ``jittable`` / ``has_evidence`` bools,
+    ``kind`` in :data:`KINDS`, ``records`` a set of :class:`EngineInfo` fields, ``extra_dims`` a
+    dict of dims tuples, ``init`` / ``update`` / ``belief`` callable.  ``name``: the registry
+    name, for the message.  Raises :class:`EngineContractError`."""
+    who = _who(engine, name)
+
+    def fail(field, what):
+        raise EngineContractError(f"{who}: {field}: {what}")
+
+    for attr, typ in (("name", str), ("jittable", bool), ("has_evidence", bool)):
+        if not hasattr(engine, attr):
+            fail(attr, f"missing; an engine declares {attr} (a {typ.__name__})")
+        if not isinstance(getattr(engine, attr), typ):
+            fail(attr, f"expected a {typ.__name__}, got {getattr(engine, attr)!r}")
+    if not engine.name:
+        fail("name", "is empty")
+    kind = getattr(engine, "kind", None)
+    if kind not in KINDS:
+        fail("kind", f"expected one of {', '.join(map(repr, KINDS))}, got {kind!r}")
+    if not hasattr(engine, "records"):
+        fail("records", f"missing; declare the EngineInfo fields the engine fills (a frozenset of "
+             f"{', '.join(INFO_FIELDS)})")
+    records = engine.records
+    if not isinstance(records, (set, frozenset)) or not all(isinstance(f, str) for f in records):
+        fail("records", f"expected a frozenset of EngineInfo field names, got {records!r}")
+    unknown = sorted(set(records) - set(INFO_FIELDS))
+    if unknown:
+        fail("records", f"{', '.join(map(repr, unknown))}: not an EngineInfo field (the fields: "
+             f"{', '.join(INFO_FIELDS)})")
+    dims = getattr(engine, "extra_dims", {})
+    if not isinstance(dims, dict) or not all(
+            isinstance(k, str) and isinstance(v, tuple) and all(isinstance(d, str) for d in v)
+            for k, v in dims.items()):
+        fail("extra_dims", f"expected a dict name -> tuple of dim names, got {dims!r}")
+    for method in ("init", "update", "belief"):
+        if not callable(getattr(engine, method, None)):
+            fail(method, "missing; an engine provides init, update and belief")
+
+
+def _shape(x) -> tuple:
+    return tuple(getattr(x, "shape", np.shape(x)))
+
+
+def _dtype(x):
+    return np.dtype(x.dtype) if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
+def check_belief(engine, belief, where: str = "belief", name: str | None = None) -> None:
+    """A :class:`Belief` with ``(chain, draw)`` leading shape on every site (arrays, tracers or
+    ``jax.ShapeDtypeStruct``); raises :class:`EngineContractError` naming the field."""
+    who = f"{_who(engine, name)}: {where}"
+    if not isinstance(belief, Belief):
+        raise EngineContractError(f"{who}: expected a Belief (probgrasp.inference.belief), got "
+                                  f"{type(belief).__name__}")
+    lw = _shape(belief.log_weights)
+    if len(lw) != 2:
+        raise EngineContractError(f"{who}: log_weights: expected shape (chain, draw), got {lw}")
+    if not isinstance(belief.particles, dict) or not belief.particles:
+        raise EngineContractError(f"{who}: particles: expected a dict site -> (chain, draw) array, "
+                                  f"got {type(belief.particles).__name__}")
+    for site, v in belief.particles.items():
+        if _shape(v)[:2] != lw:
+            raise EngineContractError(f"{who}: particles[{site!r}]: expected leading shape "
+                                      f"(chain, draw) = {lw}, got {_shape(v)}")
+    for field in ("log_evidence", "collapsed"):
+        if _shape(getattr(belief, field)) != lw[:1]:
+            raise EngineContractError(f"{who}: {field}: expected shape (chain,) = {lw[:1]}, got "
+                                      f"{_shape(getattr(belief, field))}")
+
+
+def check_info(engine, info, where: str = "update", name: str | None = None) -> None:
+    """An :class:`EngineInfo` with scalar fields of the documented kinds and ``extra`` arrays
+    with the dims ``engine.extra_dims`` declares; raises :class:`EngineContractError`."""
+    who = f"{_who(engine, name)}: {where}"
+    if not isinstance(info, EngineInfo):
+        raise EngineContractError(f"{who}: info: expected an EngineInfo (build it with "
+                                  f"probgrasp.inference.contract.blank_info), got {type(info).__name__}")
+    for field in INFO_FIELDS:
+        v = getattr(info, field)
+        if _shape(v) != ():
+            raise EngineContractError(f"{who}: info.{field}: expected a scalar (shape ()), got shape "
+                                      f"{_shape(v)}")
+        dt = _dtype(v)
+        if field in _FLAG_FIELDS:
+            kind, ok = "bool", dt == np.dtype(bool)
+        elif field in _INT_FIELDS:
+            kind, ok = "integer", np.issubdtype(dt, np.integer)
+        else:
+            kind, ok = "float", np.issubdtype(dt, np.floating)
+        if not ok:
+            raise EngineContractError(f"{who}: info.{field}: expected a {kind}, got {dt}")
+    if not isinstance(info.extra, dict):
+        raise EngineContractError(f"{who}: info.extra: expected a dict, got {type(info.extra).__name__}")
+    dims = getattr(engine, "extra_dims", {})
+    for key, v in info.extra.items():
+        if key not in dims:
+            raise EngineContractError(f"{who}: info.extra[{key!r}]: not in extra_dims (declare the "
+                                      "dims of every extra array)")
+        if len(_shape(v)) != len(dims[key]):
+            raise EngineContractError(f"{who}: info.extra[{key!r}]: shape {_shape(v)} does not match "
+                                      f"extra_dims {dims[key]}")
 
 
 def info_to_json(info, index=None) -> dict:

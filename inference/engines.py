@@ -4,8 +4,10 @@ The five shipped engines are registered here; a user's engine registers from the
 with :func:`register_engine` (a ``--plugin`` file or module) or through the entry-point group
 ``probgrasp.engines`` (``name = "package.module:factory"``, loaded the first time the registry
 is read).  A factory is called as ``factory(model, scenario, **overrides)`` and returns an
-object meeting :mod:`probgrasp.inference.contract`.  This module is the only place that knows
-engine names; every caller asks the engine itself (``engine.kind``, ``engine.has_evidence`` ...).
+object meeting :mod:`probgrasp.inference.contract` (which says how the command line's options
+reach it: through ``scenario``), and :func:`make_engine` checks that it does.  This module is the
+only place that knows engine names; every caller asks the engine itself (``engine.kind``,
+``engine.has_evidence`` ...).
 """
 
 from __future__ import annotations
@@ -13,11 +15,16 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
+
+from probgrasp.inference.contract import EngineContractError, check_belief, check_declared, check_info
 from probgrasp.models.grasp_model import GraspModel
+from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
 
-__all__ = ["EngineSpec", "register_engine", "make_engine", "available_engines", "engine_spec",
-           "BUILTIN_ENGINES", "ENTRY_POINT_GROUP"]
+__all__ = ["EngineSpec", "register_engine", "make_engine", "verify_engine", "available_engines",
+           "engine_spec", "BUILTIN_ENGINES", "ENTRY_POINT_GROUP"]
 
 ENTRY_POINT_GROUP = "probgrasp.engines"
 
@@ -84,16 +91,73 @@ def engine_spec(name: str) -> EngineSpec:
 
 
 def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
-    """Build engine ``name`` for ``model`` and ``scenario``.
+    """Build engine ``name`` for ``model`` and ``scenario`` and check it meets the contract.
 
     ``overrides`` go to the engine's factory (``n_particles=500``, ``kernel="hmc"``,
-    ``chains=2`` ...).  Unknown names raise ``ValueError`` listing the registered engines.
+    ``chains=2`` ...; the command line passes none: its options arrive in ``scenario``).
+    Unknown names raise ``ValueError`` listing the registered engines.  An exception of the
+    factory, or an engine that breaks the contract, raises
+    :class:`~probgrasp.inference.contract.EngineContractError` ``engine 'NAME': <field>: <what>``
+    (declared attributes for every engine; the first results, :func:`verify_engine`, for one
+    registered from outside the package -- the shipped ones are checked by the test suite).
     """
     try:
         spec = engine_spec(name)
     except KeyError as e:
         raise ValueError(e.args[0]) from None
-    return spec.factory(model, scenario, **overrides)
+    try:
+        engine = spec.factory(model, scenario, **overrides)
+    except Exception as e:  # noqa: BLE001 - whatever a plugin raises is that plugin's error
+        text = str(e).splitlines()[0] if str(e) else ""
+        raise EngineContractError(f"engine {name!r}: factory raised {type(e).__name__}"
+                                  + (f": {text}" if text else "")) from e
+    check_declared(engine, name)
+    if spec.source != "builtin":
+        try:
+            key = (spec.factory, model, scenario, tuple(sorted(overrides.items())))
+            hash(key)
+        except TypeError:
+            key = None
+        if key is None or key not in _VERIFIED:
+            verify_engine(engine, scenario, name)
+            if key is not None:
+                _VERIFIED.add(key)
+    return engine
+
+
+_VERIFIED: set = set()  # (factory, model, scenario, overrides) whose engine passed verify_engine
+
+
+def verify_engine(engine, scenario: Scenario, name: str | None = None) -> None:
+    """Check the first results of ``engine`` before any run: ``init``, ``belief`` and ``update``
+    on a one-attempt buffer, traced abstractly (``jax.eval_shape``, nothing compiled) for a
+    jittable engine; ``init`` and ``belief`` run for an eager one (its ``update`` is checked
+    on the first real call).  Raises :class:`EngineContractError` naming the engine and field."""
+    who = f"engine {name or engine.name!r}"
+    obs = Observations.empty(scenario.loop.max_attempts).append(
+        jnp.asarray(scenario.prior.mean, jnp.float32), jnp.ones(2), jnp.ones(2, bool), check=False)
+    run = jax.eval_shape if engine.jittable else (lambda f, *a: f(*a))
+
+    def call(method, *args):
+        try:
+            return run(getattr(engine, method), *args)
+        except EngineContractError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a plugin's failure is that plugin's error
+            text = str(e).splitlines()[0] if str(e) else ""
+            raise EngineContractError(f"{who}: {method} raised {type(e).__name__}"
+                                      + (f": {text}" if text else "")) from e
+
+    key = jax.random.key(0)
+    state = call("init", key)
+    check_belief(engine, call("belief", state), "belief", name)
+    if engine.jittable:
+        out = call("update", key, state, obs)
+        if not (isinstance(out, tuple) and len(out) == 2):
+            raise EngineContractError(f"{who}: update: expected (state, EngineInfo), got "
+                                      f"{type(out).__name__}")
+        check_info(engine, out[1], "update", name)
+        check_belief(engine, call("belief", out[0]), "belief after update", name)
 
 
 # --- the shipped engines (imports are lazy so one broken optional engine cannot break the others)

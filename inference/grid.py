@@ -48,12 +48,13 @@ import numpy as np
 
 from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import blank_info
+from probgrasp.inference.steps.weigh import LOG_LIK_FLOOR
 from probgrasp.models.feynman_kac import feynman_kac
 from probgrasp.models.grasp_model import POSE_SITES, GraspModel, latent_sites
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
 
-__all__ = ["GridPosterior", "grid_posterior", "GridEngine"]
+__all__ = ["GridPosterior", "grid_posterior", "best_new_log_lik", "GridEngine"]
 
 COARSE_POINTS = 48  # per axis in the first pass (110k cells)
 RESOLUTION = 3.0  # cells per conditional posterior sd in the final lattice (see the module doc)
@@ -291,6 +292,21 @@ def _summarise(lp, lo, h, dims, passes, limited, capped=False) -> GridPosterior:
     )
 
 
+def best_new_log_lik(model: GraspModel, scenario: Scenario, obs: Observations, t: int,
+                     post: GridPosterior) -> float:
+    """The largest ``logG_t`` (attempt ``t``'s log-likelihood) over the cells of ``post``'s lattice.
+
+    ``log_joint`` of the history holding only attempt ``t``, less that of the empty history (the
+    log prior), with the compiled function of the passes (no other compile).
+    """
+    lo = np.asarray([b[0] for b in post.bounds])
+    h, dims = np.asarray(post.spacing), np.asarray(post.log_weights.shape)
+    with_t = _evaluate(model, scenario, obs.only(t), lo, h, dims)
+    prior = _evaluate(model, scenario, obs.upto(0), lo, h, dims)
+    ll = np.where(np.isfinite(prior), with_t - prior, -np.inf)
+    return float(np.max(np.where(np.isnan(ll), -np.inf, ll)))
+
+
 class GridState(NamedTuple):
     posterior: GridPosterior | None
     particles: dict  # site -> (n,) draws from the grid
@@ -303,14 +319,16 @@ class GridEngine:
     ``belief`` is ``n_samples`` draws from the lattice posterior (one chain, equal weights) with
     the grid's log-evidence.  ``EngineInfo``: ``steps`` = lattice passes, ``converged`` = the
     refinement stopped by its rule (not by the pass cap), ``log_evidence_increment`` the change
-    in the lattice log-evidence; ``extra``: ``n_points``, ``resolution_limited``.
+    in the lattice log-evidence, ``unexplained`` the contract's rule over the cells of the final
+    lattice (:func:`best_new_log_lik` below ``LOG_LIK_FLOOR``); ``extra``: ``n_points``,
+    ``resolution_limited``.
     """
 
     name = "grid"
     jittable = False
     has_evidence = True
     kind = "exact"
-    records = frozenset({"log_evidence_increment", "steps", "converged"})
+    records = frozenset({"log_evidence_increment", "steps", "converged", "unexplained"})
     extra_dims = {"n_points": (), "resolution_limited": ()}
 
     def __init__(self, model: GraspModel, scenario: Scenario, n_samples: int | None = None,
@@ -332,9 +350,12 @@ class GridEngine:
         post = grid_posterior(self.model, self.scenario, obs, **self.grid_kwargs)
         draws = post.sample(rng_key, self.n_samples)
         capped = bool(post.pass_cap_reached)
+        t = int(obs.count) - 1  # the newest attempt; none before the first
+        best = best_new_log_lik(self.model, self.scenario, obs, t, post) if t >= 0 else 0.0
         info = blank_info(
             log_evidence_increment=np.asarray(post.log_evidence - state.log_evidence, np.float32),
             steps=np.asarray(post.passes, np.int32), converged=np.asarray(not capped),
+            unexplained=np.asarray(not best > LOG_LIK_FLOOR),
             extra={"n_points": np.asarray(post.n_points, np.int64),
                    "resolution_limited": np.asarray(post.resolution_limited)},
         )

@@ -29,6 +29,7 @@ import numpy as np
 
 from probgrasp import sim
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
+from probgrasp.inference.contract import check_belief, check_info
 from probgrasp.inference.planner import PlanResult, expected_stability
 from probgrasp.inference.planning import plan_grasp, stop_rule
 from probgrasp.models import POSE_SITES, latent_sites
@@ -134,6 +135,8 @@ def attempt_step(rng_key, carry: _Carry, t, *, engine, model, scenario, true_pos
                                                   true_pose)
     state, info = engine.update(k_upd, carry.state, obs)
     new_belief = engine.belief(state)
+    check_info(engine, info)  # the contract (inference.contract); at trace time when scanned: free
+    check_belief(engine, new_belief)
     rec = assess(model, scenario, new_belief, plan.grasp, true_pose)
     new_parts, new_lw = flat_particles(new_belief)
     done, p_next = stop_rule(k_upd, model, scenario, new_parts, new_lw, rec["p_stable"], plan.grasp)

@@ -22,11 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from probgrasp.inference.belief import belief_summary, flat_particles
-from probgrasp.inference.contract import info_to_json
+from probgrasp.inference.contract import check_belief, check_info, info_to_json
 from probgrasp.inference.planner import expected_stability
 from probgrasp.inference.planning import plan_grasp, stop_rule
 from probgrasp.models import latent_sites
 from probgrasp.models.observations import MeasurementError, Observations, check_measurement
+from probgrasp.models.physics import check_observations, check_reading, stroke
 
 __all__ = [
     "SessionError", "infer_recording", "RecordedRun", "attempt_keys", "session_keys", "built_engine",
@@ -120,6 +121,8 @@ def _assimilate(engine, model, scenario, state, obs: Observations, t: int, k_upd
     state, info = _updater(engine)(k_upd, state, obs.upto(t + 1))
     info = jax.device_get(info)
     belief = engine.belief(state)
+    check_info(engine, info)  # an eager engine's update is first seen here (inference.contract)
+    check_belief(engine, belief)
     if bool(np.any(np.asarray(belief.collapsed))) and not np.all(np.isfinite(np.asarray(belief.log_weights))):
         raise SessionError(f"attempt {t + 1}: the belief has no finite weights after the update")
     rec = belief_record(engine, model, scenario, belief, np.asarray(obs.grasp[t]))
@@ -161,9 +164,14 @@ def infer_recording(recording, engine, model, scenario, *, seed: int, progress=N
     """Run ``engine`` over every attempt of ``recording`` in order (the belief after each).
 
     ``recording``: a :class:`probgrasp.models.Recording` (or an :class:`Observations` buffer).
-    Observed ``stable`` outcomes condition the belief through the model's stability term.
+    Observed ``stable`` outcomes condition the belief through the model's stability term.  A
+    reading the scenario's gripper cannot make is refused first (:mod:`probgrasp.models.physics`).
     ``progress(done, total)`` is called after each attempt.
     """
+    if isinstance(recording, Observations):
+        check_observations(recording, stroke(scenario))
+    else:
+        recording.check_physics(scenario)  # FILE:LINE: column: what (its warnings are the CLI's)
     obs = recording if isinstance(recording, Observations) else recording.observations()
     n = int(obs.count)
     if n < 1:
@@ -202,10 +210,12 @@ def observe_attempt(engine, model, scenario, state, obs: Observations, k_loop, g
     Returns ``(state, obs, info, row)``: the updated state and observations, the update's
     diagnostics and the attempt's record (readings, belief mean/sd, P(S) of the grasp,
     diagnostics; ``planned`` when ``planned_p`` is given).  Raises :class:`MeasurementError`
-    for an impossible reading and :class:`SessionError` for a belief left with no finite weight.
+    for a malformed or impossible reading (:func:`probgrasp.models.physics.check_reading`) and
+    :class:`SessionError` for a belief left with no finite weight.
     """
     t = int(obs.count)
     g, d, tch = check_measurement(grasp, [d1, d2], [touched1, touched2])
+    check_reading(d, tch, stroke(scenario))
     if stable is not None and stable not in (0, 1, True, False):
         raise MeasurementError(f"stable: must be 0 or 1, got {stable!r}")
     obs = obs.append(g, d, tch, check=False)

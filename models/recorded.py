@@ -7,8 +7,8 @@ column     meaning
 ========== ============================================================================
 x, y       gripper position of the grasp in the nominal (world) frame, scenario units
 theta      gripper orientation in **degrees**
-d1, d2     measured contact distances of finger 1 and 2 (>= 0; a missed finger's value is
-           its end of stroke and is not scored)
+d1, d2     measured contact distances of finger 1 and 2: within ``[0, gripper.max_opening]``
+           for a finger that touched; ``0`` (its end of stroke) for one that did not
 touched1,  whether the finger reported a contact: ``0``/``1``/``true``/``false``
 touched2
 stable     optional: the observed outcome of lifting at this grasp, ``0``/``1``, or empty
@@ -19,7 +19,9 @@ Files are CSV (a header row with these names, comma-separated) or JSON (a list o
 with the same keys; ``stable`` may be ``null`` or missing).  :func:`read_observations`
 validates every cell and raises :class:`ObservationFileError` with the message
 ``FILE:LINE: <column>: <what is wrong>`` on the first bad one, so a malformed recording never
-reaches an engine.  :func:`write_observations` writes the CSV form.
+reaches an engine; :meth:`Recording.check_physics` then refuses, the same way, a reading that the
+scenario's gripper cannot make (:mod:`probgrasp.models.physics`).  :func:`write_observations`
+writes the CSV form.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from probgrasp.models.observations import MeasurementError, Observations
+from probgrasp.models.physics import check_reading, radians_warning, stroke
 
 __all__ = [
     "COLUMNS",
@@ -54,7 +57,8 @@ _FALSE = ("0", "false")
 
 
 class ObservationFileError(MeasurementError):
-    """A recording is malformed; the message is ``FILE:LINE: <column>: <what is wrong>``."""
+    """A recording is malformed; the message is ``FILE:LINE: <column>: <what is wrong>``
+    (``FILE: <what>`` when the file cannot be read)."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,19 @@ class Recording:
             if not np.isnan(s):
                 obs = obs.with_outcome(i, float(s))
         return obs
+
+    def check_physics(self, scenario) -> list[str]:
+        """Refuse a reading the scenario's gripper cannot make (:func:`models.physics.check_reading`),
+        as :class:`ObservationFileError` ``FILE:LINE: <column>: <what>``; returns the warnings
+        (``FILE: theta: ...`` when the angles look like radians)."""
+        top = stroke(scenario)
+        for i in range(len(self)):
+            try:
+                check_reading(self.distance[i], self.touched[i], top)
+            except MeasurementError as e:
+                raise ObservationFileError(f"{self.path}:{self.lines[i]}: {e}") from None
+        warning = radians_warning(self.grasp[:, 2], self.path)
+        return [] if warning is None else [warning]
 
     def rows(self) -> list[dict]:
         """One plain dict per attempt (the JSON form; ``stable`` None where not observed)."""
@@ -244,11 +261,11 @@ def read_observations(path) -> Recording:
     try:
         raw = p.read_bytes()
     except FileNotFoundError:
-        raise ObservationFileError(f"{name}:0: file not found") from None
+        raise ObservationFileError(f"{name}: file not found") from None
     except IsADirectoryError:
-        raise ObservationFileError(f"{name}:0: is a directory, not a file") from None
+        raise ObservationFileError(f"{name}: is a directory, not a file") from None
     except OSError as e:
-        raise ObservationFileError(f"{name}:0: cannot read ({e.strerror or e})") from None
+        raise ObservationFileError(f"{name}: cannot read ({e.strerror or e})") from None
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:

@@ -247,17 +247,23 @@ class GraspSession:
             self._commit()
         return out
 
-    def observe(self, d1, d2, *, touched1=True, touched2=True, stable=None, grasp=None) -> dict:
+    def observe(self, d1, d2, *, touched1=True, touched2=True, stable=None, grasp=None,
+                force: bool = False) -> dict:
         """Record the readings of the planned grasp (or of ``grasp``) and update the belief.
 
         ``stable``: the observed outcome of lifting at this grasp (0/1), when the robot tried;
         it conditions the belief through the stability model.  Returns the attempt's record
         (readings, belief mean/sd, P(S) of the grasp, diagnostics).  Saved before it returns.
+        A session that has stopped (:meth:`status`) refuses another attempt unless ``force``.
         """
         t = self.n_attempts
         cap = self.scenario.loop.max_attempts
         if t >= cap:
             raise SessionError(f"session: full: {t} attempts made, the cap loop.max_attempts is {cap}")
+        st = self.status()
+        if st["stop"] and not force:
+            raise SessionError(f"session: stopped: the loop stopped after attempt {t} ({st['reason']}); "
+                               "pass --force (force=True) to record another attempt")
         planned = grasp is None
         if planned:
             if self.pending_plan is None or self.pending_plan.get("attempt") != t + 1:

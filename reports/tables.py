@@ -312,6 +312,8 @@ def headline(s, n_flags, diagnostics):
                  (f"{n} attempt{'s' if n != 1 else ''}", "")]
         badges = [("ok", "believed stable") if s["stable"] else ("bad", "not believed stable"),
                   ("warn", "no ground truth (measurements from outside)")]
+        unexplained = [str(a["attempt"]) for a in s["attempts"] if a.get("unexplained")]
+        badges += [("bad", f"unexplained reading: attempt {', '.join(unexplained)}")] if unexplained else []
     elif s["kind"] == "compare":
         engines = ", ".join(e["name"] for e in diagnostics)
         parts = [("scenario", s["scenario_name"]), ("engine comparison:", engines),

@@ -98,7 +98,9 @@ def engine_names(text: str, option: str = "--engines", *, single: bool = False) 
 
 def check_engines_fit(names, sc, option: str = "--engines") -> dict:
     """Build each engine once so that one that refuses the model (the grid and a model with
-    latent size sites) is a one-line error before any work starts; the engines by name."""
+    latent size sites) or breaks the engine contract (a plugin's) is a one-line error before any
+    work starts; the engines by name."""
+    from probgrasp.inference.contract import EngineContractError
     from probgrasp.inference.engines import make_engine
     from probgrasp.models import get_model
 
@@ -107,6 +109,8 @@ def check_engines_fit(names, sc, option: str = "--engines") -> dict:
     for n in names:
         try:
             engines[n] = make_engine(n, model, sc)
+        except EngineContractError as e:  # "engine 'NAME': field: what"
+            raise CLIError(f"{option}: {e}") from None
         except ValueError as e:
             raise CLIError(f"{option}: {n}: {e}") from None
     return engines
@@ -151,12 +155,14 @@ def add_command(app: typer.Typer, fn, name: str | None = None) -> None:
 
 
 def known_errors():
+    from probgrasp.inference.contract import EngineContractError
     from probgrasp.inference.session import SessionError
     from probgrasp.models import MeasurementError, ScenarioError
     from probgrasp.plugins import PluginError
     from probgrasp.rundir import RunDirError
 
-    return (CLIError, ScenarioError, MeasurementError, RunDirError, PluginError, SessionError)
+    return (CLIError, ScenarioError, MeasurementError, RunDirError, PluginError, SessionError,
+            EngineContractError)
 
 
 def run_app(app: typer.Typer, argv) -> int:

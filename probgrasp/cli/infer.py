@@ -71,6 +71,8 @@ def infer(
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles)
     recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
+    for warning in recording.check_physics(sc):  # an impossible reading: FILE:LINE: column: what
+        typer.echo(f"warning: {warning}", err=True)
     (name,) = engine_names(engine, "--engine", single=True)
     check_destination(out, force=force)
     fitted = check_engines_fit([name], sc, "--engine")

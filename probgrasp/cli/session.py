@@ -129,25 +129,33 @@ def session_observe(
                                "(omit when the robot did not lift)"),
     grasp: str = typer.Option(None, "--grasp", help="x,y,theta the robot executed, when not the planned "
                               "grasp (theta in degrees)"),
+    force: bool = typer.Option(False, "--force", help="record an attempt after the loop has stopped"),
 ):
     """Record the readings of the planned grasp (or of --grasp) and update the belief; prints the
-    attempt as one JSON line."""
+    attempt as one JSON line (unexplained: no pose the engine holds explains the reading; null
+    for an engine that does not record it)."""
     setup_jax()
     d1, d2 = _distance(d1, "--d1"), _distance(d2, "--d2")
     t1, t2 = _flag(touched1, "--touched1"), _flag(touched2, "--touched2")
     s_obs = _flag(stable, "--stable")
     g = _grasp(grasp)
     _existing_session(directory)
+    from probgrasp.models import MeasurementError
     from probgrasp.session import GraspSession, session_lock
 
     with session_lock(directory):
         _load_session_plugins(directory)
         s = GraspSession.load(directory)
-        row = s.observe(d1, d2, touched1=t1, touched2=t2, stable=None if s_obs is None else int(s_obs),
-                        grasp=g)
+        try:
+            row = s.observe(d1, d2, touched1=t1, touched2=t2, stable=None if s_obs is None else int(s_obs),
+                            grasp=g, force=force)
+        except MeasurementError as e:  # an impossible reading: "<field>: <what>"
+            raise CLIError(f"session {directory}: {e}") from None
         status = s.status()
+    unexplained = row["unexplained"] if "unexplained" in s.engine.records else None
     _echo_json({"attempt": row["attempt"], "grasp": row["grasp"], "belief_mean": row["belief_mean"],
-                "belief_sd": row["belief_sd"], "p_stable": row["p_stable"], **status})
+                "belief_sd": row["belief_sd"], "p_stable": row["p_stable"], "unexplained": unexplained,
+                **status})
 
 
 def session_show(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
