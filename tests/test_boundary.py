@@ -119,7 +119,7 @@ def test_infer_warns_when_theta_looks_like_radians(tmp_path, cli, monkeypatch):
 @pytest.fixture
 def session(tmp_path, cli):
     d = tmp_path / "s"
-    res = cli("session", "new", d, "--engine", "pf-bayes", "--particles", 100)
+    res = cli("session", "new", d, "--engine", "pf-bayes")  # test_session's configuration: shared compiles
     assert res.returncode == 0, res.stderr
     return d
 
@@ -156,7 +156,7 @@ def test_grid_flags_an_unexplained_reading(tmp_path, cli):
     """(1.0, 1.0) at (0, 0, 0) is what the prior's poses read; (3.9, 3.9), inside the stroke, sums
     to 7.8 across an object 2 wide: no pose explains it (best log-likelihood below the floor)."""
     d = tmp_path / "g"
-    assert cli("session", "new", d, "--engine", "grid", "--particles", 200).returncode == 0
+    assert cli("session", "new", d, "--engine", "grid").returncode == 0
     lines = []
     for d1, d2 in ((1.0, 1.0), (3.9, 3.9)):
         res = cli("session", "observe", d, "--d1", d1, "--d2", d2, "--grasp", "0,0,0", "--force")
@@ -189,10 +189,9 @@ class Unrecorded:
     has_evidence = False
     kind = "weighted"
     extra_dims: dict = {}
-    n = 16
 
     def __init__(self, model, scenario):
-        self.scenario = scenario
+        self.n = scenario.filter.n_particles  # the belief shape of the shipped filters: shared compiles
 
     def init(self, rng_key):
         x = jax.random.normal(rng_key, (self.n, 3))
@@ -301,3 +300,18 @@ def test_an_eager_engine_is_checked_on_its_first_update(plugins):
     obs = Observations.from_arrays([[0.0, 0.0, 0.0]], [[1.0, 1.0]], [[True, True]])
     with pytest.raises(EngineContractError, match="engine 'eager-dict-info': update: info: expected an"):
         infer_recording(obs, engine, model, SC, seed=0)
+
+
+def test_particles_reach_a_plugin_factory_through_the_scenario(tmp_path, cli, plugins, no_work):
+    """The one documented path (inference/contract.py): ``--particles N`` arrives as
+    ``scenario.filter.n_particles``; the command line passes no overrides."""
+    seen = []
+
+    def probe(model, scenario, **overrides):
+        seen.append((scenario.filter.n_particles, scenario.smc.n_particles, overrides))
+        return ToyEngine(model, scenario)
+
+    register_engine("probe", probe)
+    res = cli("demo", "--engine", "probe", "--particles", 48, "--out", tmp_path / "run")
+    assert "work started" in res.stderr  # built and checked, then stopped at the episode
+    assert seen and all(s == (48, 48, {}) for s in seen), seen
