@@ -136,6 +136,17 @@ def test_session_observe_refuses_an_impossible_reading(session, cli, readings, f
     assert read_session(session)["step"] == 0
 
 
+def test_python_api_refuses_the_same_readings():
+    from probgrasp.session import GraspSession
+
+    s = GraspSession(SC, "pf-bayes")
+    with pytest.raises(MeasurementError, match=r"^d1: 4\.6 is beyond .*\[0, 4\]"):
+        s.observe(4.6, 1.0, grasp=[0.0, 0.0, 0.0])
+    with pytest.raises(MeasurementError, match=r"^d2: 1\.09 with touched2 = 0"):
+        s.observe(1.0, 1.09, touched2=False, grasp=[0.0, 0.0, 0.0])
+    assert s.n_attempts == 0 and int(s.observations.count) == 0
+
+
 def test_observe_after_stop_is_refused_unless_forced(session, cli):
     res = cli("session", "observe", session, "--d1", 1.0, "--d2", 1.0, "--grasp", "0,0,0", "--stable", 1)
     assert res.returncode == 0, res.stderr

@@ -91,6 +91,8 @@ def compare_models_cmd(
     recording = None
     if observations is not None:
         recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
+        for warning in recording.check_physics(sc):  # an impossible reading: FILE:LINE: column: what
+            typer.echo(f"warning: {warning}", err=True)
     check_destination(out, force=force)
     check_writable(out)
     from probgrasp.compare_models import run_compare_models
