@@ -98,8 +98,9 @@ def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
     Unknown names raise ``ValueError`` listing the registered engines.  An exception of the
     factory, or an engine that breaks the contract, raises
     :class:`~probgrasp.inference.contract.EngineContractError` ``engine 'NAME': <field>: <what>``
-    (declared attributes for every engine; the first results, :func:`verify_engine`, for one
-    registered from outside the package -- the shipped ones are checked by the test suite).
+    (the declared attributes of every engine; the first results, :func:`verify_engine`, of one
+    registered from outside the package, once per configuration in a process -- every engine's
+    results are checked again where the loop and the session steps first see them).
     """
     try:
         spec = engine_spec(name)
@@ -108,24 +109,21 @@ def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
     try:
         engine = spec.factory(model, scenario, **overrides)
     except Exception as e:  # noqa: BLE001 - whatever a plugin raises is that plugin's error
-        text = str(e).splitlines()[0] if str(e) else ""
-        raise EngineContractError(f"engine {name!r}: factory raised {type(e).__name__}"
-                                  + (f": {text}" if text else "")) from e
+        raise _raised(f"engine {name!r}: factory", e) from e
     check_declared(engine, name)
-    if spec.source != "builtin":
-        try:
-            key = (spec.factory, model, scenario, tuple(sorted(overrides.items())))
-            hash(key)
-        except TypeError:
-            key = None
-        if key is None or key not in _VERIFIED:
-            verify_engine(engine, scenario, name)
-            if key is not None:
-                _VERIFIED.add(key)
+    key = (spec.factory, model, scenario, repr(sorted(overrides.items())))
+    if spec.source != "builtin" and key not in _VERIFIED:
+        verify_engine(engine, scenario, name)
+        _VERIFIED.add(key)
     return engine
 
 
 _VERIFIED: set = set()  # (factory, model, scenario, overrides) whose engine passed verify_engine
+
+
+def _raised(who: str, e: Exception) -> EngineContractError:
+    text = str(e).splitlines()[0] if str(e) else ""
+    return EngineContractError(f"{who} raised {type(e).__name__}" + (f": {text}" if text else ""))
 
 
 def verify_engine(engine, scenario: Scenario, name: str | None = None) -> None:
@@ -144,9 +142,7 @@ def verify_engine(engine, scenario: Scenario, name: str | None = None) -> None:
         except EngineContractError:
             raise
         except Exception as e:  # noqa: BLE001 - a plugin's failure is that plugin's error
-            text = str(e).splitlines()[0] if str(e) else ""
-            raise EngineContractError(f"{who}: {method} raised {type(e).__name__}"
-                                      + (f": {text}" if text else "")) from e
+            raise _raised(f"{who}: {method}", e) from e
 
     key = jax.random.key(0)
     state = call("init", key)

@@ -248,6 +248,11 @@ class UndeclaredExtra(ToyEngine):
         return state, blank_info(extra={"temper": jnp.zeros((4,))})
 
 
+class RaisingUpdate(ToyEngine):
+    def update(self, rng_key, state, obs):
+        raise RuntimeError("boom\nsecond line")
+
+
 class EagerDictInfo(DictInfo):
     name = "eager-dict-info"
     jittable = False
@@ -265,7 +270,8 @@ def plugins(monkeypatch):
     for name, factory in (("no-records", Unrecorded), ("none-records", NoneRecords),
                           ("wrong-kind", WrongKind), ("unknown-record", UnknownRecord),
                           ("dict-info", DictInfo), ("flat-belief", FlatBelief),
-                          ("undeclared-extra", UndeclaredExtra), ("eager-dict-info", EagerDictInfo),
+                          ("undeclared-extra", UndeclaredExtra), ("raising-update", RaisingUpdate),
+                          ("eager-dict-info", EagerDictInfo),
                           ("broken-factory", _broken_factory), ("toy", ToyEngine)):
         register_engine(name, factory)
 
@@ -289,6 +295,7 @@ def no_work(monkeypatch):
     ("flat-belief", ("engine 'flat-belief': belief: log_weights: expected shape (chain, draw)",)),
     ("undeclared-extra", ("engine 'undeclared-extra': update: info.extra['temper']: not in extra_dims",)),
     ("broken-factory", ("engine 'broken-factory': factory raised ValueError: n_particles: must be",)),
+    ("raising-update", ("engine 'raising-update': update raised RuntimeError: boom",)),
 ])
 def test_demo_refuses_a_contract_violation_before_any_episode(tmp_path, cli, plugins, no_work, name,
                                                                needles):
