@@ -45,6 +45,10 @@ def _print_recorded(summary: dict) -> None:
             "—" if a.get("log_evidence") is None else f"{a['log_evidence']:.2f}",
         )
     Console(width=160).print(t)
+    unexplained = [str(a["attempt"]) for a in summary["attempts"] if a.get("unexplained")]
+    if unexplained:  # the engine's EngineInfo.unexplained: no pose it held explains the reading
+        typer.echo(f"unexplained reading at attempt {', '.join(unexplained)}: no pose the belief held "
+                   "explains it; check the readings and the scenario's gripper, sensor and object")
 
 
 def infer(
