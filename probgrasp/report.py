@@ -69,6 +69,13 @@ def _run(run: RunDir, force_figures: bool) -> tuple[str, str]:
     failures: list = []
     try:
         figures = run_figures(run.path, force=force_figures, failures=failures, beliefs=by_engine)
+        if comparison:  # the closed loop's reliability diagram, from the recorded bins
+            from probgrasp.reports.figures import FigureInfo
+            from probgrasp.reports.reliability import reliability_figure
+
+            made = reliability_figure(comparison, run.figures_dir, force=force_figures)
+            if made is not None:
+                figures.append(FigureInfo("reliability", *made))
     except (ValueError, FileNotFoundError, KeyError) as e:
         raise RunDirError(f"{run.path}: cannot make the figures ({e})") from None
     try:

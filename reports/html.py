@@ -18,6 +18,7 @@ import jinja2
 from probgrasp.inference.contract import COLLAPSE_FRACTION, COLLAPSE_MIN_PARTICLES
 from probgrasp.reports import diagnostics as diag
 from probgrasp.reports.format import LABELS, MISSING, num, vec
+from probgrasp.reports.reliability import RELIABILITY_INTRO, reliability_table
 from probgrasp.reports.tables import (
     CHAIN_DISAGREE,
     HEALTH_CAPTION,
@@ -73,6 +74,9 @@ def _markdown(ctx, figures) -> str:
         if comp["closed"]:
             out += ["Closed loop (each engine drives the grasp loop):", ""]
             out += _md_table(comp["closed"]["flat"], comp["closed"]["rows"]) + [""]
+        if comp.get("reliability"):
+            out += [ctx["reliability_intro"], ""]
+            out += _md_table(comp["reliability"]["flat"], comp["reliability"]["rows"]) + [""]
     out += ["## Figures", ""] + [f"- figure {n} could not be made: {e}" for n, e in ctx["figure_failures"]]
     for f in figures:
         out += [f"![{f.name}](figures/{f.path.name})", "", f"*{f.name}.* {f.caption}", ""]
@@ -173,7 +177,9 @@ def run_report(summary, scenario, beliefs, *, comparison=None, timings=None, fig
         "true_pose_txt": vec(true_pose) if true_pose is not None else "",
         "timings": ", ".join(f"{k} {num(v, 2)}" for k, v in (timings or {}).items()),
         "diagnostics": diagnostics, "n_flags": n_flags, "health_caption": HEALTH_CAPTION,
-        "comparison": comparison_tables(comparison) if comparison else None,
+        "comparison": ({**comparison_tables(comparison), "reliability": reliability_table(comparison)}
+                       if comparison else None),
+        "reliability_intro": RELIABILITY_INTRO,
         "comparison_intro": _COMPARISON_INTRO, "figures": embedded,
         "versions": s.get("versions") or {}, "figure_failures": list(figure_failures),
         "ci_label": f"{int(diag.CI_PROB * 100)}% {diag.CI_KIND.upper()}",

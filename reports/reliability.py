@@ -9,6 +9,7 @@ engine and ``P(S)`` bin) and a reliability diagram (share held against mean ``P(
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
@@ -17,7 +18,18 @@ from probgrasp.reports.figures.style import ENGINE_COLORS
 from probgrasp.reports.format import format_value
 from probgrasp.reports.tables import _table
 
-__all__ = ["reliability_by_engine", "reliability_table", "fig_reliability"]
+__all__ = ["reliability_by_engine", "reliability_table", "fig_reliability", "reliability_figure",
+           "RELIABILITY_INTRO", "RELIABILITY_CAPTION"]
+
+RELIABILITY_INTRO = (
+    "Reliability of the stop decision (closed loop): per engine and bin of stated P(S), the "
+    "episodes whose final grasp had a P(S) in the bin, their mean P(S) (under the final belief) "
+    "and the share of simulated lifts there that held (drawn from the scenario's declared outcome "
+    "model at the true pose, the event P(S) predicts), with 2 binomial se. A calibrated belief "
+    "puts the share within 2 se (+ 0.02) of the mean in every bin of at least 40 episodes.")
+RELIABILITY_CAPTION = ("Share of lifts that held against the stated P(S) of the final grasp, per "
+                       "P(S) bin (error bars: 2 binomial se); on the diagonal a stated probability "
+                       "is the frequency of the event it predicts.")
 
 _FIELDS = ("n", "mean_p", "share", "se")
 
@@ -86,3 +98,17 @@ def fig_reliability(records) -> Figure | None:
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def reliability_figure(records, fig_dir, *, force: bool = False):
+    """``(path, caption)`` of the reliability diagram in ``fig_dir`` (drawn when missing or
+    ``force``), or ``None`` when the records hold no reliability table."""
+    from probgrasp.reports.figures.style import save_figure
+
+    path = Path(fig_dir) / "reliability.png"
+    if force or not path.exists():
+        fig = fig_reliability(records)
+        if fig is None:
+            return None
+        save_figure(fig, path)
+    return path, RELIABILITY_CAPTION

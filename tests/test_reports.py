@@ -245,10 +245,16 @@ def test_fig3_densities_come_from_the_model():
     # oracle: the paper's Gaussian contact noise (scipy), and it integrates to ~1 over +-5 sd
     np.testing.assert_allclose(dens, scipy.stats.norm(0, SC.sensor.noise_sd).pdf(off), rtol=1e-3)
     assert np.trapezoid(dens, off) == pytest.approx(1.0, abs=1e-3)
-    for i, (axis, (o, p)) in enumerate(stability_profiles(SC).items()):
+    # oracles per declared outcome model: the paper's bump, and the tolerance step with its slip
+    soft = SC.replace(**{"stability.outcome": "soft"})
+    for i, (axis, (o, p)) in enumerate(stability_profiles(soft).items()):
         w = SC.stability.widths[i]
         np.testing.assert_allclose(p, np.clip(np.exp(-0.5 * (o / w) ** 2), 1e-6, 1), rtol=1e-3,
                                    atol=1e-6, err_msg=axis)
+    eps = SC.stability.slip
+    for i, (axis, (o, p)) in enumerate(stability_profiles(SC).items()):
+        inside = (o / SC.stability.widths[i]) ** 2 <= 2 * np.log(2)
+        np.testing.assert_allclose(p, np.where(inside, 1 - eps, eps), rtol=1e-5, err_msg=axis)
 
 
 def _belief_trees(run_dir, engine):
@@ -619,6 +625,11 @@ def _comparison_records(rng, engines=("pf-bayes", "smc", "grid"), attempts=(1, 2
                 rec("closed-loop", e, 0, m, v)
             for s in SITES:
                 rec("closed-loop", e, 0, "final_pose_error", rng.random(), s)
+            from probgrasp.inference.studies.reliability import reliability, reliability_records
+
+            p = rng.uniform(0.5, 1.0, 200)
+            recs += reliability_records(reliability(p, rng.random(200) < p), mode="closed-loop",
+                                        engine=e, attempt=0, scenario="paper")
     return recs
 
 
@@ -640,6 +651,13 @@ def comparison_run(built_run, tmp_path_factory):
     _edit_summary(copy, offline)
     build_report(copy)
     return copy, records
+
+
+def test_comparison_report_shows_the_reliability_table_and_diagram(comparison_run):
+    copy, _ = comparison_run
+    md = (copy / "report.md").read_text()
+    assert "Reliability of the stop decision" in md and "share held" in md
+    assert "figures/reliability.png" in md and (copy / "figures" / "reliability.png").is_file()
 
 
 def _rich_cells(table):

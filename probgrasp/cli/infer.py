@@ -45,6 +45,10 @@ def _print_recorded(summary: dict) -> None:
             "—" if a.get("log_evidence") is None else f"{a['log_evidence']:.2f}",
         )
     Console(width=160).print(t)
+    unexplained = [str(a["attempt"]) for a in summary["attempts"] if a.get("unexplained")]
+    if unexplained:  # the engine's EngineInfo.unexplained: no pose it held explains the reading
+        typer.echo(f"unexplained reading at attempt {', '.join(unexplained)}: no pose the belief held "
+                   "explains it; check the readings and the scenario's gripper, sensor and object")
 
 
 def infer(
@@ -71,6 +75,8 @@ def infer(
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles)
     recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
+    for warning in recording.check_physics(sc):  # an impossible reading: FILE:LINE: column: what
+        typer.echo(f"warning: {warning}", err=True)
     (name,) = engine_names(engine, "--engine", single=True)
     check_destination(out, force=force)
     fitted = check_engines_fit([name], sc, "--engine")
