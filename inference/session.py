@@ -83,7 +83,7 @@ def believed_stable_after(model, scenario, belief, k_loop, t: int, last) -> bool
     ``t`` (0-based, its record ``last``) under the belief after it, with the loop's keys; a lift
     outcome observed at that attempt overrides the belief (a failed lift never stops there)."""
     parts, lw = flat_particles(belief)
-    observed = -1 if last.get("stable") is None else int(last["stable"])
+    observed = -1 if last.get("observed_stable") is None else int(last["observed_stable"])
     stop, _ = _stop_rule(attempt_keys(k_loop, t)[1], model, scenario, parts, lw,
                          jnp.asarray(last["p_stable"], jnp.float32), jnp.asarray(last["grasp"], jnp.float32),
                          jnp.asarray(observed, jnp.int32))
@@ -144,7 +144,7 @@ def _attempt_row(obs: Observations, t: int) -> dict:
         "grasp": [as_given(v) for v in o.grasp[t]],
         "distance": [as_given(v) for v in o.distance[t]],
         "touched": [bool(v) for v in o.touched[t]],
-        "stable": int(o.outcome[t]) if bool(o.outcome_mask[t]) else None,
+        "observed_stable": int(o.outcome[t]) if bool(o.outcome_mask[t]) else None,
     }
 
 

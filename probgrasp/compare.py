@@ -142,7 +142,7 @@ def _summary(scenario, model, records, versions) -> dict:
         })
     return build_summary(
         "compare", scenario, engine="comparison", seed=scenario.seed, sites=sites, attempts=attempts,
-        stable=False, versions=versions, true_pose=list(scenario.object.true_pose),
+        believed_stable=False, versions=versions, true_pose=list(scenario.object.true_pose),
         truly_stable=bool(truth[n - 1]) if n else False,
         note="offline comparison: the attempts are the recorded sequence fed to every engine; "
              "the belief columns are the grid reference posterior")

@@ -45,7 +45,7 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions, engin
             }
         )
     return build_summary("demo", scenario, engine=engine_name, seed=seed, sites=sites, attempts=attempts,
-                         stable=bool(ep.believed_stable), versions=versions, engine_kind=engine_kind,
+                         believed_stable=bool(ep.believed_stable), versions=versions, engine_kind=engine_kind,
                          true_pose=list(scenario.object.true_pose),
                          truly_stable=bool(ep.truly_stable), planner=scenario.planner.kind,
                          stop_rule=scenario.stability.stop, final_pose_error=ep.final_pose_error.tolist())

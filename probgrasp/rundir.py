@@ -35,7 +35,8 @@ _RECORD_OF_KIND = {"demo": "summary.json", "compare": "summary.json", "infer": "
 _RECORDS = tuple(dict.fromkeys(_RECORD_OF_KIND.values()))  # where kind() looks, in this order
 _BELIEF_PREFIX, _BELIEF_SUFFIX = "attempt-", ".nc"
 # what a report needs of the records (the full schema: docs/run-directory.schema.json)
-_SUMMARY_KEYS = ("kind", "scenario_name", "engine", "seed", "n_attempts", "stable", "sites", "attempts")
+_SUMMARY_KEYS = ("kind", "scenario_name", "engine", "seed", "n_attempts", "believed_stable", "sites",
+                 "attempts")
 _SIMULATED_KEYS = ("truly_stable",)  # demo, compare: the simulated ground truth
 _ATTEMPT_KEYS = ("attempt", "grasp", "distance", "touched")
 SBC_KEYS = ("engine", "scenario", "model", "sites", "grasps", "replications", "num_draws", "ranks",

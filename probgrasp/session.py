@@ -351,8 +351,8 @@ class GraspSession:
         obs = Observations.empty(cap)
         for a in rec["history"]:
             obs = obs.append(a["grasp"], a["distance"], a["touched"])
-            if a.get("stable") is not None:
-                obs = obs.with_outcome(a["attempt"] - 1, float(a["stable"]))
+            if a.get("observed_stable") is not None:
+                obs = obs.with_outcome(a["attempt"] - 1, float(a["observed_stable"]))
         session._state, session._obs = state, obs
         session.history, session.pending_plan = list(rec["history"]), rec.get("pending_plan")
         session._states = [None] * session.n_attempts + [(state, None)]
@@ -377,7 +377,7 @@ class GraspSession:
         was observed stable, or the attempt cap is reached."""
         if self.history:
             last = self.history[-1]
-            if last.get("stable") == 1:
+            if last.get("observed_stable") == 1:
                 return {"stop": True, "reason": "observed-stable"}
             fired = last.get("believed_stable")
             if fired if fired is not None else self._believed_stable(last):

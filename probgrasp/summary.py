@@ -41,7 +41,7 @@ class AttemptRecord(TypedDict, total=False):
     ess: float | None
     collapsed: bool
     true_outcome: bool  # simulated runs (demo, compare)
-    stable: int | None  # measurements from outside: the observed outcome, when lifted
+    observed_stable: int | None  # measurements from outside: the lift outcome observed, when lifted
     planned: bool
     log_evidence: float | None
     believed_stable: bool
@@ -59,7 +59,7 @@ class Summary(TypedDict):
     sites: list[str]
     n_attempts: int
     max_attempts: int
-    stable: bool
+    believed_stable: bool  # the stop rule fired on the last attempt (never an observation)
     attempts: list[AttemptRecord]
     final_belief: FinalBelief | None
     # demo, compare (simulated ground truth)
@@ -100,7 +100,7 @@ class SummaryError(ValueError):
 
 
 def build_summary(kind: str, scenario, *, engine: str, seed: int, sites, attempts: list[AttemptRecord],
-                  stable: bool, versions: dict | None, engine_kind: str | None = None,
+                  believed_stable: bool, versions: dict | None, engine_kind: str | None = None,
                   **fields) -> Summary:
     """The ``summary.json`` of a run of ``kind`` (one of :data:`SUMMARY_KINDS`).
 
@@ -129,7 +129,7 @@ def build_summary(kind: str, scenario, *, engine: str, seed: int, sites, attempt
         "sites": list(sites),
         "n_attempts": len(attempts),
         "max_attempts": scenario.loop.max_attempts,
-        "stable": bool(stable),
+        "believed_stable": bool(believed_stable),
         "attempts": attempts,
         "final_belief": ({"mean": dict(last["belief_mean"]), "sd": dict(last["belief_sd"])}
                          if last is not None else None),
@@ -142,13 +142,13 @@ def recorded_summary(kind: str, engine, scenario, seed, sites, attempts, *, vers
                      observations_file=None, **session_fields) -> Summary:
     """The ``summary.json`` of measurements from outside (``infer``, ``session``): no ground truth.
 
-    ``stable``: the stop rule's verdict on the last attempt (``believed_stable``, recorded by
+    ``believed_stable``: the stop rule's verdict on the last attempt (recorded by
     :func:`probgrasp.inference.session.infer_recording` and the session for every attempt).
     """
     last = attempts[-1] if attempts else None
-    stable = bool(last is not None and last["believed_stable"])
+    believed = bool(last is not None and last["believed_stable"])
     return build_summary(kind, scenario, engine=engine.name, seed=seed, sites=sites, attempts=attempts,
-                         stable=stable, versions=versions, engine_kind=engine.kind,
+                         believed_stable=believed, versions=versions, engine_kind=engine.kind,
                          has_evidence=bool(engine.has_evidence),
                          threshold=scenario.stability.threshold,
                          observations_file=None if observations_file is None else str(observations_file),

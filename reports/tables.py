@@ -81,9 +81,10 @@ def timeline(summary) -> dict:
     if summary["kind"] in RECORDED_KINDS:
         cols.append(("outcome", "observed S", "the outcome the robot observed when it lifted at this "
                      "grasp (—: it did not lift); an observed outcome conditions the belief",
-                     lambda a: cell(MISSING if a.get("stable") is None else
-                                    ("stable" if a["stable"] else "unstable"),
-                                    None if a.get("stable") is None else ("ok" if a["stable"] else "bad")),
+                     lambda a: cell(MISSING if a.get("observed_stable") is None else
+                                    ("stable" if a["observed_stable"] else "unstable"),
+                                    None if a.get("observed_stable") is None
+                                    else ("ok" if a["observed_stable"] else "bad")),
                      None))
     else:
         cols.append(("outcome", "true outcome", "whether the executed grasp was truly stable "
@@ -307,7 +308,7 @@ def headline(s, n_flags, diagnostics):
         src = "grasp session" if s["kind"] == "session" else "recorded data"
         parts = [("scenario", s["scenario_name"]), ("engine", s["engine"]), (src, ""),
                  (f"{n} attempt{'s' if n != 1 else ''}", "")]
-        badges = [("ok", "believed stable") if s["stable"] else ("bad", "not believed stable"),
+        badges = [("ok", "believed stable") if s["believed_stable"] else ("bad", "not believed stable"),
                   ("warn", "no ground truth (measurements from outside)")]
         unexplained = [str(a["attempt"]) for a in s["attempts"] if a.get("unexplained")]
         badges += [("bad", f"unexplained reading: attempt {', '.join(unexplained)}")] if unexplained else []
@@ -319,7 +320,7 @@ def headline(s, n_flags, diagnostics):
     else:
         parts = [("scenario", s["scenario_name"]), ("engine", s["engine"]), (f"seed {s['seed']}", ""),
                  (f"{n} attempt{'s' if n != 1 else ''}", "")]
-        badges = [("ok", "believed stable") if s["stable"] else ("bad", "not believed stable"),
+        badges = [("ok", "believed stable") if s["believed_stable"] else ("bad", "not believed stable"),
                   ("ok", "truly stable") if s["truly_stable"] else ("bad", "truly unstable")]
     badges.append(("warn", f"{n_flags} diagnostic flag{'s' if n_flags != 1 else ''}") if n_flags
                   else ("ok", "no diagnostic flags"))

@@ -102,7 +102,7 @@ def make_synthetic_run(run_dir, scenario: Scenario | None = None, *, engines=("p
     true = np.asarray(scenario.object.true_pose)
     summary = build_summary(
         "demo", scenario, engine=engine0, seed=seed, sites=sites, attempts=attempts,
-        stable=last["p_stable"] > scenario.stability.threshold, versions=package_versions(),
+        believed_stable=last["p_stable"] > scenario.stability.threshold, versions=package_versions(),
         true_pose=list(scenario.object.true_pose), truly_stable=last["true_outcome"],
         planner=scenario.planner.kind, stop_rule=scenario.stability.stop,
         final_pose_error=[float(last["belief_mean"][s] - v) for s, v in zip(("x0", "y0", "theta0"), true,

@@ -361,7 +361,7 @@ def test_demo_table_labels_p_stable_after_the_update(capsys):
     from probgrasp.cli.demo import _print_attempts
 
     summary = {
-        "scenario_name": "paper", "engine": "pf-paper", "seed": 0, "sites": ["x0"], "stable": True,
+        "scenario_name": "paper", "engine": "pf-paper", "seed": 0, "sites": ["x0"], "believed_stable": True,
         "truly_stable": True, "n_attempts": 1,
         "attempts": [{"attempt": 1, "grasp": [0.0, 0.0, 0.0], "distance": [1.0, 1.0],
                       "touched": [True, True], "belief_mean": {"x0": 0.0}, "belief_sd": {"x0": 0.1},

@@ -55,8 +55,8 @@ def test_demo_subprocess_writes_a_valid_run_directory(demo_run):
         assert set(a["belief_mean"]) == {"x0", "y0", "theta0"}
     assert _finite(summary)
     # the loop stops on the threshold or the cap, nothing else
-    assert summary["stable"] == (summary["attempts"][-1]["p_stable"] > 0.5)
-    assert summary["stable"] or n == summary["max_attempts"]
+    assert summary["believed_stable"] == (summary["attempts"][-1]["p_stable"] > 0.5)
+    assert summary["believed_stable"] or n == summary["max_attempts"]
     beliefs = sorted((out / "beliefs" / "pf-paper").glob("attempt-*.nc"))
     assert len(beliefs) == n + 1
     html = (out / "report.html").read_text()

@@ -46,6 +46,6 @@ def test_infer_ending_on_a_failed_lift_is_not_believed_stable(tmp_path, cli, mon
     assert res.returncode == 0, res.stderr
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     last = summary["attempts"][-1]
-    assert last["believed_stable"] is False and summary["stable"] is False, last
+    assert last["believed_stable"] is False and summary["believed_stable"] is False, last
     headline = (tmp_path / "run" / "report.md").read_text().split("\n## ")[0]
     assert "not believed stable" in headline, headline

@@ -643,7 +643,7 @@ def comparison_run(built_run, tmp_path_factory):
     atomic_write_text(copy / "comparison.json", json.dumps(records))
 
     def offline(s):  # as probgrasp.compare._summary writes it
-        s.update(engine="comparison", kind="compare", stable=False,
+        s.update(engine="comparison", kind="compare", believed_stable=False,
                  note="offline comparison: the attempts are the recorded sequence fed to every engine")
         for a in s["attempts"]:
             a.update(p_stable=None, planned_p_stable=None, ess=None)

@@ -26,7 +26,7 @@ DEMO = dict(true_pose=[0.0, 0.0, 0.0], truly_stable=False, planner="paper", stop
 def _demo(**over):
     fields = {**DEMO, **over}
     return build_summary("demo", SC, engine="pf-paper", seed=3, sites=["x0", "y0", "theta0"],
-                         attempts=[dict(ATTEMPT)], stable=False, versions={"jax": "0"}, **fields)
+                         attempts=[dict(ATTEMPT)], believed_stable=False, versions={"jax": "0"}, **fields)
 
 
 def test_the_builder_writes_what_the_schema_accepts():
@@ -39,12 +39,13 @@ def test_the_builder_writes_what_the_schema_accepts():
 
 def test_the_builder_names_a_missing_or_unexpected_field():
     with pytest.raises(SummaryError, match="demo summary: missing planner"):
-        build_summary("demo", SC, engine="e", seed=0, sites=["x0"], attempts=[], stable=False, versions={},
-                      **{k: v for k, v in DEMO.items() if k != "planner"})
+        build_summary("demo", SC, engine="e", seed=0, sites=["x0"], attempts=[], believed_stable=False,
+                      versions={}, **{k: v for k, v in DEMO.items() if k != "planner"})
     with pytest.raises(SummaryError, match="unexpected note"):
         _demo(note="hi")
     with pytest.raises(SummaryError, match="kind"):
-        build_summary("calibrate", SC, engine="e", seed=0, sites=[], attempts=[], stable=False, versions={})
+        build_summary("calibrate", SC, engine="e", seed=0, sites=[], attempts=[], believed_stable=False,
+                      versions={})
 
 
 @pytest.mark.parametrize("damage", ["no kind", "old final", "recorded field in a demo", "bad attempt"])

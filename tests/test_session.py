@@ -184,7 +184,7 @@ def test_infer_cli_writes_a_run_without_ground_truth(tmp_path, cli, monkeypatch)
                 yield from keys(v)
 
     assert not [k for k in keys(summary) if "true" in k], "a recorded run claims a ground truth"
-    assert summary["attempts"][1]["stable"] == 1
+    assert summary["attempts"][1]["observed_stable"] == 1
     assert set(summary["final_belief"]["mean"]) == {"x0", "y0", "theta0"}
     from probgrasp.reports.io import load_datatree
 

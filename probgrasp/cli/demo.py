@@ -95,6 +95,6 @@ def _print_attempts(summary: dict) -> None:
             "yes" if a["true_outcome"] else "no",
         )
     Console(width=160).print(t)
-    verdict = "stable" if summary["stable"] else "NOT stable within the attempt cap"
+    verdict = "stable" if summary["believed_stable"] else "NOT stable within the attempt cap"
     typer.echo(f"{verdict} after {summary['n_attempts']} attempt(s); truly stable at the true pose: "
                f"{'yes' if summary['truly_stable'] else 'no'}")

@@ -37,7 +37,7 @@ def _print_recorded(summary: dict) -> None:
         t.add_row(
             str(a["attempt"]), ", ".join(f"{v:.2f}" for v in a["grasp"]),
             ", ".join(f"{d:.3f}" if h else "miss" for d, h in zip(a["distance"], a["touched"], strict=True)),
-            "—" if a.get("stable") is None else str(a["stable"]),
+            "—" if a.get("observed_stable") is None else str(a["observed_stable"]),
             ", ".join(f"{a['belief_mean'][s]:.2f}" for s in sites),
             ", ".join(f"{a['belief_sd'][s]:.2f}" for s in sites),
             "—" if a.get("mass_theta0_positive") is None else f"{a['mass_theta0_positive']:.2f}",
