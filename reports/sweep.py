@@ -18,6 +18,9 @@ import json
 import math
 from pathlib import Path
 
+from probgrasp.inference.studies.reliability import miscalibrated_bins
+from probgrasp.reports.format import MISSING
+
 __all__ = ["sweep_report", "study_table", "HEADLINE", "axis_figures"]
 
 # (metric, how it reads); a metric with a site gets one panel per site
@@ -177,10 +180,14 @@ def _median(xs):
 
 def study_table(results: list[dict]) -> str:
     """A Markdown table of several closed-loop study results (one row each;
-    :func:`probgrasp.inference.studies.scale_study.closed_loop_study`): ``closed_loop.md``."""
+    :func:`probgrasp.inference.studies.scale_study.closed_loop_study`): ``closed_loop.md``.
+    "mean stated P(S)" of the final grasps sits beside the share whose simulated lift held
+    (the same event); the bins of stated P(S) where the two disagree are listed
+    (:func:`~probgrasp.inference.studies.reliability.miscalibrated_bins`)."""
     a = max(r["max_attempts"] for r in results)
     head = (["engine", "true pose", "episodes"] + [f"{k}" for k in range(1, a + 1)]
-            + ["never", "2 or 3", "truly stable", "false success", "collapsed", "|err| x, y, theta"])
+            + ["never", "2 or 3", "mean stated P(S)", "truly stable", "false success", "collapsed",
+               "|err| x, y, theta", "miscalibrated P(S) bins"])
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         e = max(r["episodes_run"], 1)
@@ -188,8 +195,13 @@ def study_table(results: list[dict]) -> str:
         err = ", ".join(f"{v:.3g}" for v in r["final_error_abs_mean"])
         rows.append("| " + " | ".join(
             [r["engine"], str(r["true_pose"]), str(r["episodes_run"])] + hist
-            + [f"{r['never_stable'] / e:.1%}", f"{r['share_2_or_3']:.1%}", f"{r['share_truly_stable']:.1%}",
-               f"{r['share_false_success']:.1%}", str(r["collapsed_episodes"]), err]) + " |")
+            + [f"{r['never_stable'] / e:.1%}", f"{r['share_2_or_3']:.1%}",
+               # a study recorded before issue 22 has neither (it scored another event)
+               f"{r['mean_p_stable_final']:.3f}" if "mean_p_stable_final" in r else MISSING,
+               f"{r['share_truly_stable']:.1%}", f"{r['share_false_success']:.1%}",
+               str(r["collapsed_episodes"]), err,
+               (", ".join(miscalibrated_bins(r["reliability"])) or "none") if "reliability" in r
+               else MISSING]) + " |")
     return "\n".join(rows)
 
 
