@@ -45,8 +45,9 @@ from numpyro.infer.util import initialize_model
 
 from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import blank_info
+from probgrasp.inference.steps.weigh import LOG_LIK_FLOOR
 from probgrasp.models.feynman_kac import feynman_kac
-from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites
+from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites, log_likelihood_fn
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
 
@@ -69,7 +70,7 @@ class NUTSEngine:
     jittable = False
     has_evidence = False
     kind = "mcmc"
-    records = frozenset({"acceptance", "steps", "converged"})
+    records = frozenset({"acceptance", "steps", "converged", "unexplained"})
     extra_dims = {
         "divergences": ("chain",), "step_size": ("chain",), "r_hat_max": (), "ess_bulk_min": (),
         "chain_mass_theta0_positive": ("chain",), "diverging": ("chain", "draw"),
@@ -168,7 +169,19 @@ class NUTSEngine:
             draws, extra = self._run(jax.random.split(rng_key, self.chains), obs)
         draws = {s: jnp.asarray(draws[s]) for s in self.sites}
         extra = {k: np.asarray(v) for k, v in extra.items()}
-        return NUTSState(draws, extra), self.diagnostics(draws, extra)
+        info = self.diagnostics(draws, extra)
+        t = int(obs.count) - 1
+        if t >= 0:  # the contract's rule: no draw explains the newest reading
+            ll = np.asarray(self._new_log_lik(draws, obs.only(t)))
+            best = float(np.max(np.where(np.isnan(ll), -np.inf, ll)))
+            info = info._replace(unexplained=np.asarray(not best > LOG_LIK_FLOOR))
+        return NUTSState(draws, extra), info
+
+    @functools.cached_property
+    def _new_log_lik(self):
+        """``(draws site -> (chains, samples), obs) -> log p(T_obs | O)`` per draw, jitted once."""
+        one = log_likelihood_fn(self.model, self.scenario)
+        return jax.jit(jax.vmap(jax.vmap(one, (0, None)), (0, None)))
 
     def diagnostics(self, draws: dict, extra: dict):
         """The update's :class:`EngineInfo`: acceptance, leapfrog steps and a convergence verdict

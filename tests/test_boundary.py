@@ -4,7 +4,7 @@ work, with nothing written.
 * the physics of a reading (``models/physics.py``) for ``infer`` and ``session observe``: a
   distance beyond the gripper's stroke, a distance on a finger that did not touch, an observe
   after the session stopped, angles that look like radians (a warning);
-* the grid flags a reading no pose explains (``EngineInfo.unexplained``), and the session's
+* the grid and NUTS flag a reading no pose explains (``EngineInfo.unexplained``), and the session's
   printed line and the report headline show it;
 * ``make_engine`` enforces the engine contract on a plugin's engine (declared attributes and
   first results) and reports a factory's exception as that engine's error.
@@ -179,6 +179,23 @@ def test_grid_flags_an_unexplained_reading(tmp_path, cli):
     # the report headline names the attempt
     _, badges, md = headline(summary, 0, [])
     assert ("bad", "unexplained reading: attempt 2") in badges and "unexplained reading" in md
+
+
+def test_nuts_flags_an_unexplained_reading():
+    """NUTS's draws are the posterior given the reading: when none of them explains it (the
+    contract's floor), the update says so, as the grid does."""
+    from probgrasp.models import Observations
+
+    sc = SC.replace(**{"nuts.chains": 2, "nuts.warmup": 60, "nuts.samples": 40})
+    model = get_model(sc.model)
+    engine = make_engine("nuts", model, sc)
+    obs = Observations.empty(sc.loop.max_attempts)
+    flags = []
+    for d in ((1.0, 1.0), (3.9, 3.9)):
+        obs = obs.append(jnp.zeros(3), jnp.asarray(d), jnp.ones(2, bool))
+        _, info = engine.update(jax.random.key(len(flags)), engine.init(jax.random.key(0)), obs)
+        flags.append(bool(info.unexplained))
+    assert flags == [False, True] and "unexplained" in engine.records
 
 
 def test_session_line_says_null_when_the_engine_does_not_record_it(session, cli):
