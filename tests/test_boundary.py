@@ -124,6 +124,14 @@ def session(tmp_path, cli):
     return d
 
 
+def test_session_observe_warns_when_the_grasp_theta_looks_like_radians(session, cli):
+    res = cli("session", "observe", session, "--d1", 1.0, "--d2", 1.0, "--grasp", "0,0,3.1")
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.startswith("warning: ") and "--grasp theta" in res.stderr and "degrees" in res.stderr
+    res = cli("session", "observe", session, "--d1", 1.0, "--d2", 1.0, "--grasp", "0,0,-14.3", "--force")
+    assert res.returncode == 0 and "warning" not in res.stderr  # -14.3 is no radian
+
+
 @pytest.mark.parametrize("readings, field, phrase", [
     (("--d1", 4.6, "--d2", 1.0), "d1", "[0, 4]"),
     (("--d1", 1.09, "--d2", 1.0, "--touched1", 0), "d1", "touched1 = 0"),

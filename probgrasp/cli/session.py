@@ -176,6 +176,13 @@ def session_observe(
         except MeasurementError as e:  # an impossible reading: "<field>: <what>"
             raise CLIError(f"session {directory}: {e}") from None
         status = s.status()
+        from probgrasp.models.physics import radians_warning
+
+        # the grasps the robot reported (--grasp) in degrees? every one within [-pi, pi] says not
+        given = [a["grasp"][2] for a in s.history if not a.get("planned")]
+        warning = radians_warning(given, f"session {directory}", "--grasp theta") if given else None
+    if warning:
+        typer.echo(f"warning: {warning}", err=True)
     unexplained = row["unexplained"] if "unexplained" in s.engine.records else None
     _echo_json({"attempt": row["attempt"], "grasp": row["grasp"], "belief_mean": row["belief_mean"],
                 "belief_sd": row["belief_sd"], "p_stable": row["p_stable"], "unexplained": unexplained,
