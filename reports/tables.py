@@ -265,13 +265,15 @@ def comparison_tables(records) -> dict:
     if closed:
         err_sites = _sites_of(closed, "final_pose_error")
         ccols = ([("", "engine"), ("", "episodes"), ("", "mean attempts"), ("share", "believed stable"),
-                  ("share", "truly stable")] + [("final abs. error", site_txt(s)) for s in err_sites]
+                  ("final grasp", "mean stated P(S)"), ("share", "truly stable")]
+                 + [("final abs. error", site_txt(s)) for s in err_sites]
                  + [("wall s", "")])
         crow = []
         for (_, engine, _), v in closed.items():
             err = v.get("final_pose_error") if isinstance(v.get("final_pose_error"), dict) else {}
             crow.append([engine] + [format_value(v.get(k)) for k in (
-                "episodes", "mean_attempts", "share_believed_stable", "share_truly_stable")]
+                "episodes", "mean_attempts", "share_believed_stable", "mean_p_stable_final",
+                "share_truly_stable")]
                         + [format_value(err.get(s)) for s in err_sites] + [format_value(v.get("wall_s"))])
         result["closed"] = _table(ccols, crow, 1)
     return result

@@ -621,7 +621,7 @@ def _comparison_records(rng, engines=("pf-bayes", "smc", "grid"), attempts=(1, 2
                     rec("offline", e, t, f"info_{f}", abs(rng.normal()) * 100)
         if e != "grid":
             for m, v in (("episodes", 2), ("mean_attempts", 2.5), ("share_believed_stable", 1.0),
-                         ("share_truly_stable", 0.5), ("wall_s", 22.2)):
+                         ("mean_p_stable_final", 0.7), ("share_truly_stable", 0.5), ("wall_s", 22.2)):
                 rec("closed-loop", e, 0, m, v)
             for s in SITES:
                 rec("closed-loop", e, 0, "final_pose_error", rng.random(), s)
