@@ -8,7 +8,6 @@ engine and ``P(S)`` bin) and a reliability diagram (share held against mean ``P(
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -69,7 +68,7 @@ def reliability_table(records) -> dict | None:
             rows.append([engine, label, str(n),
                          format_value(b.get("mean_p") if n else None),
                          format_value(b.get("share") if n else None),
-                         format_value(2 * b["se"] if n and not math.isnan(b.get("se", math.nan)) else None),
+                         format_value(2 * b["se"] if n and b.get("se") is not None else None),
                          _verdict(b) if n else "—"])
     return _table(cols, rows, 2)
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from probgrasp.inference.planner import expected_stability, plan_deterministic, plan_relative_motion
-from probgrasp.models import Scenario, get_model
+from probgrasp.models import get_model, load_scenario
 
-SC = Scenario()
+SC = load_scenario("paper")  # its soft score: the oracles below are the paper's eq. 4
 MODEL = get_model("paper")
 N = 1000
 

@@ -1,5 +1,7 @@
 """Reliability of decisions: binning, the calibration verdict, the report's table and diagram."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -22,6 +24,9 @@ def test_bins_match_a_hand_count():
     assert by[(0.5, 0.6)]["se"] == pytest.approx(np.sqrt(0.565 * 0.435 / 2))
     assert sum(b["n"] for b in t["bins"]) == t["overall"]["n"] == 6
     assert len(t["bins"]) == len(RELIABILITY_EDGES) - 1
+    # empty bins (0.6-0.9 here) record their count only: the records are strict JSON
+    json.dumps(reliability_records(t, engine="e"), allow_nan=False)
+    assert by[(0.7, 0.8)] == {"lo": 0.7, "hi": 0.8, "n": 0, "mean_p": None, "share": None, "se": None}
 
 
 def test_calibrated_outcomes_pass_and_an_overconfident_belief_fails():

@@ -170,7 +170,7 @@ def test_headline_counts_one_bullet_per_flag(tree):
     assert diag.diagnose(dts[1][2]).codes() == {"unexplained", "converged", "weight_collapse"}
     assert eng_table["n_flags"] == len(eng_table["flags"]) == 3
     s = {"kind": "infer", "scenario_name": "paper", "engine": "fake", "n_attempts": 1,
-         "believed_stable": False}
+         "believed_stable": False, "attempts": [{"attempt": 1, "unexplained": False}]}
     _, _, md = headline(s, eng_table["n_flags"], [eng_table])
     assert "3 diagnostic flags" in md
     # the recorded fields are shown, those the engine does not record are not

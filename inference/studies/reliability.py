@@ -31,8 +31,8 @@ def final_p_stable(p_stable, n_attempts):
 
 def _bin(p, held):
     n = int(p.size)
-    if n == 0:
-        return {"n": 0, "mean_p": math.nan, "share": math.nan, "se": math.nan}
+    if n == 0:  # None, not NaN: the records and summaries are strict JSON
+        return {"n": 0, "mean_p": None, "share": None, "se": None}
     share = float(np.mean(held))
     mean_p = float(np.mean(p))
     # the binomial se of the share at the stated probability (the null: calibrated)
@@ -73,5 +73,6 @@ def reliability_records(table: dict, **tag) -> list[dict]:
     for b in [{"label": "overall", **table["overall"]}] + [
             {"label": f"{b['lo']:.1f}-{b['hi']:.1f}", **b} for b in table["bins"]]:
         for f in ("n", "mean_p", "share", "se"):
-            out.append({**tag, "metric": f"reliability_{f}", "bin": b["label"], "value": float(b[f])})
+            if b[f] is not None:  # an empty bin records its count only
+                out.append({**tag, "metric": f"reliability_{f}", "bin": b["label"], "value": float(b[f])})
     return out
