@@ -215,12 +215,12 @@ def figure(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     cells = _cells(results)
-    combos = sorted({(r["engine"], r["pose"]) for r in cells})  # one outcome model per figure
+    combos = sorted({(r["outcome"], r["engine"], r["pose"]) for r in cells})  # a panel per outcome model
     fig, axes = plt.subplots(1, len(combos), figsize=(4.2 * len(combos), 3.4), squeeze=False)
     marks = {"paper": "o", "info-gain": "s", "lookahead": "^"}
     colours = {"paper": "C0", "info-gain": "C2", "lookahead": "C3"}
-    for ax, (eng, pose) in zip(axes[0], combos, strict=True):
-        for r in (r for r in cells if (r["engine"], r["pose"]) == (eng, pose)):
+    for ax, (outcome, eng, pose) in zip(axes[0], combos, strict=True):
+        for r in (r for r in cells if (r["outcome"], r["engine"], r["pose"]) == (outcome, eng, pose)):
             th = [r["rows"][f"threshold {t}"] for t in THRESHOLDS]
             ax.errorbar([v["mean_attempts"] for v in th], [v["share_false_success"] for v in th],
                         yerr=[v["se_false_success"] for v in th], marker=marks[r["planner"]],
@@ -233,13 +233,16 @@ def figure(results: dict, path: Path) -> None:
                         yerr=[v["se_false_success"] for v in d], marker=marks[r["planner"]],
                         color=colours[r["planner"]], mfc="none", ls=":", capsize=2, lw=1,
                         label=f"{r['planner']}, decision")
-        ref = [r for r in cells if (r["engine"], r["pose"], r["planner"]) == (eng, pose, "paper")]
+        ref = [r for r in cells if (r["outcome"], r["engine"], r["pose"], r["planner"])
+               == (outcome, eng, pose, "paper")]
         if ref:  # the must-show target: half the paper planner's share at threshold 0.5
             v = ref[0]["rows"]["threshold 0.5"]
             ax.axhline(v["share_false_success"] / 2, color="grey", ls="--", lw=0.8)
             ax.axvline(v["mean_attempts"], color="grey", ls="--", lw=0.8)
-        n = sorted({r["episodes"] for r in cells if (r["engine"], r["pose"]) == (eng, pose)})
-        ax.set_title(f"{eng}, {pose} pose ({'/'.join(map(str, n))} episodes a point)", fontsize=9)
+        n = sorted({r["episodes"] for r in cells
+                    if (r["outcome"], r["engine"], r["pose"]) == (outcome, eng, pose)})
+        ax.set_title(f"{outcome} outcome, {eng}, {pose} pose ({'/'.join(map(str, n))} episodes a point)",
+                     fontsize=9)
         ax.set_xlabel("mean attempts")
         ax.set_ylabel("declared stable but not")
         ax.grid(alpha=0.3)
