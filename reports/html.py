@@ -107,7 +107,8 @@ _TIMELINE_INTRO = (
     f"({LABELS['ess_before_resampling']}: "
     "the Kish ESS of the weights after weighing by this attempt, and the number of distinct "
     "ancestors; after resampling every weight is 1/N), "
-    "and whether the executed grasp was truly stable (simulated ground truth).")
+    "and whether the executed grasp was truly stable: the simulated lift there, drawn from the "
+    "scenario's declared outcome model at the true pose (the event P(S) predicts).")
 _RECORDED_TIMELINE_INTRO = (
     "Each row is one recorded grasp attempt, in the order it was made: the grasp executed (world "
     "frame; x, y in units, θ in deg), the planner's expected P(S) for it where this package "
@@ -119,7 +120,8 @@ _RECORDED_TIMELINE_INTRO = (
 _COMPARISON_TIMELINE_INTRO = (
     "The fixed offline sequence of grasps fed to every engine (world frame; x, y in units, θ in "
     "deg), its finger readings, the dense-grid reference posterior after each attempt, and "
-    "whether the grasp was truly stable (simulated ground truth). No engine planned these "
+    "whether the grasp was truly stable (the simulated lift there, drawn from the declared outcome "
+    "model at the true pose). No engine planned these "
     "grasps, so there is no planned P(S) or stopping test.")
 _COMPARISON_INTRO = (
     "From comparison.json, against the dense-grid reference posterior of the offline sequence: "

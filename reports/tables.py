@@ -87,9 +87,9 @@ def timeline(summary) -> dict:
                                     else ("ok" if a["observed_stable"] else "bad")),
                      None))
     else:
-        cols.append(("outcome", "true outcome", "whether the executed grasp was truly stable "
-                     "(simulated ground truth)",
-                     lambda a: cell("stable" if a.get("true_outcome") else "unstable",
+        cols.append(("outcome", "true outcome", "the simulated lift at the executed grasp, drawn from "
+                     "the scenario's declared outcome model at the true pose",
+                     lambda a: cell("held" if a.get("true_outcome") else "failed",
                                     "ok" if a.get("true_outcome") else "bad"), None))
     keep = [c for c in cols if c[4] is None or any(a.get(c[4]) is not None for a in attempts)]
     return {

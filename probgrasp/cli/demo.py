@@ -67,11 +67,11 @@ def demo(
         timings["report_s"] = time.perf_counter() - t0
         run.write_json(run.timings_file, timings)
         bar.update(task, advance=1)
-    _print_attempts(result["summary"])
+    _print_attempts(result["summary"], sc.stability.outcome)
     typer.echo(f"run directory: {out}  (report: {RunDir(out).report_html})")
 
 
-def _print_attempts(summary: dict) -> None:
+def _print_attempts(summary: dict, outcome: str) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -80,7 +80,7 @@ def _print_attempts(summary: dict) -> None:
     # p_stable is P(S|G_t) of the grasp just made under the belief after attempt t's update
     # (the stop test); planned_p_stable is the planner's value for it, under the belief before
     for col in ("attempt", "grasp (x, y, θ)", "d1, d2", "belief mean", "belief sd", "P(θ0>0)",
-                "planned P(S)", "P(S) after update", "truly stable"):
+                "planned P(S)", "P(S) after update", "simulated lift"):
         t.add_column(col)
     for a in summary["attempts"]:
         t.add_row(
@@ -92,9 +92,10 @@ def _print_attempts(summary: dict) -> None:
             f"{a['mass_theta0_positive']:.2f}",
             f"{a['planned_p_stable']:.3f}" if a.get("planned_p_stable") is not None else "—",
             f"{a['p_stable']:.3f}",
-            "yes" if a["true_outcome"] else "no",
+            "held" if a["true_outcome"] else "failed",
         )
     Console(width=160).print(t)
-    verdict = "stable" if summary["believed_stable"] else "NOT stable within the attempt cap"
-    typer.echo(f"{verdict} after {summary['n_attempts']} attempt(s); truly stable at the true pose: "
-               f"{'yes' if summary['truly_stable'] else 'no'}")
+    verdict = ("believed stable" if summary["believed_stable"]
+               else "NOT believed stable within the attempt cap")
+    typer.echo(f"{verdict} after {summary['n_attempts']} attempt(s); the simulated lift there at the "
+               f"true pose ({outcome} outcome model): {'held' if summary['truly_stable'] else 'failed'}")
