@@ -264,17 +264,19 @@ def check_info(engine, info, where: str = "update", name: str | None = None) -> 
                                       f"extra_dims {dims[key]}")
 
 
-def info_to_json(info, index=None) -> dict:
+def info_to_json(info, index=None, records=None) -> dict:
     """The contract's fields of one update as plain JSON values: NaN ("not recorded") becomes
     ``None``, the flags become bools.  ``index`` picks one update from stacked infos
-    (``Episode.info``)."""
+    (``Episode.info``); ``records`` (the engine's): a field outside it is ``None`` too, flags
+    included, so that no output claims a check the engine did not make."""
     import numpy as np
 
     out = {}
     for f in INFO_FIELDS:
         v = np.asarray(getattr(info, f))
         v = float(v if index is None else v[index])
-        out[f] = None if np.isnan(v) else (bool(v) if f in _FLAG_FIELDS else v)
+        unrecorded = records is not None and f not in records
+        out[f] = None if unrecorded or np.isnan(v) else (bool(v) if f in _FLAG_FIELDS else v)
     return out
 
 

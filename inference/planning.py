@@ -25,8 +25,8 @@ from the belief (systematic), so their cost does not grow with the engine's popu
 candidate x touch x particle term is one batched array expression (no Python loops).
 
 Stop rules (``stability.stop``), :func:`stop_rule` (the one implementation the loop and the
-sessions call; an observed lift outcome overrides either): ``threshold`` is the paper's
-``P(S) > stability.threshold``.
+sessions call; :func:`lift_decision` lets an observed lift outcome override it): ``threshold`` is
+the paper's ``P(S) > stability.threshold``.
 ``decision`` lifts when the expected value of lifting now, ``EV(p) = reward p - cost_fail (1-p)``,
 is positive and at least that of one more attempt, ``EV(p_next) - cost_attempt``, where
 ``p_next = E_T[max_G' P(S|G', O | T)]`` is the expected best stability after one more touch at
@@ -64,6 +64,7 @@ __all__ = [
     "decision_stop",
     "expected_next_stability",
     "stop_rule",
+    "lift_decision",
     "STOP_KEY",
 ]
 
@@ -244,8 +245,7 @@ def decision_stop(scenario, p_stable, p_next):
     return (now > 0) & (now >= again)
 
 
-def stop_rule(update_key, model, scenario, particles: dict, log_weights, p_stable, grasp,
-              observed=None):
+def stop_rule(update_key, model, scenario, particles: dict, log_weights, p_stable, grasp):
     """The stop test after an attempt at ``grasp`` with ``P(S) = p_stable`` under the updated
     belief; returns ``(stop, p_next)``.
 
@@ -253,19 +253,23 @@ def stop_rule(update_key, model, scenario, particles: dict, log_weights, p_stabl
     NaN; ``"decision"``: lifting now is worth more than nothing and than one more attempt, with
     ``p_next`` from :func:`expected_next_stability` under ``fold_in(update_key, STOP_KEY)``
     (``update_key``: the key of the attempt's engine update).  Traceable (the rule is static).
-
-    ``observed``: the lift outcome observed at this grasp (1 held, 0 failed, -1 or ``None`` not
-    lifted).  An observed outcome is a fact and overrides the belief: a lift seen to hold stops,
-    one seen to fail never stops at this grasp (the next plan comes from the belief conditioned on
-    the failure).
+    This is the belief's verdict; an observed lift outcome overrides it (:func:`lift_decision`).
     """
     if scenario.stability.stop == "threshold":
-        stop, p_next = p_stable > scenario.stability.threshold, jnp.full_like(p_stable, jnp.nan)
-    else:
-        p_next = expected_next_stability(jax.random.fold_in(update_key, STOP_KEY), model, scenario,
-                                         particles, log_weights, grasp)
-        stop = decision_stop(scenario, p_stable, p_next)
-    if observed is not None:
-        observed = jnp.asarray(observed)
-        stop = jnp.where(observed >= 0, observed == 1, stop)
-    return stop, p_next
+        return p_stable > scenario.stability.threshold, jnp.full_like(p_stable, jnp.nan)
+    p_next = expected_next_stability(jax.random.fold_in(update_key, STOP_KEY), model, scenario,
+                                     particles, log_weights, grasp)
+    return decision_stop(scenario, p_stable, p_next), p_next
+
+
+def lift_decision(believed_stable: bool, observed_stable) -> tuple[bool, str | None]:
+    """``(stop, reason)`` after an attempt: the belief's verdict (:func:`stop_rule`) unless the
+    lift was observed there, which is a fact and overrides it.
+
+    ``observed_stable``: 1 (the lift held: stop, ``"observed-stable"``), 0 (it failed: never stop
+    at this grasp, ``"observed-failure"``; the next plan comes from the belief conditioned on the
+    failure) or ``None`` (not lifted: stop when ``believed_stable``, ``"believed-stable"``).
+    """
+    if observed_stable is not None:
+        return (True, "observed-stable") if int(observed_stable) == 1 else (False, "observed-failure")
+    return (True, "believed-stable") if believed_stable else (False, None)

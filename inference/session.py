@@ -80,13 +80,12 @@ def _assessor(model, scenario):
 
 def believed_stable_after(model, scenario, belief, k_loop, t: int, last) -> bool:
     """The scenario's stop rule (:func:`probgrasp.inference.planning.stop_rule`) on attempt slot
-    ``t`` (0-based, its record ``last``) under the belief after it, with the loop's keys; a lift
-    outcome observed at that attempt overrides the belief (a failed lift never stops there)."""
+    ``t`` (0-based, its record ``last``) under the belief after it, with the loop's keys: the
+    belief's verdict (an observed lift outcome overrides it:
+    :func:`~probgrasp.inference.planning.lift_decision`)."""
     parts, lw = flat_particles(belief)
-    observed = -1 if last.get("observed_stable") is None else int(last["observed_stable"])
     stop, _ = _stop_rule(attempt_keys(k_loop, t)[1], model, scenario, parts, lw,
-                         jnp.asarray(last["p_stable"], jnp.float32), jnp.asarray(last["grasp"], jnp.float32),
-                         jnp.asarray(observed, jnp.int32))
+                         jnp.asarray(last["p_stable"], jnp.float32), jnp.asarray(last["grasp"], jnp.float32))
     return bool(stop)
 
 
@@ -129,7 +128,7 @@ def _assimilate(engine, model, scenario, state, obs: Observations, t: int, k_upd
     if bool(np.any(np.asarray(belief.collapsed))) and not np.all(np.isfinite(np.asarray(belief.log_weights))):
         raise SessionError(f"attempt {t + 1}: the belief has no finite weights after the update")
     rec = belief_record(engine, model, scenario, belief, np.asarray(obs.grasp[t]))
-    rec.update(info_to_json(info))
+    rec.update(info_to_json(info, records=engine.records))
     rec["collapsed"] = bool(np.any(np.asarray(belief.collapsed)))
     return state, info, belief, rec
 

@@ -38,6 +38,7 @@ __all__ = [
     "SMCSpec",
     "NUTSSpec",
     "builtin_scenarios",
+    "declared_outcome",
     "load_scenario",
 ]
 
@@ -476,6 +477,13 @@ def _check_one(v, check, name):
 
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
+
+
+def declared_outcome(data: dict) -> str:
+    """``stability.outcome`` of a scenario's plain data (a parsed TOML) without building it (no
+    model lookup): the value a file without the field loads."""
+    field_ = next(f for f in dataclasses.fields(StabilitySpec) if f.name == "outcome")
+    return (data.get("stability") or {}).get("outcome", field_.metadata["missing"])
 
 
 def builtin_scenarios() -> dict[str, Path]:

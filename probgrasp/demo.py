@@ -20,9 +20,11 @@ from probgrasp.summary import build_summary
 __all__ = ["run_demo", "episode_summary"]
 
 
-def episode_summary(episode, scenario, engine_name, seed, sites, versions, engine_kind=None) -> dict:
+def episode_summary(episode, scenario, engine_name, seed, sites, versions, engine_kind=None,
+                    records=None) -> dict:
     """The machine-readable ``summary.json`` of one episode (plain Python types only);
-    ``engine_kind``: the engine contract's ``kind`` (no ``ess`` without a sampling ESS)."""
+    ``engine_kind``: the engine contract's ``kind`` (no ``ess`` without a sampling ESS);
+    ``records``: the fields its info records (the others are null)."""
     ep = jax.tree_util.tree_map(np.asarray, episode._replace(beliefs=None, plans=None))
     n = int(ep.n_attempts)
     attempts = []
@@ -40,7 +42,7 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions, engin
                 "p_stable": float(ep.p_stable[t]),
                 "true_outcome": bool(ep.true_outcome[t]),
                 "ess": float(ep.ess[t]),
-                **info_to_json(ep.info, t),
+                **info_to_json(ep.info, t, records),
                 "collapsed": bool(ep.collapsed[t]),
             }
         )
@@ -71,7 +73,8 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     wall = time.perf_counter() - t0
     run = RunDir(stage)
     run.write_text(run.scenario_file, scenario.to_toml())
-    summary = episode_summary(episode, scenario, engine_name, seed, sites, versions, engine.kind)
+    summary = episode_summary(episode, scenario, engine_name, seed, sites, versions, engine.kind,
+                              engine.records)
     run.belief_dir(engine_name).mkdir(parents=True, exist_ok=True)
     if progress:
         progress("saving beliefs")

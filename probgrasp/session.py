@@ -46,6 +46,7 @@ import jax
 import numpy as np
 
 from probgrasp.inference.engines import available_engines
+from probgrasp.inference.planning import lift_decision
 from probgrasp.inference.session import (
     SessionError,
     believed_stable_after,
@@ -56,6 +57,7 @@ from probgrasp.inference.session import (
 )
 from probgrasp.models import get_model, latent_sites
 from probgrasp.models.observations import Observations
+from probgrasp.models.scenario import declared_outcome
 from probgrasp.plugins import write_plugins_json
 from probgrasp.reports.datatree import package_versions, recorded_belief_datatree
 from probgrasp.reports.io import save_datatree
@@ -373,15 +375,16 @@ class GraspSession:
         return len(self.history)
 
     def status(self) -> dict:
-        """``{"stop", "reason"}``: stop once the last grasp is believed stable (Alg. 1 line 14),
-        was observed stable, or the attempt cap is reached."""
+        """``{"stop", "reason"}``: stop once the last grasp is believed stable (Alg. 1 line 14) or
+        was observed stable, never at a grasp observed to fail
+        (:func:`~probgrasp.inference.planning.lift_decision`), or at the attempt cap."""
         if self.history:
             last = self.history[-1]
-            if last.get("observed_stable") == 1:
-                return {"stop": True, "reason": "observed-stable"}
             fired = last.get("believed_stable")
-            if fired if fired is not None else self._believed_stable(last):
-                return {"stop": True, "reason": "believed-stable"}
+            stop, reason = lift_decision(fired if fired is not None else self._believed_stable(last),
+                                         last.get("observed_stable"))
+            if stop:
+                return {"stop": True, "reason": reason}
         if self.n_attempts >= self.scenario.loop.max_attempts:
             return {"stop": True, "reason": "attempt-cap"}
         return {"stop": False, "reason": None}
@@ -414,16 +417,22 @@ class GraspSession:
         ``stable``: the observed outcome of lifting at this grasp (0/1), when the robot tried;
         it conditions the belief through the stability model.  Returns the attempt's record
         (readings, belief mean/sd, P(S) of the grasp, diagnostics).  Saved before it returns.
-        A session that has stopped (:meth:`status`) refuses another attempt unless ``force``.
+        The lift a stop recommends (``believed-stable``) is recorded as the next attempt at the
+        grasp it names, with the readings of the fingers closing there and ``stable``, the
+        outcome; any other attempt after a stop (:meth:`status`) is refused unless ``force``.
         """
         t = self.n_attempts
         cap = self.scenario.loop.max_attempts
         if t >= cap:
             raise SessionError(f"session: full: {t} attempts made, the cap loop.max_attempts is {cap}")
         st = self.status()
-        if st["stop"] and not force:
+        lift = st["reason"] == "believed-stable" and stable is not None and grasp is None
+        if lift:  # the robot lifted where the stop said: its outcome is the fact the loop waits for
+            grasp = self.history[-1]["grasp"]
+        elif st["stop"] and not force:
             raise SessionError(f"session: stopped: the loop stopped after attempt {t} ({st['reason']}); "
-                               "pass --force (force=True) to record another attempt")
+                               "record the lift there with --stable 0/1, or pass --force to record "
+                               "another attempt")
         planned = grasp is None
         if planned:
             if self.pending_plan is None or self.pending_plan.get("attempt") != t + 1:
@@ -594,6 +603,7 @@ def show_session(directory) -> dict:
     status = rec.get("status") or {}
     return {
         "session": str(directory), "scenario": scen.get("name"), "model": scen.get("model"),
+        "outcome": declared_outcome(scen),  # the event P(S) predicts
         "engine": rec["engine"], "seed": rec["seed"], "attempts": history, "n_attempts": len(history),
         "max_attempts": (scen.get("loop") or {}).get("max_attempts"), "pending_plan": rec.get("pending_plan"),
         "belief": _belief_block(history[-1]) if history else _prior_block(RunDir(directory)),

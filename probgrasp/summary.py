@@ -59,7 +59,7 @@ class Summary(TypedDict):
     sites: list[str]
     n_attempts: int
     max_attempts: int
-    believed_stable: bool  # the stop rule fired on the last attempt (never an observation)
+    believed_stable: bool  # the belief's stop-rule verdict on the last attempt (never an observation)
     attempts: list[AttemptRecord]
     final_belief: FinalBelief | None
     # demo, compare (simulated ground truth)

@@ -105,6 +105,8 @@ def scenario_facts(sc, recorded: bool = False):
         ("model", sc.model), ("object", f"{sc.object.shape} {sc.object.length:g} x {sc.object.width:g}"),
         *truth, ("prior sd", vec(sc.prior.sigma_init)),
         ("contact noise sd", num(sc.sensor.noise_sd)), ("touch error", num(sc.sensor.contact_error)),
+        ("outcome model P(S|G,O)", sc.stability.outcome
+         + (f" (slip {num(sc.stability.slip)})" if sc.stability.outcome == "tolerance" else "")),
         ("stability widths", vec(sc.stability.widths)), ("P(S) threshold", num(sc.stability.threshold)),
         ("planner", sc.planner.kind), ("stop rule", sc.stability.stop),
         ("filter particles", sc.filter.n_particles), ("planner particles", sc.planner.n_particles),
@@ -310,8 +312,12 @@ def headline(s, n_flags, diagnostics):
         src = "grasp session" if s["kind"] == "session" else "recorded data"
         parts = [("scenario", s["scenario_name"]), ("engine", s["engine"]), (src, ""),
                  (f"{n} attempt{'s' if n != 1 else ''}", "")]
-        badges = [("ok", "believed stable") if s["believed_stable"] else ("bad", "not believed stable"),
-                  ("warn", "no ground truth (measurements from outside)")]
+        badges = [("ok", "believed stable") if s["believed_stable"] else ("bad", "not believed stable")]
+        observed = s["attempts"][-1].get("observed_stable") if s["attempts"] else None
+        if observed is not None:  # a fact, shown beside the belief's verdict, which it overrides
+            badges.append(("ok", "last lift observed to hold") if observed
+                          else ("bad", "last lift observed to fail"))
+        badges.append(("warn", "no ground truth (measurements from outside)"))
         unexplained = [str(a["attempt"]) for a in s["attempts"] if a.get("unexplained")]
         badges += [("bad", f"unexplained reading: attempt {', '.join(unexplained)}")] if unexplained else []
     elif s["kind"] == "compare":

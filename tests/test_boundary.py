@@ -125,8 +125,11 @@ def session(tmp_path, cli):
 
 
 def test_session_observe_warns_when_the_grasp_theta_looks_like_radians(session, cli):
-    res = cli("session", "observe", session, "--d1", 1.0, "--d2", 1.0, "--grasp", "0,0,3.1")
-    assert res.returncode == 0, res.stderr
+    for theta in ("3.1", "-2.0", "1.0"):  # one or two small angles may be degrees; three say radians
+        res = cli("session", "observe", session, "--d1", 1.0, "--d2", 1.0, "--grasp", f"0,0,{theta}",
+                  "--force")
+        assert res.returncode == 0, res.stderr
+        assert ("warning" in res.stderr) == (theta == "1.0"), (theta, res.stderr)
     assert res.stderr.startswith("warning: ") and "--grasp theta" in res.stderr and "degrees" in res.stderr
     res = cli("session", "observe", session, "--d1", 1.0, "--d2", 1.0, "--grasp", "0,0,-14.3", "--force")
     assert res.returncode == 0 and "warning" not in res.stderr  # -14.3 is no radian

@@ -1,6 +1,7 @@
 """The README's "Python API in five lines" block runs as written, from a folder outside the
 repository that holds decoy ``models/`` and ``inference/`` packages (a user's own project)."""
 
+import json
 import re
 import subprocess
 import sys
@@ -51,14 +52,18 @@ class Robot:  # a simulated robot: the paper's object at its true pose
 
     def close_fingers_at(self, grasp):
         self.t += 1
+        self.grasp = np.asarray(grasp, np.float32)
         s = self.sc.sensor
         d, touched = sim.sense(jax.random.key(self.t), self.sc.shape, self.sc.gripper_model,
                                np.asarray(grasp, np.float32), np.asarray(self.sc.object.true_pose),
                                s.noise_sd, s.contact_error)
         return float(d[0]), float(d[1]), bool(touched[0]), bool(touched[1])
 
-    def lift_at(self, grasp):
-        print("lift", self.t, grasp)
+    def lift(self):  # drawn from the scenario's declared outcome model at the true pose
+        held = bool(sim.lift_outcome(jax.random.key(1000 + self.t), self.sc.stability, self.grasp,
+                                     np.asarray(self.sc.object.true_pose)))
+        print("lift", self.t, held)
+        return held
 
 
 robot = Robot()
@@ -67,8 +72,9 @@ robot = Robot()
 
 @pytest.mark.slow
 def test_readme_session_loop_runs_from_a_user_folder(tmp_path):
-    """The README's robot loop, with a simulated robot, from a user's folder: it stops with a
-    grasp to lift at and leaves a session on disk."""
+    """The README's robot loop, with a simulated robot, from a user's folder: it lifts where the
+    stop says, records each outcome, ends on a lift that held (or the attempt cap), and leaves a
+    session on disk."""
     script = tmp_path / "robot_program.py"
     script.write_text(ROBOT + _session_block())
     proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
@@ -77,4 +83,6 @@ def test_readme_session_loop_runs_from_a_user_folder(tmp_path):
     lift = proc.stdout.strip().splitlines()[-1]
     assert lift.startswith("lift "), proc.stdout
     assert 1 <= int(lift.split()[1]) <= 6
-    assert (tmp_path / "runs" / "s1" / "session.json").is_file()
+    status = json.loads((tmp_path / "runs" / "s1" / "session.json").read_text())["status"]
+    assert status["reason"] in ("observed-stable", "attempt-cap"), status
+    assert (status["reason"] == "observed-stable") == (lift.split()[2] == "True"), (status, lift)

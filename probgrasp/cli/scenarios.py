@@ -16,6 +16,7 @@ def scenarios(plugin: list[str] = plugin_option()):  # noqa: B008
     from probgrasp.models.scenario import builtin_scenarios
 
     for name in builtin_scenarios():
-        typer.echo(f"{name:18s} {load_scenario(name).description}")
+        sc = load_scenario(name)
+        typer.echo(f"{name:18s} [{sc.stability.outcome} outcome] {sc.description}")
     typer.echo("models: " + ", ".join(available_models()))
     typer.echo("engines: " + ", ".join(available_engines()))

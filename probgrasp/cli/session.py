@@ -125,8 +125,9 @@ def session_new(
     from probgrasp.session import GraspSession
 
     s = GraspSession.create(directory, sc, fitted[name], seed=sc.seed, plugins=plugins, force=force)
-    _echo_json({"session": str(directory), "scenario": sc.name, "model": sc.model, "engine": name,
-                "seed": s.seed, "max_attempts": sc.loop.max_attempts})
+    _echo_json({"session": str(directory), "scenario": sc.name, "model": sc.model,
+                "outcome": sc.stability.outcome, "engine": name, "seed": s.seed,
+                "max_attempts": sc.loop.max_attempts})
 
 
 def session_plan(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
@@ -178,9 +179,11 @@ def session_observe(
         status = s.status()
         from probgrasp.models.physics import radians_warning
 
-        # the grasps the robot reported (--grasp) in degrees? every one within [-pi, pi] says not
+        # the grasps the robot reported (--grasp) in degrees? every one of three or more within
+        # [-pi, pi] says not (fewer: a grasp aligned with the object reads a small angle in degrees)
         given = [a["grasp"][2] for a in s.history if not a.get("planned")]
-        warning = radians_warning(given, f"session {directory}", "--grasp theta") if given else None
+        warning = (radians_warning(given, f"session {directory}", "--grasp theta")
+                   if len(given) >= 3 else None)
     if warning:
         typer.echo(f"warning: {warning}", err=True)
     unexplained = row["unexplained"] if "unexplained" in s.engine.records else None
