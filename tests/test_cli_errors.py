@@ -369,7 +369,8 @@ def test_demo_table_labels_p_stable_after_the_update(capsys):
                       "true_outcome": True}],
     }
     capsys.readouterr()
-    _print_attempts(summary)
+    _print_attempts(summary, "soft")
     out = " ".join(capsys.readouterr().out.split())
     assert "P(S) after update" in out and "planned P(S)" in out
+    assert "believed stable after 1 attempt" in out and "(soft outcome model): held" in out
     assert "0.875" in out and "0.125" in out

@@ -142,6 +142,9 @@ class _EagerWrapper:
     def __init__(self, inner):
         self.inner = inner
         self._update = jax.jit(inner.update)
+        # the rest of the contract is the wrapped engine's (checked where the loop meets it)
+        self.kind, self.has_evidence = inner.kind, inner.has_evidence
+        self.records, self.extra_dims = inner.records, inner.extra_dims
 
     def init(self, key):
         return self.inner.init(key)
