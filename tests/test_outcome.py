@@ -71,7 +71,7 @@ ALLOWED = {
     r"\bHALF_MAXIMUM_Q2\b": {"sim/outcome.py"},
     r"stability\.widths|\.widths\b": {"sim/outcome.py", "models/scenario.py", "reports/tables.py",
                                          "reports/figures/likelihoods.py"},  # shown, plot span
-    r"stability\.slip|\.slip\b": {"sim/outcome.py"},
+    r"stability\.slip|\.slip\b": {"sim/outcome.py", "reports/tables.py"},  # shown in the scenario facts
     r"stability\.softness|\.softness\b": {"sim/outcome.py"},
     # the simulated truth of a lift
     r"\bsimulated_lift\(": {"inference/loop.py", "probgrasp/compare.py"},
