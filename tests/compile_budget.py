@@ -20,12 +20,14 @@ import pytest
 from jax_compiles import compile_counter
 
 # Set from measurement: the whole fast suite (`-n 2 -m "not slow"`, --dist loadfile, empty
-# compilation cache, fresh clone, 2026-12-17) asked XLA for 2636 executables once engines of
-# equal settings shared their compiled functions (3161 before); 25% above that leaves room for
-# the scheduling of files onto the two workers (files sharing an executable on one worker
-# compile it once; which files share a worker changes from run to run, and one run was measured)
-# but not for a new family of configurations.
-COMPILE_BUDGET = 3300
+# compilation cache, fresh clone) asked XLA for 2636 executables on 2026-12-17 after engines of
+# equal settings shared their compiled functions (3161 before), and for 3189 later that day,
+# after issues 22, 23 and 28 added ~90 tests (the new boundary, report-consistency, outcome and
+# session checks run small engines of their own).  About 16% above that leaves room for the
+# scheduling of files onto the two workers (files sharing an executable on one worker compile it
+# once; which files share a worker changes from run to run: 3002 and 3026 in two warm-cache runs
+# of the same commit) but not for a new family of configurations.
+COMPILE_BUDGET = 3700
 MAX_WORKERS = 2  # more workers compile more duplicates; the budget was measured at -n 2
 
 _COUNTER = compile_counter()
