@@ -1,4 +1,7 @@
 import os
+from types import SimpleNamespace
+
+import pytest
 
 # NUTS runs chains in parallel on host devices; the count must be set before JAX starts.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -15,3 +18,17 @@ configure()
 
 # the compile counter, its per-test log and the fast suite's compile budget
 pytest_plugins = ["compile_budget", "pytester"]
+
+
+@pytest.fixture
+def cli(capsys):
+    """``cli(*args)``: run ``probgrasp *args`` in-process; ``(returncode, stdout, stderr)``."""
+    from probgrasp.cli import main
+
+    def run(*args):
+        capsys.readouterr()
+        rc = main([str(a) for a in args])
+        out = capsys.readouterr()
+        return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
+
+    return run

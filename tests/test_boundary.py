@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import json
 import math
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
 import pytest
+from cli_checks import one_line_error
 
-from probgrasp.cli import main
 from probgrasp.inference import engines as engine_registry
 from probgrasp.inference.belief import Belief
 from probgrasp.inference.contract import EngineContractError, blank_info
@@ -38,25 +37,6 @@ SC = load_scenario("paper")
 STROKE = SC.gripper.max_opening  # 4.0: a touching finger reads a distance in [0, 4]
 
 
-@pytest.fixture
-def cli(capsys):
-    def run(*args):
-        capsys.readouterr()
-        rc = main([str(a) for a in args])
-        out = capsys.readouterr()
-        return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
-
-    return run
-
-
-def one_line_error(res, *needles):
-    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
-    err = res.stderr.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    assert err.startswith("error: ") and "internal error" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 def _snapshot(directory):

@@ -1,24 +1,11 @@
 """An observed lift outcome is a fact: a failed lift never ends with "stop" at that grasp."""
 
 import json
-from types import SimpleNamespace
 
 import pytest
 
-from probgrasp.cli import main
-
 FAILED_AT = [0.2055, -0.343, 12.216]  # the issue's repro: the lift there failed
 
-
-@pytest.fixture
-def cli(capsys):
-    def run(*args):
-        capsys.readouterr()
-        rc = main([str(a) for a in args])
-        out = capsys.readouterr()
-        return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
-
-    return run
 
 
 @pytest.mark.parametrize("scenario", ["paper", "tolerance"])

@@ -17,12 +17,10 @@ import subprocess
 import sys
 from importlib.metadata import EntryPoint
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax.numpy as jnp
 import pytest
 
-from probgrasp.cli import main
 from probgrasp.inference import engines as engine_registry
 from probgrasp.models import PAPER_MODEL, Scenario, ScenarioError
 from probgrasp.models import registry as model_registry
@@ -379,16 +377,6 @@ def test_broken_entry_point_is_named(tmp_path, monkeypatch, registries):
 
 # --- the report and plugins.json (in-process CLI) --------------------------------------------------
 
-
-@pytest.fixture
-def cli(capsys):
-    def call(*args):
-        capsys.readouterr()
-        rc = main([str(a) for a in args])
-        out = capsys.readouterr()
-        return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
-
-    return call
 
 
 def test_report_names_an_unregistered_model_not_a_corrupt_scenario(tmp_path, cli, registries):

@@ -21,32 +21,13 @@ from types import SimpleNamespace
 from typing import NamedTuple
 
 import pytest
+from cli_checks import one_line_error
 
-from probgrasp.cli import main
 from probgrasp.rundir import RunDir, RunDirError
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture
-def cli(capsys):
-    def run(*args):
-        capsys.readouterr()
-        rc = main([str(a) for a in args])
-        out = capsys.readouterr()
-        return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
-
-    return run
-
-
-def one_line_error(res, *needles):
-    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
-    err = res.stderr.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
-    assert "internal error" not in err and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 @pytest.fixture(scope="module")

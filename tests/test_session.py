@@ -12,15 +12,14 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax
 import numpy as np
 import pytest
+from cli_checks import one_line_error
 from run_schema import assert_valid_summary
 
 from probgrasp import sim
-from probgrasp.cli import main
 from probgrasp.inference.engines import make_engine
 from probgrasp.inference.grid import grid_posterior
 from probgrasp.inference.session import SessionError, infer_recording
@@ -37,25 +36,6 @@ from probgrasp.session import GraspSession, read_session
 HEADER = "x,y,theta,d1,d2,touched1,touched2"
 
 
-@pytest.fixture
-def cli(capsys):
-    def run(*args):
-        capsys.readouterr()
-        rc = main([str(a) for a in args])
-        out = capsys.readouterr()
-        return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
-
-    return run
-
-
-def one_line_error(res, *needles):
-    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
-    err = res.stderr.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    assert err.startswith("error: "), err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 def two_attempts(scenario, tmp_path, stable=None, name="seq.csv"):
