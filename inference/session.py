@@ -31,7 +31,7 @@ from probgrasp.models.physics import check_observations, check_reading, stroke
 
 __all__ = [
     "SessionError", "infer_recording", "RecordedRun", "attempt_keys", "session_keys", "built_engine",
-    "belief_record", "believed_stable_after", "plan_attempt", "observe_attempt",
+    "belief_record", "plan_attempt", "observe_attempt",
 ]
 
 
@@ -78,14 +78,13 @@ def _assessor(model, scenario):
     return jax.jit(assess)
 
 
-def believed_stable_after(model, scenario, belief, k_loop, t: int, last) -> bool:
-    """The scenario's stop rule (:func:`probgrasp.inference.planning.stop_rule`) on attempt slot
-    ``t`` (0-based, its record ``last``) under the belief after it, with the loop's keys: the
-    belief's verdict (an observed lift outcome overrides it:
-    :func:`~probgrasp.inference.planning.lift_decision`)."""
+def _believed_stable(model, scenario, belief, k_upd, p_stable, grasp) -> bool:
+    """The scenario's stop rule (:func:`probgrasp.inference.planning.stop_rule`) on the grasp just
+    made under the belief after it, with the attempt's update key (as the loop): the belief's
+    verdict (an observed lift outcome overrides it: :func:`~probgrasp.inference.planning.lift_decision`)."""
     parts, lw = flat_particles(belief)
-    stop, _ = _stop_rule(attempt_keys(k_loop, t)[1], model, scenario, parts, lw,
-                         jnp.asarray(last["p_stable"], jnp.float32), jnp.asarray(last["grasp"], jnp.float32))
+    stop, _ = _stop_rule(k_upd, model, scenario, parts, lw, jnp.asarray(p_stable, jnp.float32),
+                         jnp.asarray(grasp, jnp.float32))
     return bool(stop)
 
 
@@ -119,7 +118,8 @@ def belief_record(engine, model, scenario, belief, grasp) -> dict:
 
 
 def _assimilate(engine, model, scenario, state, obs: Observations, t: int, k_upd):
-    """Update ``state`` on attempt ``t`` of ``obs``; returns ``(state, info, belief, record)``."""
+    """Update ``state`` on attempt ``t`` of ``obs``; returns ``(state, info, belief, record)``
+    (the record has the stop rule's verdict, ``believed_stable``)."""
     state, info = _updater(engine)(k_upd, state, obs.upto(t + 1))
     info = jax.device_get(info)
     belief = engine.belief(state)
@@ -130,6 +130,7 @@ def _assimilate(engine, model, scenario, state, obs: Observations, t: int, k_upd
     rec = belief_record(engine, model, scenario, belief, np.asarray(obs.grasp[t]))
     rec.update(info_to_json(info, records=engine.records))
     rec["collapsed"] = bool(np.any(np.asarray(belief.collapsed)))
+    rec["believed_stable"] = _believed_stable(model, scenario, belief, k_upd, rec["p_stable"], obs.grasp[t])
     return state, info, belief, rec
 
 
@@ -189,9 +190,7 @@ def infer_recording(recording, engine, model, scenario, *, seed: int, progress=N
         state, info, belief, rec = _assimilate(engine, model, scenario, state, obs, t, k_upd)
         beliefs.append(belief)
         infos.append(info)
-        row = {**_attempt_row(obs, t), "planned": False, "planned_p_stable": None, **rec}
-        row["believed_stable"] = believed_stable_after(model, scenario, belief, k_loop, t, row)
-        attempts.append(row)
+        attempts.append({**_attempt_row(obs, t), "planned": False, "planned_p_stable": None, **rec})
         if progress:
             progress(t + 1, n)
     return RecordedRun(engine, model, scenario, obs, seed, beliefs, infos, attempts)

@@ -121,12 +121,13 @@ def _summary(scenario, model, records, versions) -> dict:
         return None
 
     from probgrasp.inference.loop import simulated_lift
+    from probgrasp.inference.session import attempt_keys, session_keys
 
     # a simulated lift at each recorded grasp, keyed like the loop's (attempt t's update key)
-    k_loop = jax.random.split(jax.random.key(scenario.seed))[1]
+    k_loop = session_keys(scenario.seed)[1]
     pose = np.asarray(scenario.object.true_pose)
-    truth = [bool(simulated_lift(jax.random.split(jax.random.fold_in(k_loop, t))[1], scenario,
-                                 obs.grasp[t], pose)) for t in range(n)]
+    truth = [bool(simulated_lift(attempt_keys(k_loop, t)[1], scenario, obs.grasp[t], pose))
+             for t in range(n)]
     attempts = []
     for t in range(n):
         attempts.append({

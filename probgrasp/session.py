@@ -49,7 +49,6 @@ from probgrasp.inference.engines import available_engines
 from probgrasp.inference.planning import lift_decision
 from probgrasp.inference.session import (
     SessionError,
-    believed_stable_after,
     built_engine,
     observe_attempt,
     plan_attempt,
@@ -380,9 +379,7 @@ class GraspSession:
         (:func:`~probgrasp.inference.planning.lift_decision`), or at the attempt cap."""
         if self.history:
             last = self.history[-1]
-            fired = last.get("believed_stable")
-            stop, reason = lift_decision(fired if fired is not None else self._believed_stable(last),
-                                         last.get("observed_stable"))
+            stop, reason = lift_decision(last["believed_stable"], last.get("observed_stable"))
             if stop:
                 return {"stop": True, "reason": reason}
         if self.n_attempts >= self.scenario.loop.max_attempts:
@@ -445,9 +442,7 @@ class GraspSession:
                                                 touched2=touched2, stable=stable, planned_p=planned_p)
         self._state, self._obs = state, obs
         self._states[t + 1:] = [(state, info)]
-        self.history.append(row)
-        # the stop rule's verdict, once, with the update's key (status() reads it back)
-        row["believed_stable"] = self._believed_stable(row)
+        self.history.append(row)  # with the stop rule's verdict, once (status() reads it back)
         self.pending_plan = None
         if self.directory is not None:
             self._write_step(t + 1)
@@ -456,10 +451,6 @@ class GraspSession:
             _fault("after-commit")
             self.refresh_views()
         return row
-
-    def _believed_stable(self, last) -> bool:
-        return believed_stable_after(self.model, self.scenario, self.belief, self._k_loop,
-                                     self.n_attempts - 1, last)
 
     # -- persistence -----------------------------------------------------------------------
     def save(self, directory=None) -> Path:

@@ -13,6 +13,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
+from probgrasp.inference.studies.reliability import MIN_BIN_COUNT, SLACK, bin_gap
 from probgrasp.reports.figures.style import ENGINE_COLORS
 from probgrasp.reports.format import format_value
 from probgrasp.reports.tables import _table
@@ -25,7 +26,8 @@ RELIABILITY_INTRO = (
     "episodes whose final grasp had a P(S) in the bin, their mean P(S) (under the final belief) "
     "and the share of simulated lifts there that held (drawn from the scenario's declared outcome "
     "model at the true pose, the event P(S) predicts), with 2 binomial se. A calibrated belief "
-    "puts the share within 2 se (+ 0.02) of the mean in every bin of at least 40 episodes.")
+    f"puts the share within 2 se (+ {SLACK:g}) of the mean in every bin of at least "
+    f"{MIN_BIN_COUNT} episodes.")
 RELIABILITY_CAPTION = ("Share of lifts that held against the stated P(S) of the final grasp, per "
                        "P(S) bin (error bars: 2 binomial se); on the diagonal a stated probability "
                        "is the frequency of the event it predicts.")
@@ -47,11 +49,11 @@ def reliability_by_engine(records) -> dict:
     return out
 
 
-def _verdict(b, min_count=40, slack=0.02) -> str:
-    if not b.get("n") or b["n"] < min_count:
+def _verdict(b) -> str:
+    judged, gap, ok = bin_gap(b)  # the studies' rule (inference/studies/reliability.py)
+    if not judged:
         return "too few to judge"
-    gap = abs(b["share"] - b["mean_p"])
-    return "calibrated" if gap <= 2 * b["se"] + slack else f"off by {gap:.3f}"
+    return "calibrated" if ok else f"off by {gap:.3f}"
 
 
 def reliability_table(records) -> dict | None:

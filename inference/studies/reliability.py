@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 __all__ = ["RELIABILITY_EDGES", "reliability", "reliability_records", "miscalibrated_bins",
-           "final_p_stable", "MIN_BIN_COUNT", "SLACK"]
+           "bin_gap", "final_p_stable", "MIN_BIN_COUNT", "SLACK"]
 
 #: P(S) bins: everything below the paper's 0.5 threshold in one, then bins of 0.1
 RELIABILITY_EDGES = (0.0, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
@@ -53,13 +53,22 @@ def reliability(p_stated, held, edges=RELIABILITY_EDGES) -> dict:
     return {"overall": _bin(p, h), "bins": bins}
 
 
+def bin_gap(b: dict, *, min_count: int = MIN_BIN_COUNT, slack: float = SLACK):
+    """``(judged, gap, ok)`` of one bin: judged when it holds at least ``min_count`` episodes;
+    ``gap = |share - mean P(S)|``; ok when the gap is at most ``2 se + slack``."""
+    if not b.get("n") or b["n"] < min_count:
+        return False, None, None
+    gap = abs(b["share"] - b["mean_p"])
+    return True, gap, gap <= 2 * b["se"] + slack
+
+
 def miscalibrated_bins(table: dict, *, min_count: int = MIN_BIN_COUNT, slack: float = SLACK,
                        overall_tol: float = 0.03) -> list[str]:
     """The bins (and ``"overall"``) whose share misses the mean ``P(S)`` by more than ``2 se +
-    slack`` (bins of at least ``min_count`` episodes) or ``overall_tol`` (overall); ``[]`` when
-    calibrated."""
-    bad = [f"{b['lo']:.1f}-{b['hi']:.1f}" for b in table["bins"]
-           if b["n"] >= min_count and abs(b["share"] - b["mean_p"]) > 2 * b["se"] + slack]
+    slack`` (bins of at least ``min_count`` episodes, :func:`bin_gap`) or ``overall_tol``
+    (overall); ``[]`` when calibrated."""
+    verdicts = [(b, bin_gap(b, min_count=min_count, slack=slack)) for b in table["bins"]]
+    bad = [f"{b['lo']:.1f}-{b['hi']:.1f}" for b, (judged, _, ok) in verdicts if judged and not ok]
     o = table["overall"]
     if o["n"] and abs(o["share"] - o["mean_p"]) > overall_tol:
         bad.append("overall")
