@@ -223,15 +223,15 @@ class RunDir:
         return self.path / "steps"
 
     def step_dir(self, t: int) -> Path:
-        """The committed step ``t`` of a grasp session (the state and belief after ``t`` attempts)."""
+        """The committed step ``t`` of a grasp session (the engine state after ``t`` attempts)."""
         return self.steps_dir / str(int(t))
 
     @staticmethod
-    def step_files(step_dir) -> tuple[Path, Path, Path]:
-        """``(state.npz, state.json, belief.nc)`` inside a step directory, committed or staged:
-        the engine state's arrays, their description, the belief as a DataTree."""
+    def step_files(step_dir) -> tuple[Path, Path]:
+        """``(state.npz, state.json)`` inside a step directory, committed or staged: the arrays
+        of the engine state (and of the update's info), their description."""
         step_dir = Path(step_dir)
-        return step_dir / "state.npz", step_dir / "state.json", step_dir / "belief.nc"
+        return step_dir / "state.npz", step_dir / "state.json"
 
     @staticmethod
     def old_state_file(step_dir) -> Path:

@@ -10,19 +10,23 @@ A session directory::
     session.json          the committed state: scenario, engine, seed, observations, plan, history
     scenario.toml         the scenario (also what ``probgrasp report`` reads)
     plugins.json          the plugins loaded when it was created (see below)
-    steps/<t>/state.npz   the engine state after t attempts: its array leaves (``np.savez``)
-    steps/<t>/state.json  what state.npz holds: format, engine, leaf shapes and dtypes, the tree
-    steps/<t>/belief.nc   the belief after t attempts as an ArviZ DataTree
+    steps/<t>/state.npz   the engine state after t attempts and the info of the update that made
+                          it: their array leaves (``np.savez``)
+    steps/<t>/state.json  what state.npz holds: format, engine, leaf shapes and dtypes, the trees
     beliefs/<engine>/attempt-<t>.nc, summary.json
-                          the run-directory view of the committed steps (for ``probgrasp report``)
+                          derived: the run-directory view of the committed steps (for ``probgrasp
+                          report``), the belief after t attempts as an ArviZ DataTree
 
-A step writes ``steps/<t>/`` whole (staged in ``steps/.<t>.partial-<pid>``, then renamed) and
-only then replaces ``session.json`` (an atomic rename): that rename is the commit, so a process
+The commit is cheap and durable: a step writes ``steps/<t>/`` whole (staged in
+``steps/.<t>.partial-<pid>``, every file and the directory fsynced, then renamed) and only then
+replaces ``session.json`` (an atomic rename, fsynced): that rename is the commit, so a process
 killed at any moment leaves the session at the previous step or the next one.  The views are
-rebuilt from ``session.json`` after every commit and before every read.  Every command that
-changes a session holds an exclusive ``flock`` on ``.lock`` for its whole run
-(:meth:`probgrasp.rundir.RunDir.lock`, taken before JAX is imported); a second one fails at
-once, and the holder removes the staged steps a killed one left.
+derived data, never on a step's path: :meth:`GraspSession.refresh_views` rebuilds the missing
+ones from the committed steps (``probgrasp report`` calls it; ``session show`` reads
+``session.json`` alone).  Every command that changes a session holds an exclusive ``flock`` on
+``.lock`` for its whole run (:meth:`probgrasp.rundir.RunDir.lock`, taken before JAX is imported;
+``probgrasp serve`` takes it for each step); a second one fails at once, and the holder removes
+the staged steps a killed one left.
 
 Safe to open: the state files are data only (arrays read with ``allow_pickle=False`` and JSON;
 the tree is rebuilt from the engine's own ``init`` structure and the NamedTuple types of the
@@ -45,6 +49,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from probgrasp.inference.contract import EngineInfo
 from probgrasp.inference.engines import available_engines
 from probgrasp.inference.planning import lift_decision
 from probgrasp.inference.session import (
@@ -64,7 +69,7 @@ from probgrasp.rundir import RunDir, RunDirBusy, RunDirError
 from probgrasp.summary import recorded_summary
 
 __all__ = ["SessionBusy", "GraspSession", "read_session", "show_session", "session_lock", "save_state",
-           "load_state",
+           "load_state", "load_info", "plan_line", "observe_line", "PLAN_KEYS",
            "FORMAT", "STATE_FORMAT", "CONVERT_HINT"]
 FORMAT = 2  # session.json; 1: the pickled states (steps/<t>/state.pkl), refused
 STATE_FORMAT = 1  # steps/<t>/state.json
@@ -189,29 +194,28 @@ def _build(desc, leaves, types, where: str):
     raise SessionError(f"{where}: unknown node {t!r}")
 
 
-def save_state(state, npz_path: Path, json_path: Path, engine_name: str) -> None:
-    """Write the engine ``state`` as data: its leaves in ``npz_path`` (``np.savez``), the tree and
-    the leaves' shapes and dtypes in ``json_path``; both fsynced (the caller renames the step)."""
+def save_state(state, npz_path: Path, json_path: Path, engine_name: str, info=None) -> None:
+    """Write the engine ``state`` (and the ``info`` of the update that made it, when given) as
+    data: the leaves in ``npz_path`` (``np.savez``), the trees and the leaves' shapes and dtypes in
+    ``json_path``; both fsynced (the caller renames the step)."""
     leaves: list = []
     tree = _describe(jax.device_get(state), leaves)
+    info_tree = None if info is None else _describe(jax.device_get(info), leaves)
     with open(npz_path, "wb") as f:
         np.savez(f, **{f"leaf_{i}": a for i, a in enumerate(leaves)})
         f.flush()
         os.fsync(f.fileno())
     doc = {"format": STATE_FORMAT, "kind": "probgrasp-engine-state", "engine": engine_name,
            "n_leaves": len(leaves), "shapes": [list(a.shape) for a in leaves],
-           "dtypes": [a.dtype.str for a in leaves], "tree": tree}
+           "dtypes": [a.dtype.str for a in leaves], "tree": tree, "info": info_tree}
     with open(json_path, "w") as f:
         json.dump(doc, f, allow_nan=False)
         f.flush()
         os.fsync(f.fileno())
 
 
-def load_state(engine, key, npz_path: Path, json_path: Path):
-    """The state :func:`save_state` wrote, rebuilt for ``engine`` (data only: no pickle, no type
-    named by the file); :class:`SessionError` naming the file when it is not what it should be.
-    Leaves where the tree is that of ``jax.eval_shape(engine.init, key)`` must match its shapes
-    and dtypes."""
+def _read_state_files(engine, npz_path: Path, json_path: Path):
+    """``(doc, leaves)`` of a state :func:`save_state` wrote, checked against each other."""
     try:
         doc = json.loads(Path(json_path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -241,6 +245,15 @@ def load_state(engine, key, npz_path: Path, json_path: Path):
         if list(a.shape) != doc["shapes"][i] or a.dtype.str != doc["dtypes"][i]:
             raise SessionError(f"{npz_path}: leaf {i} is {a.dtype.str}{list(a.shape)}, "
                                f"{json_path.name} says {doc['dtypes'][i]}{doc['shapes'][i]}")
+    return doc, leaves
+
+
+def load_state(engine, key, npz_path: Path, json_path: Path):
+    """The state :func:`save_state` wrote, rebuilt for ``engine`` (data only: no pickle, no type
+    named by the file); :class:`SessionError` naming the file when it is not what it should be.
+    Leaves where the tree is that of ``jax.eval_shape(engine.init, key)`` must match its shapes
+    and dtypes."""
+    doc, leaves = _read_state_files(engine, npz_path, json_path)
     template = jax.eval_shape(engine.init, key)
     try:
         state = _build(doc["tree"], leaves, _namedtuples(engine, template), str(json_path))
@@ -255,6 +268,22 @@ def load_state(engine, key, npz_path: Path, json_path: Path):
                 raise SessionError(f"{npz_path}: leaf {i} is {a.dtype}{list(a.shape)}; engine "
                                    f"{engine.name} expects {b.dtype}{list(b.shape)}")
     return state
+
+
+def load_info(engine, npz_path: Path, json_path: Path):
+    """The :class:`~probgrasp.inference.contract.EngineInfo` of the update that made the state
+    :func:`save_state` wrote (None for the prior, or a state saved without one); data only."""
+    doc, leaves = _read_state_files(engine, npz_path, json_path)
+    if doc.get("info") is None:
+        return None
+    types = {**_namedtuples(engine, None), EngineInfo.__qualname__: EngineInfo}
+    try:
+        info = _build(doc["info"], leaves, types, str(json_path))
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise SessionError(f"{json_path}: info: malformed ({type(e).__name__}: {e})") from None
+    if not isinstance(info, EngineInfo):
+        raise SessionError(f"{json_path}: info: not an EngineInfo")
+    return info
 
 
 class GraspSession:
@@ -317,6 +346,7 @@ class GraspSession:
             s.directory = stage
             s._write_step(0)
             s._commit()
+            s.refresh_views()  # the prior's view: what `session show` reads before any attempt
             s.directory = directory
             if directory.exists():
                 shutil.rmtree(directory)
@@ -324,7 +354,6 @@ class GraspSession:
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
             raise
-        s.refresh_views()
         return s
 
     @classmethod
@@ -344,10 +373,11 @@ class GraspSession:
             raise SessionError(f"session {directory}: engine {rec['engine']!r} is not registered (a "
                                "plugin's whose plugins.json record is gone?)")
         step = run.inside(run.step_dir(rec["step"]))
-        npz, desc, _ = (run.inside(p) for p in run.step_files(step))
+        npz, desc = (run.inside(p) for p in run.step_files(step))
         session = cls(scenario, rec["engine"], seed=rec["seed"], directory=directory,
                       plugins=rec.get("plugins") or [], _restore=(None, None, [], None))
         state = load_state(session.engine, session._k_init, npz, desc)
+        info = load_info(session.engine, npz, desc)
         cap = scenario.loop.max_attempts
         obs = Observations.empty(cap)
         for a in rec["history"]:
@@ -356,7 +386,7 @@ class GraspSession:
                 obs = obs.with_outcome(a["attempt"] - 1, float(a["observed_stable"]))
         session._state, session._obs = state, obs
         session.history, session.pending_plan = list(rec["history"]), rec.get("pending_plan")
-        session._states = [None] * session.n_attempts + [(state, None)]
+        session._states = [None] * session.n_attempts + [(state, info)]
         return session
 
     # -- state -----------------------------------------------------------------------------
@@ -372,6 +402,13 @@ class GraspSession:
     @property
     def n_attempts(self) -> int:
         return len(self.history)
+
+    def header(self) -> dict:
+        """What the session is (the line ``probgrasp session new`` prints)."""
+        return {"session": None if self.directory is None else str(self.directory),
+                "scenario": self.scenario.name, "model": self.scenario.model,
+                "outcome": self.scenario.stability.outcome, "engine": self.engine_name, "seed": self.seed,
+                "max_attempts": self.scenario.loop.max_attempts}
 
     def status(self) -> dict:
         """``{"stop", "reason"}``: stop once the last grasp is believed stable (Alg. 1 line 14) or
@@ -444,12 +481,11 @@ class GraspSession:
         self._states[t + 1:] = [(state, info)]
         self.history.append(row)  # with the stop rule's verdict, once (status() reads it back)
         self.pending_plan = None
-        if self.directory is not None:
+        if self.directory is not None:  # the cheap commit; the views wait for refresh_views
             self._write_step(t + 1)
             _fault("before-commit")
             self._commit()
             _fault("after-commit")
-            self.refresh_views()
         return row
 
     # -- persistence -----------------------------------------------------------------------
@@ -485,7 +521,8 @@ class GraspSession:
         return self.save()
 
     def _write_step(self, t: int) -> None:
-        """Write ``steps/<t>/`` (state and belief after ``t`` attempts) whole: staged, then renamed."""
+        """Write ``steps/<t>/`` (the engine state after ``t`` attempts and the info of the update
+        that made it) whole: staged, fsynced, then renamed."""
         state, info = self._states[t]
         run = RunDir(self.directory)
         run.steps_dir.mkdir(exist_ok=True)
@@ -493,11 +530,8 @@ class GraspSession:
         stage = final.parent / f".{final.name}.partial-{os.getpid()}"
         shutil.rmtree(stage, ignore_errors=True)
         stage.mkdir()
-        npz_file, desc_file, belief_file = RunDir.step_files(stage)
-        save_state(state, npz_file, desc_file, self.engine_name)
-        save_datatree(recorded_belief_datatree(self.engine, self.model, self.scenario, self._obs, t,
-                                               self.seed, self.engine.belief(state), info),
-                      belief_file)
+        save_state(state, *RunDir.step_files(stage), self.engine_name, info)
+        _fsync_dir(stage)
         if final.exists():  # left by a step killed before its commit: never committed
             shutil.rmtree(final)
         os.replace(stage, final)
@@ -528,27 +562,49 @@ class GraspSession:
                                 pending_plan=self.pending_plan)
 
     def refresh_views(self) -> None:
-        """Rebuild ``summary.json`` and ``beliefs/<engine>/attempt-<t>.nc`` from the committed steps."""
+        """Build the derived data of the committed steps: ``beliefs/<engine>/attempt-<t>.nc`` (the
+        belief after ``t`` attempts as a DataTree, rebuilt from ``steps/<t>/``) where missing, and
+        ``summary.json``.  A step is never changed once committed, so a view once written stays
+        true; ``probgrasp report`` calls this before reading them."""
         if self.directory is None:
             return
         run = RunDir(self.directory)
         run.belief_dir(self.engine_name).mkdir(parents=True, exist_ok=True)
         for t in range(self.n_attempts + 1):
-            src, dst = RunDir.step_files(run.step_dir(t))[2], run.belief_file(self.engine_name, t)
-            if dst.exists() and os.path.samefile(src, dst):
+            dst = run.belief_file(self.engine_name, t)
+            if dst.exists():
                 continue
-            tmp = dst.parent / f".{dst.name}.tmp-{os.getpid()}"
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            try:
-                os.link(src, tmp)
-            except OSError:
-                shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)
+            if self._states[t] is not None:
+                state, info = self._states[t]
+            else:
+                npz, desc = (run.inside(p) for p in RunDir.step_files(run.step_dir(t)))
+                state = load_state(self.engine, self._k_init, npz, desc)
+                info = load_info(self.engine, npz, desc)
+            tree = recorded_belief_datatree(self.engine, self.model, self.scenario, self._obs, t, self.seed,
+                                            self.engine.belief(state), info)
+            save_datatree(tree, dst)  # atomic: a view is whole or absent
         for _, t, old in run.belief_files(self.engine_name):  # beliefs of steps never committed
             if t > self.n_attempts:
                 old.unlink()
         run.write_record("session", self.summary())
+
+
+PLAN_KEYS = ("attempt", "grasp", "p_stable", "stop", "reason")
+
+
+def plan_line(plan: dict) -> dict:
+    """The part of :meth:`GraspSession.plan` a robot program is given (``session plan``, serve)."""
+    return {k: plan[k] for k in PLAN_KEYS}
+
+
+def observe_line(session: GraspSession, row: dict) -> dict:
+    """The part of an attempt's record (:meth:`GraspSession.observe`) a robot program is given,
+    with the session's status (``session observe``, serve); ``unexplained`` is None for an engine
+    that does not record it."""
+    unexplained = row["unexplained"] if "unexplained" in session.engine.records else None
+    return {"attempt": row["attempt"], "grasp": row["grasp"], "belief_mean": row["belief_mean"],
+            "belief_sd": row["belief_sd"], "p_stable": row["p_stable"], "unexplained": unexplained,
+            **session.status()}
 
 
 def _belief_block(row: dict) -> dict:
@@ -556,11 +612,12 @@ def _belief_block(row: dict) -> dict:
             "mass_theta0_positive": row["mass_theta0_positive"], "log_evidence": row["log_evidence"]}
 
 
-def _prior_block(run: RunDir) -> dict:
-    """The prior's weighted moments from ``steps/0/belief.nc`` (numpy on the saved particles)."""
+def _prior_block(run: RunDir, engine: str) -> dict:
+    """The prior's weighted moments from its view, ``beliefs/<engine>/attempt-0.nc`` (written
+    when the session was created; numpy on the saved particles)."""
     from probgrasp.reports.io import load_datatree
 
-    path = run.inside(RunDir.step_files(run.step_dir(0))[2])
+    path = run.belief_file(engine, 0)
     try:
         dt = load_datatree(path)
         ps = dt["particles"].to_dataset()
@@ -597,7 +654,7 @@ def show_session(directory) -> dict:
         "outcome": declared_outcome(scen),  # the event P(S) predicts
         "engine": rec["engine"], "seed": rec["seed"], "attempts": history, "n_attempts": len(history),
         "max_attempts": (scen.get("loop") or {}).get("max_attempts"), "pending_plan": rec.get("pending_plan"),
-        "belief": _belief_block(history[-1]) if history else _prior_block(RunDir(directory)),
+        "belief": _belief_block(history[-1]) if history else _prior_block(RunDir(directory), rec["engine"]),
         "stop": status.get("stop"), "reason": status.get("reason"),
     }
 

@@ -87,7 +87,7 @@ def test_crafted_session_runs_none_of_its_files(session, tmp_path, cli, command)
 
 
 def test_state_files_that_are_not_a_state_are_one_line(session, tmp_path, cli):
-    npz, desc, _ = RunDir.step_files(session / "steps" / "1")
+    npz, desc = RunDir.step_files(session / "steps" / "1")
     marker = tmp_path / "marker"
     good = npz.read_bytes()
     _pickle_bomb(npz, marker)  # a pickle where the arrays should be: np.load refuses it

@@ -9,6 +9,7 @@ driving a session in separate processes.
 import fcntl
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+import xarray as xr
 from cli_checks import one_line_error
 from run_schema import assert_valid_summary
 
@@ -31,6 +33,7 @@ from probgrasp.models import (
     read_observations,
     write_observations,
 )
+from probgrasp.reports.io import load_datatree
 from probgrasp.session import GraspSession, read_session
 
 HEADER = "x,y,theta,d1,d2,touched1,touched2"
@@ -202,8 +205,17 @@ def test_session_in_python_rebuilds_bit_for_bit(tmp_path):
     for a, b in zip(jax.tree.leaves(s._state), jax.tree.leaves(again._state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert again.plan() == s.plan()  # the same next plan from disk
+    # the views are derived data, off the step's path: built when asked, from memory or from disk
+    view = tmp_path / "s" / "beliefs" / "pf-bayes" / "attempt-1.nc"
+    assert not view.exists()
+    shutil.copytree(tmp_path / "s", tmp_path / "copy")
+    s.refresh_views()
     summary = assert_valid_summary(tmp_path / "s", "session")  # the run-directory view
     assert summary["n_attempts"] == 1 and summary["attempts"][0]["planned"]
+    GraspSession.load(tmp_path / "copy").refresh_views()  # rebuilt from steps/1 alone
+    made, rebuilt = load_datatree(view), load_datatree(tmp_path / "copy" / view.relative_to(tmp_path / "s"))
+    for group in ("posterior", "sample_stats", "observed_data"):
+        xr.testing.assert_identical(made[group].to_dataset(), rebuilt[group].to_dataset())
     with pytest.raises(SessionError, match="no planned grasp"):
         GraspSession(sc, "pf-bayes").observe(1.0, 1.0)
     # an in-memory session saved later holds every step

@@ -33,6 +33,7 @@ from probgrasp.cli import (
     infer,
     report,
     scenarios,
+    serve,
     session,
     sweep,
 )
@@ -54,7 +55,7 @@ def _root():
 for _fn, _name in ((demo.demo, None), (compare.compare, None), (calibrate.calibrate, None),
                    (report.report, None), (scenarios.scenarios, None),
                    (compare_models.compare_models_cmd, "compare-models"), (infer.infer, None),
-                   (sweep.sweep, None)):
+                   (sweep.sweep, None), (serve.serve, None)):
     add_command(app, _fn, _name)
 app.add_typer(session.app, name="session", short_help=" ".join(session.app.info.help.split()))
 

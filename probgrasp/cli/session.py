@@ -125,9 +125,7 @@ def session_new(
     from probgrasp.session import GraspSession
 
     s = GraspSession.create(directory, sc, fitted[name], seed=sc.seed, plugins=plugins, force=force)
-    _echo_json({"session": str(directory), "scenario": sc.name, "model": sc.model,
-                "outcome": sc.stability.outcome, "engine": name, "seed": s.seed,
-                "max_attempts": sc.loop.max_attempts})
+    _echo_json(s.header())
 
 
 def session_plan(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
@@ -137,11 +135,11 @@ def session_plan(directory: Path = typer.Argument(help="a session directory", me
     with _locked(directory):
         setup_jax()
         _existing_session(directory)
-        from probgrasp.session import GraspSession
+        from probgrasp.session import GraspSession, plan_line
 
         _load_session_plugins(directory)
-        plan = GraspSession.load(directory).plan()
-    _echo_json({k: plan[k] for k in ("attempt", "grasp", "p_stable", "stop", "reason")})
+        plan = plan_line(GraspSession.load(directory).plan())
+    _echo_json(plan)
 
 
 def session_observe(
@@ -167,7 +165,7 @@ def session_observe(
         g = _grasp(grasp)
         _existing_session(directory)
         from probgrasp.models import MeasurementError
-        from probgrasp.session import GraspSession
+        from probgrasp.session import GraspSession, observe_line
 
         _load_session_plugins(directory)
         s = GraspSession.load(directory)
@@ -176,7 +174,7 @@ def session_observe(
                             grasp=g, force=force)
         except MeasurementError as e:  # an impossible reading: "<field>: <what>"
             raise CLIError(f"session {directory}: {e}") from None
-        status = s.status()
+        line = observe_line(s, row)
         from probgrasp.models.physics import radians_warning
 
         # the grasps the robot reported (--grasp) in degrees? every one of three or more within
@@ -186,10 +184,7 @@ def session_observe(
                    if len(given) >= 3 else None)
     if warning:
         typer.echo(f"warning: {warning}", err=True)
-    unexplained = row["unexplained"] if "unexplained" in s.engine.records else None
-    _echo_json({"attempt": row["attempt"], "grasp": row["grasp"], "belief_mean": row["belief_mean"],
-                "belief_sd": row["belief_sd"], "p_stable": row["p_stable"], "unexplained": unexplained,
-                **status})
+    _echo_json(line)
 
 
 def session_show(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
