@@ -62,7 +62,7 @@ _NAME = re.compile(NAME_PATTERN)
 _NEW_FIELDS = ("name", "scenario", "engine", "seed", "particles", "plugins")
 _OBSERVE_FIELDS = ("d1", "d2", "touched1", "touched2", "stable", "grasp", "force")
 # a scenario field a replace() names -> the body field that set it
-_SCENARIO_FIELD = {"seed": "seed", "filter.n_particles": "particles", "smc.n_particles": "particles"}
+_SCENARIO_FIELD = {"filter.n_particles": "particles", "smc.n_particles": "particles"}
 
 
 class ServeError(Exception):
@@ -128,6 +128,10 @@ class SessionServer:
         self._open: dict[str, _Open] = {}
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
+        # NumPyro's handler stack is process-global: whatever may trace a model (building,
+        # loading, creating, the first step of a kind for an engine) runs under this lock, alone
+        self._cold = threading.Lock()
+        self._warm: set[tuple] = set()  # (step kind, engine, from the prior): compiled already
 
     # -- names and directories ---------------------------------------------------------------
     def directory(self, name: str) -> Path:
@@ -151,8 +155,10 @@ class SessionServer:
                       if _NAME.fullmatch(p.name) and RunDir(p).session_file.is_file())
 
     # -- the steps (run in a worker thread) ----------------------------------------------------
-    def _locked(self, name: str, step):
-        """Run ``step(open_session)`` holding the session's locks; 409 at once when busy."""
+    def _locked(self, name: str, kind: str, step):
+        """Run ``step(open_session)`` holding the session's locks; 409 at once when busy.  The
+        first ``kind`` of step of an engine from the prior and from a later belief (the two
+        shapes its functions compile for) runs alone; after that, steps run concurrently."""
         with self._guard:
             lock = self._locks.setdefault(name, threading.Lock())
         if not lock.acquire(blocking=False):
@@ -162,7 +168,13 @@ class SessionServer:
             d = self._existing(name)
             with RunDir(d).lock():
                 opened = self._session(name, d)
-                out = step(opened.session)
+                variant = (kind, id(opened.session.engine), opened.session.n_attempts == 0)
+                if variant in self._warm:
+                    out = step(opened.session)
+                else:
+                    with self._cold:
+                        out = step(opened.session)
+                    self._warm.add(variant)
                 opened.ident = _ident(RunDir(d).session_file)  # our own commit: still current
                 return out
         except SessionBusy as e:
@@ -177,8 +189,9 @@ class SessionServer:
         ident = _ident(RunDir(d).session_file)
         opened = self._open.get(name)
         if opened is None or opened.ident != ident:
-            load_recorded_plugins(d)  # a changed plugin file is refused (PluginError)
-            opened = self._open[name] = _Open(GraspSession.load(d), ident)
+            with self._cold:
+                load_recorded_plugins(d)  # a changed plugin file is refused (PluginError)
+                opened = self._open[name] = _Open(GraspSession.load(d), ident)
         return opened
 
     def create(self, body: dict) -> dict:
@@ -190,11 +203,32 @@ class SessionServer:
         scenario = body.get("scenario", "paper")
         engine = body.get("engine", "smc")
         seed, particles = _integer(body, "seed"), _integer(body, "particles")
+        if seed is not None and not 0 <= seed < 2**32:
+            raise ServeError(400, f"seed: must be in [0, 2**32), got {seed}")
         if not isinstance(engine, str) or engine not in available_engines():
             raise ServeError(400, f"engine: expected one of {', '.join(available_engines())}, got "
                                   f"{json.dumps(engine)}")
-        sc = self._scenario(scenario, seed, particles)
+        sc = self._scenario(scenario, particles)
         plugins = self._plugins(body.get("plugins"))
+        with self._cold:
+            self._build(engine, sc)
+        with self._guard:
+            lock = self._locks.setdefault(name, threading.Lock())
+        if not lock.acquire(blocking=False):
+            raise ServeError(409, f"session {name}: busy: another request on it is running")
+        try:
+            if d.exists():
+                raise ServeError(409, f"name: session {name!r} already exists")
+            seed = sc.seed if seed is None else seed  # the session's, not the scenario's: one engine
+            with self._cold:
+                s = GraspSession.create(d, sc, engine, seed=seed, plugins=plugins)
+            self._open[name] = _Open(s, _ident(RunDir(d).session_file))
+        finally:
+            lock.release()
+        return {**s.header(), "session": name}
+
+    def _build(self, engine: str, sc):
+        """The warm engine of (scenario, engine), refused when it does not fit the model or memory."""
         try:
             built = built_engine(engine, get_model(sc.model), sc)
         except EngineContractError as e:
@@ -204,20 +238,8 @@ class SessionServer:
         avail, n = available_memory_bytes(), belief_size(built)
         if avail is not None and estimate_memory_bytes(sc, engine, n) > avail:
             raise ServeError(400, f"particles: {n} particles ({engine}) would not fit in the memory left")
-        with self._guard:
-            lock = self._locks.setdefault(name, threading.Lock())
-        if not lock.acquire(blocking=False):
-            raise ServeError(409, f"session {name}: busy: another request on it is running")
-        try:
-            if d.exists():
-                raise ServeError(409, f"name: session {name!r} already exists")
-            s = GraspSession.create(d, sc, engine, seed=sc.seed, plugins=plugins)
-            self._open[name] = _Open(s, _ident(RunDir(d).session_file))
-        finally:
-            lock.release()
-        return {**s.header(), "session": name}
 
-    def _scenario(self, scenario, seed, particles):
+    def _scenario(self, scenario, particles):
         if not isinstance(scenario, str):
             raise ServeError(400, f"scenario: expected a shipped name or a .toml file in the server's "
                                   f"root, got {json.dumps(scenario)}")
@@ -229,7 +251,7 @@ class SessionServer:
             if not scenario.endswith(".toml"):
                 raise ServeError(400, f"scenario: {Path(scenario).name!r}: not a shipped name "
                                       f"({', '.join(builtin_scenarios())}) or a .toml file")
-        changes = {"seed": seed} if seed is not None else {}
+        changes = {}
         if particles is not None:
             changes.update({"filter.n_particles": particles, "smc.n_particles": particles})
         try:
@@ -261,7 +283,7 @@ class SessionServer:
 
     def plan(self, name: str, body: dict) -> dict:
         _only(body, ())
-        return self._locked(name, lambda s: plan_line(s.plan()))
+        return self._locked(name, "plan", lambda s: plan_line(s.plan()))
 
     def observe(self, name: str, body: dict) -> dict:
         _only(body, _OBSERVE_FIELDS)
@@ -285,7 +307,7 @@ class SessionServer:
                             grasp=grasp, force=force)
             return observe_line(s, row)
 
-        return self._locked(name, step)
+        return self._locked(name, "observe", step)
 
     def health(self) -> dict:
         return {"status": "ok", "root": str(self.root), "sessions_open": len(self._open),
