@@ -28,6 +28,7 @@ import json
 import os
 import platform
 import secrets
+import shutil
 import socket
 import statistics
 import subprocess
@@ -77,6 +78,16 @@ def _step(plan_fn, observe_fn, robot: Robot, seed: int, t: int):
     (d1, d2), (t1, t2) = robot.read(plan["grasp"], seed, t)
     lift = plan["stop"]
     return observe_fn(d1, d2, t1, t2, 0 if lift else None)
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _quantiles(xs) -> dict:
@@ -219,14 +230,15 @@ def main(argv=None) -> int:
         d = root / name
         rec = read_session(d)
         n = acked.get(name, 0)
-        missing = [t for t in range(n + 1) if not all(p.is_file() for p in RunDir.step_files(RunDir(d).step_dir(t)))]
+        missing = [t for t in range(n + 1)
+                   if not all(p.is_file() for p in RunDir.step_files(RunDir(d).step_dir(t)))]
         if rec["step"] != n or missing:
-            lost.append({"session": name, "acknowledged": n, "on_disk": rec["step"], "missing_steps": missing})
+            lost.append({"session": name, "acknowledged": n, "on_disk": rec["step"], "missing": missing})
 
     med = statistics.median
     r_server, r_inproc, r_bare = med(http), med(inproc), med(bare)
     out = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+        "machine": {"cpu": _cpu(), "cores": os.cpu_count(),
                     "loadavg_at_end": os.getloadavg()},
         "engine": args.engine, "particles": {"filter": sc.filter.n_particles, "smc": sc.smc.n_particles},
         "server_warm_up_s": warm_server_s,
@@ -246,14 +258,20 @@ def main(argv=None) -> int:
     rt, ld = out["ratios"], out["load"]
     print(f"step medians: server {r_server * 1e3:.0f} ms, in-process {r_inproc * 1e3:.0f} ms, bare update "
           f"{r_bare * 1e3:.0f} ms (same history: {same})")
+    verdict = {True: "met", False: "MISSED"}
     print(f"server <= 1.3x in-process + 50 ms: {r_server * 1e3:.0f} <= {rt['server_target_s'] * 1e3:.0f} ms "
-          f"{'met' if rt['server_met'] else 'MISSED'}; in-process <= 3x bare + 100 ms: {r_inproc * 1e3:.0f} <= "
-          f"{rt['inprocess_target_s'] * 1e3:.0f} ms {'met' if rt['inprocess_met'] else 'MISSED'}")
+          f"{verdict[rt['server_met']]}; in-process <= 3x bare + 100 ms: {r_inproc * 1e3:.0f} <= "
+          f"{rt['inprocess_target_s'] * 1e3:.0f} ms {verdict[rt['inprocess_met']]}")
+    q = ld["latency"]
     print(f"load: {ld['steps_done']} steps of {args.sessions} x {args.steps} in {wall:.1f} s, "
-          f"{ld['steps_per_s']:.2f} steps/s, p50 {ld['latency']['p50_s']:.3f} s, p95 {ld['latency']['p95_s']:.3f} s; "
+          f"{ld['steps_per_s']:.2f} steps/s, p50 {q['p50_s']:.3f} s, p95 {q['p95_s']:.3f} s; "
           f"errors {len(errors)}; lost {len(lost)}")
     print(f"wrote {args.out}")
-    return 0 if not lost and not errors else 1
+    if lost or errors:
+        print(f"kept {tmp} (the server's log: {tmp / 'serve.log'})")
+        return 1
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
 
 
 if __name__ == "__main__":
