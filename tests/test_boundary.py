@@ -165,7 +165,9 @@ def test_grid_flags_an_unexplained_reading(tmp_path, cli):
         assert res.returncode == 0, res.stderr
         lines.append(json.loads(res.stdout))
     assert [line["unexplained"] for line in lines] == [False, True]
-    summary = json.loads((d / "summary.json").read_text())
+    from probgrasp.session import GraspSession
+
+    summary = GraspSession.load(d).summary()  # the record summary.json gets when report asks
     assert [a["unexplained"] for a in summary["attempts"]] == [False, True]
     # the report headline names the attempt
     _, badges, md = headline(summary, 0, [])
