@@ -168,13 +168,19 @@ class SessionServer:
             d = self._existing(name)
             with RunDir(d).lock():
                 opened = self._session(name, d)
-                variant = (kind, id(opened.session.engine), opened.session.n_attempts == 0)
-                if variant in self._warm:
-                    out = step(opened.session)
-                else:
-                    with self._cold:
-                        out = step(opened.session)
-                    self._warm.add(variant)
+                s = opened.session
+                variant, before = (kind, id(s.engine), s.n_attempts == 0), (s.n_attempts, s.pending_plan)
+                try:
+                    if variant in self._warm:
+                        out = step(s)
+                    else:
+                        with self._cold:
+                            out = step(s)
+                        self._warm.add(variant)
+                except BaseException:
+                    if (s.n_attempts, s.pending_plan) != before:  # changed, maybe not committed
+                        self._open.pop(name, None)  # the next request reads it from disk again
+                    raise
                 opened.ident = _ident(RunDir(d).session_file)  # our own commit: still current
                 return out
         except SessionBusy as e:

@@ -69,7 +69,7 @@ from probgrasp.rundir import RunDir, RunDirBusy, RunDirError
 from probgrasp.summary import recorded_summary
 
 __all__ = ["SessionBusy", "GraspSession", "read_session", "show_session", "session_lock", "save_state",
-           "load_state", "load_info", "plan_line", "observe_line", "PLAN_KEYS",
+           "load_state", "load_step", "plan_line", "observe_line", "PLAN_KEYS",
            "FORMAT", "STATE_FORMAT", "CONVERT_HINT"]
 FORMAT = 2  # session.json; 1: the pickled states (steps/<t>/state.pkl), refused
 STATE_FORMAT = 1  # steps/<t>/state.json
@@ -253,6 +253,13 @@ def load_state(engine, key, npz_path: Path, json_path: Path):
     named by the file); :class:`SessionError` naming the file when it is not what it should be.
     Leaves where the tree is that of ``jax.eval_shape(engine.init, key)`` must match its shapes
     and dtypes."""
+    return load_step(engine, key, npz_path, json_path)[0]
+
+
+def load_step(engine, key, npz_path: Path, json_path: Path):
+    """``(state, info)`` that :func:`save_state` wrote (:func:`load_state`); ``info``, the
+    :class:`~probgrasp.inference.contract.EngineInfo` of the update that made the state, is None
+    for the prior (or a state saved without one)."""
     doc, leaves = _read_state_files(engine, npz_path, json_path)
     template = jax.eval_shape(engine.init, key)
     try:
@@ -267,15 +274,8 @@ def load_state(engine, key, npz_path: Path, json_path: Path):
             if a.shape != tuple(b.shape) or (not getattr(b, "weak_type", False) and a.dtype != b.dtype):
                 raise SessionError(f"{npz_path}: leaf {i} is {a.dtype}{list(a.shape)}; engine "
                                    f"{engine.name} expects {b.dtype}{list(b.shape)}")
-    return state
-
-
-def load_info(engine, npz_path: Path, json_path: Path):
-    """The :class:`~probgrasp.inference.contract.EngineInfo` of the update that made the state
-    :func:`save_state` wrote (None for the prior, or a state saved without one); data only."""
-    doc, leaves = _read_state_files(engine, npz_path, json_path)
     if doc.get("info") is None:
-        return None
+        return state, None
     types = {**_namedtuples(engine, None), EngineInfo.__qualname__: EngineInfo}
     try:
         info = _build(doc["info"], leaves, types, str(json_path))
@@ -283,7 +283,7 @@ def load_info(engine, npz_path: Path, json_path: Path):
         raise SessionError(f"{json_path}: info: malformed ({type(e).__name__}: {e})") from None
     if not isinstance(info, EngineInfo):
         raise SessionError(f"{json_path}: info: not an EngineInfo")
-    return info
+    return state, info
 
 
 class GraspSession:
@@ -376,8 +376,7 @@ class GraspSession:
         npz, desc = (run.inside(p) for p in run.step_files(step))
         session = cls(scenario, rec["engine"], seed=rec["seed"], directory=directory,
                       plugins=rec.get("plugins") or [], _restore=(None, None, [], None))
-        state = load_state(session.engine, session._k_init, npz, desc)
-        info = load_info(session.engine, npz, desc)
+        state, info = load_step(session.engine, session._k_init, npz, desc)
         cap = scenario.loop.max_attempts
         obs = Observations.empty(cap)
         for a in rec["history"]:
@@ -578,8 +577,7 @@ class GraspSession:
                 state, info = self._states[t]
             else:
                 npz, desc = (run.inside(p) for p in RunDir.step_files(run.step_dir(t)))
-                state = load_state(self.engine, self._k_init, npz, desc)
-                info = load_info(self.engine, npz, desc)
+                state, info = load_step(self.engine, self._k_init, npz, desc)
             tree = recorded_belief_datatree(self.engine, self.model, self.scenario, self._obs, t, self.seed,
                                             self.engine.belief(state), info)
             save_datatree(tree, dst)  # atomic: a view is whole or absent
