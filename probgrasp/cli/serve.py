@@ -28,7 +28,7 @@ def _loopback(host: str) -> bool:
 def serve(
     host: str = typer.Option("127.0.0.1", help="address to bind (loopback by default; any other "
                              "needs --token)"),
-    port: int = typer.Option(8765, help="TCP port", min=0, max=65535),
+    port: int = typer.Option(8765, help="TCP port", min=1, max=65535),
     root: Path = typer.Option(Path("runs/sessions"), help="directory holding the sessions, ROOT/<name>"),  # noqa: B008
     token: str = typer.Option(None, envvar="PROBGRASP_TOKEN", help="require 'Authorization: Bearer "
                               "TOKEN' on every request (or $PROBGRASP_TOKEN)"),
