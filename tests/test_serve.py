@@ -149,17 +149,21 @@ def test_client_imports_no_jax():
 
 
 def test_killed_mid_step_then_restarted_resumes(server):
-    """A server killed (SIGKILL) just after a step's commit point leaves the session at the next
-    step; a restarted server resumes it and the loop goes on (last: it restarts the server)."""
+    """A server killed (SIGKILL) mid-step, just before or just after its commit point, leaves the
+    session at the previous or the next step; a restarted server resumes it and the loop goes on
+    (last: it restarts the server)."""
     c = server.client()
     c.create("killed", **NEW)
     plan = c.plan("killed")
-    server.stop()
-    server.start(env={"PROBGRASP_FAULT": "after-commit"})
-    with pytest.raises((ConnectionError, urllib.error.URLError)):
-        server.client().observe("killed", 1.0, 1.2)
-    assert server.proc.wait(timeout=60) == -9
-    server.log.close()
+    for fault, n_after in (("before-commit", 0), ("after-commit", 1)):
+        server.stop()
+        server.start(env={"PROBGRASP_FAULT": fault})
+        with pytest.raises((ConnectionError, urllib.error.URLError)):
+            server.client().observe("killed", 1.0, 1.2)
+        assert server.proc.wait(timeout=60) == -9
+        server.log.close()
+        shown = json.loads((server.root / "killed" / "session.json").read_text())
+        assert shown["step"] == n_after, fault
     server.start()  # restarted
     c = server.client()
     shown = c.show("killed")
