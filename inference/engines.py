@@ -8,20 +8,20 @@ object meeting :mod:`probgrasp.inference.contract` (which says how the command l
 reach it: through ``scenario``), and :func:`make_engine` checks that it does.  This module is the
 only place that knows engine names; every caller asks the engine itself (``engine.kind``,
 ``engine.has_evidence`` ...).
+
+The registry itself imports no JAX (the contract checks do, when an engine is built), so that an
+engine name is checked without it: a refusal stays fast.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import jax
-import jax.numpy as jnp
-
-from probgrasp.inference.contract import EngineContractError, check_belief, check_declared, check_info
-from probgrasp.models.grasp_model import GraspModel
-from probgrasp.models.observations import Observations
-from probgrasp.models.scenario import Scenario
+if TYPE_CHECKING:
+    from probgrasp.inference.contract import EngineContractError
+    from probgrasp.models.grasp_model import GraspModel
+    from probgrasp.models.scenario import Scenario
 
 __all__ = ["EngineSpec", "register_engine", "make_engine", "verify_engine", "available_engines",
            "engine_spec", "BUILTIN_ENGINES", "ENTRY_POINT_GROUP"]
@@ -102,6 +102,8 @@ def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
     registered from outside the package, once per configuration in a process -- every engine's
     results are checked again where the loop and the session steps first see them).
     """
+    from probgrasp.inference.contract import check_declared
+
     try:
         spec = engine_spec(name)
     except KeyError as e:
@@ -122,6 +124,8 @@ _VERIFIED: set = set()  # (factory, model, scenario, overrides) whose engine pas
 
 
 def _raised(who: str, e: Exception) -> EngineContractError:
+    from probgrasp.inference.contract import EngineContractError
+
     text = str(e).splitlines()[0] if str(e) else ""
     return EngineContractError(f"{who} raised {type(e).__name__}" + (f": {text}" if text else ""))
 
@@ -131,6 +135,12 @@ def verify_engine(engine, scenario: Scenario, name: str | None = None) -> None:
     on a one-attempt buffer, traced abstractly (``jax.eval_shape``, nothing compiled) for a
     jittable engine; ``init`` and ``belief`` run for an eager one (its ``update`` is checked
     on the first real call).  Raises :class:`EngineContractError` naming the engine and field."""
+    import jax
+    import jax.numpy as jnp
+
+    from probgrasp.inference.contract import EngineContractError, check_belief, check_info
+    from probgrasp.models.observations import Observations
+
     who = f"engine {name or engine.name!r}"
     obs = Observations.empty(scenario.loop.max_attempts).append(
         jnp.asarray(scenario.prior.mean, jnp.float32), jnp.ones(2), jnp.ones(2, bool), check=False)

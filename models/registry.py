@@ -5,25 +5,46 @@ The shipped models are registered here; a user's model registers from their own 
 ``probgrasp.models`` (``name = "package.module:MODEL"`` naming a :class:`GraspModel`, or
 ``name = "package.module"`` naming a module that calls :func:`register` when imported), loaded
 the first time the registry is read.
+
+The shipped models are imported (with NumPyro) only when one is looked up: their names alone
+are light, so that a scenario naming a model validates without JAX.
 """
 
 from __future__ import annotations
 
+import importlib
 from types import ModuleType
+from typing import TYPE_CHECKING
 
-from probgrasp.models.alternatives import (
-    PER_FINGER_BIAS_MODEL,
-    STUDENT_T_MODEL,
-    UNKNOWN_SIZE_MODEL,
-)
-from probgrasp.models.grasp_model import PAPER_MODEL, GraspModel
+if TYPE_CHECKING:
+    from probgrasp.models.grasp_model import GraspModel
 
 __all__ = ["register", "get_model", "available_models", "BUILTIN_MODELS", "ENTRY_POINT_GROUP"]
 
 ENTRY_POINT_GROUP = "probgrasp.models"
 
+# name -> (module, attribute) of each shipped model; _builtin checks the name against the model's
+_BUILTIN = {
+    "paper": ("probgrasp.models.grasp_model", "PAPER_MODEL"),
+    "student-t": ("probgrasp.models.alternatives", "STUDENT_T_MODEL"),
+    "unknown-size": ("probgrasp.models.alternatives", "UNKNOWN_SIZE_MODEL"),
+    "per-finger-bias": ("probgrasp.models.alternatives", "PER_FINGER_BIAS_MODEL"),
+}
+BUILTIN_MODELS = tuple(_BUILTIN)
+
 _REGISTRY: dict[str, GraspModel] = {}
 _entry_points_loaded = False
+
+
+def _builtin(name: str) -> None:
+    """Import and register the shipped model ``name`` unless something is registered there."""
+    if name in _REGISTRY:
+        return
+    module, attr = _BUILTIN[name]
+    model = getattr(importlib.import_module(module), attr)
+    if model.name != name:  # pragma: no cover - a renamed shipped model must be renamed here
+        raise RuntimeError(f"models.registry: {module}.{attr} is named {model.name!r}, not {name!r}")
+    _REGISTRY[name] = model
 
 
 def register(model: GraspModel, *, replace: bool = False) -> GraspModel:
@@ -33,11 +54,15 @@ def register(model: GraspModel, *, replace: bool = False) -> GraspModel:
     commands of one process); a *different* model under a registered name is refused unless
     ``replace``.
     """
+    from probgrasp.models.grasp_model import GraspModel
+
     if not isinstance(model, GraspModel):
         raise TypeError(f"model: register() takes a GraspModel, got {type(model).__name__}")
     if not isinstance(model.name, str) or not model.name or any(c.isspace() or c == "," for c in model.name):
         raise ValueError(f"model: a name must be a non-empty string without spaces or commas, "
                          f"got {model.name!r}")
+    if model.name in _BUILTIN and not replace:
+        _builtin(model.name)  # a different model under a shipped name is refused below
     old = _REGISTRY.get(model.name)
     if old is not None and not replace and old != model:
         raise ValueError(f"model: a model named {model.name!r} is already registered")
@@ -68,6 +93,8 @@ def _load_entry_points() -> None:
     _entry_points_loaded = True  # before loading: a plugin may read the registry on import
 
     def handle(ep, obj):
+        from probgrasp.models.grasp_model import GraspModel
+
         if isinstance(obj, GraspModel):
             register(obj)
         elif not isinstance(obj, ModuleType):
@@ -79,6 +106,8 @@ def _load_entry_points() -> None:
 
 def get_model(name: str) -> GraspModel:
     _load_entry_points()
+    if name in _BUILTIN:
+        _builtin(name)
     try:
         return _REGISTRY[name]
     except KeyError:
@@ -90,11 +119,4 @@ def get_model(name: str) -> GraspModel:
 def available_models() -> tuple[str, ...]:
     """Registered model names (shipped first, then plugins)."""
     _load_entry_points()
-    return tuple(_REGISTRY)
-
-
-for _m in (PAPER_MODEL, STUDENT_T_MODEL, UNKNOWN_SIZE_MODEL,
-           PER_FINGER_BIAS_MODEL):
-    register(_m)
-
-BUILTIN_MODELS = tuple(_REGISTRY)
+    return tuple(dict.fromkeys((*_BUILTIN, *_REGISTRY)))

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import tomli_w
 
-from probgrasp.sim.outcome import OUTCOMES
+from probgrasp.sim.kinds import OUTCOMES
 
 __all__ = [
     "ScenarioError",

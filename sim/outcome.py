@@ -34,11 +34,11 @@ import jax
 import jax.numpy as jnp
 
 from probgrasp.sim.geometry import relative_pose
+from probgrasp.sim.kinds import OUTCOMES
 
-__all__ = ["OUTCOMES", "HALF_MAXIMUM_Q2", "stable_log_prob", "stable_prob", "lift_outcome",
+__all__ = ["HALF_MAXIMUM_Q2", "stable_log_prob", "stable_prob", "lift_outcome",
            "inside_tolerance"]
 
-OUTCOMES = ("tolerance", "soft", "plateau")  # the kinds a scenario's stability.outcome accepts
 HALF_MAXIMUM_Q2 = 2.0 * math.log(2.0)  # q2 at which the soft bump is 1/2: the tolerance boundary
 
 

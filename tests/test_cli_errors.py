@@ -4,6 +4,7 @@ Most cases call the CLI entry point in-process (a subprocess per case would spen
 importing JAX); one case runs the real console process to check that no traceback escapes.
 """
 
+import json
 import re
 import subprocess
 import sys
@@ -40,6 +41,48 @@ def test_real_process_prints_no_traceback(tmp_path):
         capture_output=True, text=True, timeout=300,
     )
     assert_one_line_error(proc, "sensor.noise_sd")
+
+
+# what a refusal or --help must not import: the refusal is one line before any heavy import
+HEAVY_MODULES = ("jax", "numpyro", "blackjax", "arviz_base", "arviz_stats", "arviz_plots", "xarray",
+                 "matplotlib", "scipy")
+
+_REFUSE = """
+import json, sys
+from probgrasp.cli import main
+rcs = [main(argv) for argv in json.loads(sys.argv[1])]
+print(json.dumps({"rcs": rcs, "heavy": [m for m in json.loads(sys.argv[2]) if m in sys.modules]}))
+"""
+
+
+def test_refusals_and_help_import_nothing_heavy(tmp_path):
+    """A bad option, file or scenario of each command, and every --help, in one fresh process
+    (in-process runs would see this test session's imports): none imports JAX, NumPyro, ArviZ,
+    xarray or matplotlib."""
+    bad = _scenario_file(tmp_path, Scenario().to_toml().replace("noise_sd = 0.05", "noise_sd = -1.0"))
+    a_file = _scenario_file(tmp_path, "x", name="not_a_dir.txt")
+    out = str(tmp_path / "r")
+    refusals = [
+        ["demo", "--particles", "-3", "--out", out], ["demo", "--scenario", str(bad), "--out", out],
+        ["demo", "--engine", "nope", "--out", out], ["demo", "--out", str(a_file)],
+        ["compare", "--seeds", "-1", "--out", out], ["compare", "--engines", "pf-paper,nope", "--out", out],
+        ["calibrate", "--engine", "smc", "--draws", "0", "--out", out],
+        ["compare-models", "--models", "paper,nope", "--out", out],
+        ["report", str(tmp_path)], ["sweep", str(tmp_path / "missing.toml")],
+        ["session", "new", str(tmp_path / "s"), "--engine", "nope"],
+    ]
+    helps = [[], ["--help"], ["session", "--help"]] + [
+        [*c, "--help"] for c in (["demo"], ["compare"], ["report"], ["calibrate"], ["scenarios"],
+                                 ["compare-models"], ["infer"], ["sweep"], ["session", "new"],
+                                 ["session", "plan"], ["session", "observe"], ["session", "show"])]
+    proc = subprocess.run([sys.executable, "-c", _REFUSE, json.dumps(refusals + helps),
+                           json.dumps(HEAVY_MODULES)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert res["rcs"] == [2] * len(refusals) + [0] * len(helps), (res["rcs"], proc.stderr)
+    errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(errors) == len(refusals) and all(ln.startswith("error: ") for ln in errors), errors
+    assert res["heavy"] == [], res["heavy"]
 
 
 def assert_one_line_error(proc, *needles):

@@ -11,7 +11,8 @@ import pytest
 from probgrasp import sim
 from probgrasp.models import get_model, load_scenario, stability_prob_fn
 from probgrasp.models.scenario import builtin_scenarios
-from probgrasp.sim.outcome import OUTCOMES, lift_outcome, stable_prob
+from probgrasp.sim.kinds import OUTCOMES
+from probgrasp.sim.outcome import lift_outcome, stable_prob
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = [p for d in ("models", "inference", "sim", "reports", "probgrasp")

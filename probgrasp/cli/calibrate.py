@@ -15,7 +15,6 @@ from probgrasp.cli.common import (
     plugin_option,
     progress,
     scenario_from,
-    setup_jax,
 )
 
 
@@ -37,7 +36,6 @@ def calibrate(
     """Simulation-based calibration (Talts et al. 2018) of one engine: rank ECDF band test per site,
     Holm–Bonferroni over the sites at 1%; 'inconclusive' below the replications that give power
     0.8 against a halved posterior sd; per-chain theta0 mode masses (mode-locking)."""
-    setup_jax()
     from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 

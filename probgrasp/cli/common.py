@@ -3,7 +3,12 @@ memory refusal, the progress bar and the one-line error contract.
 
 Imports nothing of :mod:`probgrasp.cli` (each command module imports this one, the package
 imports the commands), and nothing heavy at import time: JAX is configured by
-:func:`setup_jax` before it is first imported, inside the commands.
+:func:`setup_jax` before it is first imported, inside the commands.  Every check a command makes
+before its work (options, files, the scenario, engine and model names, the run directory) uses
+light modules only, so that a refusal imports no JAX: :func:`setup_jax` runs first in
+:func:`import_plugins` only when there is plugin code to import, else in
+:func:`check_engines_fit` (the first check that builds something), and :func:`known_errors`
+imports nothing.
 """
 
 from __future__ import annotations
@@ -35,13 +40,26 @@ def plugin_option():
 
 
 def import_plugins(specs) -> list[dict]:
-    """Import the ``--plugin`` modules (and the installed entry points); their records."""
+    """Import the ``--plugin`` modules (and the installed entry points); their records.  JAX is
+    configured first when there is plugin code to import (it may import JAX)."""
     from probgrasp.plugins import load_plugins
 
+    if specs or _entry_points_installed():
+        setup_jax()
     return load_plugins(list(specs or ()))
 
 
+def _entry_points_installed() -> bool:
+    import importlib.metadata
+
+    from probgrasp.inference.engines import ENTRY_POINT_GROUP as ENGINES
+    from probgrasp.models.registry import ENTRY_POINT_GROUP as MODELS
+
+    return any(importlib.metadata.entry_points(group=g) for g in (MODELS, ENGINES))
+
+
 def setup_jax():
+    """:func:`probgrasp.jaxconfig.configure`, before the first heavy import (again: a no-op)."""
     from probgrasp.jaxconfig import configure
 
     configure()
@@ -99,7 +117,8 @@ def engine_names(text: str, option: str = "--engines", *, single: bool = False) 
 def check_engines_fit(names, sc, option: str = "--engines") -> dict:
     """Build each engine once so that one that refuses the model (the grid and a model with
     latent size sites) or breaks the engine contract (a plugin's) is a one-line error before any
-    work starts; the engines by name."""
+    work starts; the engines by name.  The first heavy step of a command: JAX is configured here."""
+    setup_jax()
     from probgrasp.inference.contract import EngineContractError
     from probgrasp.inference.engines import make_engine
     from probgrasp.models import get_model
@@ -154,15 +173,19 @@ def add_command(app: typer.Typer, fn, name: str | None = None) -> None:
     app.command(name, short_help=short_help(fn))(fn)
 
 
-def known_errors():
-    from probgrasp.inference.contract import EngineContractError
-    from probgrasp.inference.session import SessionError
-    from probgrasp.models import MeasurementError, ScenarioError
-    from probgrasp.plugins import PluginError
-    from probgrasp.rundir import RunDirError
+# (module, class) of the errors the one-line contract knows
+_KNOWN_ERRORS = (("probgrasp.models.scenario", "ScenarioError"),
+                 ("probgrasp.models.observations", "MeasurementError"),
+                 ("probgrasp.rundir", "RunDirError"), ("probgrasp.plugins", "PluginError"),
+                 ("probgrasp.inference.session", "SessionError"),
+                 ("probgrasp.inference.contract", "EngineContractError"))
 
-    return (CLIError, ScenarioError, MeasurementError, RunDirError, PluginError, SessionError,
-            EngineContractError)
+
+def known_errors() -> tuple:
+    """The error classes of the one-line contract, from the modules imported so far: an error of
+    a module never imported cannot have been raised, and importing one here would make a refusal
+    import JAX."""
+    return (CLIError, *(getattr(sys.modules[m], c) for m, c in _KNOWN_ERRORS if m in sys.modules))
 
 
 def run_app(app: typer.Typer, argv) -> int:

@@ -15,7 +15,6 @@ from probgrasp.cli.common import (
     plugin_option,
     progress,
     scenario_from,
-    setup_jax,
     versions,
 )
 from probgrasp.memory import host_devices
@@ -34,15 +33,12 @@ def compare(
     plugin: list[str] = plugin_option(),  # noqa: B008
 ):
     """Compare engines against the grid posterior: offline sequence and closed loop."""
-    setup_jax()
-    from probgrasp.compare import run_compare
     from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import RunDir, check_destination, check_writable, output_errors
 
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles)
     names = engine_names(engines)
-    fitted = check_engines_fit(names, sc)
     if seeds < 0:
         raise CLIError(f"--seeds: must be >= 0, got {seeds}")
     if replicates < 2:
@@ -53,12 +49,15 @@ def compare(
         raise CLIError(f"--resume: {out} has no interrupted run to resume")
     check_destination(out, force=force, resume=resume)
     check_writable(out)
+    fitted = check_engines_fit(names, sc)
     runs = []  # the offline sequence vmaps the replicates; the closed loop runs episodes side by side
     for n, e in fitted.items():
         runs.append((n, e, {"planning": False, "populations": replicates if e.jittable else 1}))
         if seeds > 0:
             runs.append((n, e, {"populations": host_devices() if e.jittable else 1}))
     check_memory(sc, runs)
+    from probgrasp.compare import run_compare
+
     with progress() as bar, output_errors(out):
         task = bar.add_task(f"{sc.name}: compare", total=None)
 

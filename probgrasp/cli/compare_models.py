@@ -18,8 +18,8 @@ from probgrasp.cli.common import (
 )
 
 
-def _model_names(text: str) -> list:
-    from probgrasp.models import available_models, get_model
+def _model_names(text: str) -> list[str]:
+    from probgrasp.models import available_models
 
     names = [n.strip() for n in text.split(",") if n.strip()]
     if len(names) < 2:
@@ -29,7 +29,7 @@ def _model_names(text: str) -> list:
             raise CLIError(f"--models: unknown model {n!r}; choose from {', '.join(available_models())}")
         if names.count(n) > 1:
             raise CLIError(f"--models: {n} given more than once")
-    return [get_model(n) for n in names]
+    return names
 
 
 def compare_models_cmd(
@@ -57,13 +57,12 @@ def compare_models_cmd(
 ):
     """Which model explains the touches? Fit every model to the same attempts and rank them by
     evidence (log Bayes factors, posterior model probabilities) and PSIS-LOO."""
-    setup_jax()
     from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, particles=particles)
-    model_objs = _model_names(models)
+    model_names = _model_names(models)
     if observations is not None and simulate_from is not None:
         raise CLIError("--simulate-from: not with --observations (the readings come from the file)")
     if replicates < 1:
@@ -71,30 +70,32 @@ def compare_models_cmd(
     if draws < 10:
         raise CLIError(f"--draws: must be >= 10, got {draws}")
     (name,) = engine_names(engine, "--engine", single=True)
-    from probgrasp.inference.engines import make_engine
-    from probgrasp.inference.studies.model_comparison import check_engine
-    from probgrasp.models import read_observations
-
-    for m in model_objs:  # every refusal is one line before any work
-        try:
-            e = make_engine(name, m, sc)
-            check_engine(e)
-        except ValueError as err:
-            raise CLIError(f"--engine: {name}: {m.name}: {str(err).split(': ', 1)[-1]}") from None
     if simulate_from is not None:
         from probgrasp.models import available_models
 
         if simulate_from not in available_models():
             raise CLIError(f"--simulate-from: unknown model {simulate_from!r}; choose from "
                            f"{', '.join(available_models())}")
+    check_destination(out, force=force)
+    check_writable(out)
+    setup_jax()  # the checks above are light; the engines and the readings import JAX
+    from probgrasp.inference.engines import make_engine
+    from probgrasp.inference.studies.model_comparison import check_engine
+    from probgrasp.models import get_model, read_observations
+
+    model_objs = [get_model(n) for n in model_names]
+    for m in model_objs:  # every refusal is one line before any work
+        try:
+            e = make_engine(name, m, sc)
+            check_engine(e)
+        except ValueError as err:
+            raise CLIError(f"--engine: {name}: {m.name}: {str(err).split(': ', 1)[-1]}") from None
     seed = sc.seed if seed is None else seed
     recording = None
     if observations is not None:
         recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
         for warning in recording.check_physics(sc):  # an impossible reading: FILE:LINE: column: what
             typer.echo(f"warning: {warning}", err=True)
-    check_destination(out, force=force)
-    check_writable(out)
     from probgrasp.compare_models import run_compare_models
 
     with progress() as bar, staged_run_dir(out, force=force) as stage:

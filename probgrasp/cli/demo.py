@@ -15,7 +15,6 @@ from probgrasp.cli.common import (
     plugin_option,
     progress,
     scenario_from,
-    setup_jax,
     versions,
 )
 
@@ -35,7 +34,6 @@ def demo(
                              "scenario's stability.stop)"),
 ):
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
-    setup_jax()
     from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 

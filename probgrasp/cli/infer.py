@@ -67,20 +67,21 @@ def infer(
 ):
     """Update the belief on recorded measurements, attempt by attempt, and write a run directory
     with the beliefs, summary.json and a report (no ground truth is assumed)."""
-    setup_jax()
-    from probgrasp.models import read_observations
     from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles)
+    (name,) = engine_names(engine, "--engine", single=True)
+    check_destination(out, force=force)
+    check_writable(out)
+    setup_jax()  # the checks above are light; reading the file imports the models (JAX)
+    from probgrasp.models import read_observations
+
     recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
     for warning in recording.check_physics(sc):  # an impossible reading: FILE:LINE: column: what
         typer.echo(f"warning: {warning}", err=True)
-    (name,) = engine_names(engine, "--engine", single=True)
-    check_destination(out, force=force)
     fitted = check_engines_fit([name], sc, "--engine")
-    check_writable(out)
     n = len(recording)
     check_memory(sc, [(name, fitted[name], {"planning": False, "beliefs": n + 1})])
     from probgrasp.infer import run_infer

@@ -26,15 +26,21 @@ def report(
     """
     if not run_dir.is_dir():
         raise CLIError(f"RUN_DIR: {run_dir} is not a directory")
-    setup_jax()  # before a plugin imports jax
     import_plugins(plugin)
     if trust_plugins:
         from probgrasp.plugins import load_recorded_plugins
 
+        setup_jax()  # before a plugin imports jax
         load_recorded_plugins(run_dir, replacements=bool(plugin))
     from probgrasp.rundir import RunDir
 
-    if RunDir(run_dir).session_file.is_file():  # a grasp session: its views from the committed steps
+    run = RunDir(run_dir)
+    if not run.session_file.is_file():  # build_report's first checks, before any heavy import
+        if run.scenario_file.is_file():
+            run.read_scenario()
+        run.kind()
+    setup_jax()
+    if run.session_file.is_file():  # a grasp session: its views from the committed steps
         from probgrasp.inference.engines import available_engines
         from probgrasp.session import GraspSession, read_session, session_lock
 

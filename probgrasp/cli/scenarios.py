@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import typer
 
-from probgrasp.cli.common import import_plugins, plugin_option, setup_jax
+from probgrasp.cli.common import import_plugins, plugin_option
 
 
 def scenarios(plugin: list[str] = plugin_option()):  # noqa: B008
     """List the shipped scenarios, the registered grasp models and the registered engines."""
-    setup_jax()  # before a plugin imports jax
     import_plugins(plugin)
     from probgrasp.inference.engines import available_engines
     from probgrasp.models import available_models, load_scenario

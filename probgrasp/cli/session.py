@@ -114,14 +114,13 @@ def session_new(
     plugin: list[str] = plugin_option(),  # noqa: B008
 ):
     """Create a grasp session in DIRECTORY: the prior belief, saved, ready for `session plan`."""
-    setup_jax()
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles)
     (name,) = engine_names(engine, "--engine", single=True)
-    fitted = check_engines_fit([name], sc, "--engine")
     from probgrasp.rundir import check_writable
 
     check_writable(directory)
+    fitted = check_engines_fit([name], sc, "--engine")
     from probgrasp.session import GraspSession
 
     s = GraspSession.create(directory, sc, fitted[name], seed=sc.seed, plugins=plugins, force=force)

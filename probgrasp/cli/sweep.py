@@ -40,7 +40,6 @@ def sweep(
         raise CLIError("--force and --resume: choose one")
     if not file.is_file():
         raise CLIError(f"FILE: {file}: no such file")
-    setup_jax()
     records = import_plugins(plugin)
     from probgrasp.inference.studies.sweep import SweepError, load_sweep
     from probgrasp.rundir import RunDir, check_destination, check_writable, output_errors
@@ -60,6 +59,7 @@ def sweep(
     n_units = len(sweep_units(spec))
     from probgrasp.plugins import write_plugins_json
 
+    setup_jax()  # before run_sweep imports JAX
     with progress() as bar, output_errors(out):
         task = bar.add_task(f"sweep {file.name}: {n_units} units", total=n_units)
 
