@@ -16,11 +16,13 @@ __all__ = ["build_report", "run_figures"]
 
 
 def run_figures(run_dir, *, engine: str | None = None, force: bool = False, failures: list | None = None,
-                beliefs: dict | None = None):
+                beliefs: dict | None = None, pool=None):
     """Every figure of a demo, compare, infer or session run, made from its saved beliefs when
     missing (or ``force``): :func:`probgrasp.reports.figures.generate_run_figures` on the run's
     scenario and the beliefs that :meth:`RunDir.beliefs_by_engine` loads (or ``beliefs``, already
-    loaded), Fig. 4 of ``engine`` (default: ``summary.json``'s engine, else the first)."""
+    loaded), Fig. 4 of ``engine`` (default: ``summary.json``'s engine, else the first);
+    ``pool``: :func:`probgrasp.reports.figures.run.figure_pool`, where the figures drawn from the
+    beliefs alone are made meanwhile."""
     from probgrasp.reports.figures import generate_run_figures
 
     run = RunDir(run_dir)
@@ -33,7 +35,7 @@ def run_figures(run_dir, *, engine: str | None = None, force: bool = False, fail
             summary = None  # a corrupt summary is reported by the report, not by its figures
         engine = summary.get("engine") if isinstance(summary, dict) else None
     return generate_run_figures(run.figures_dir, run.read_scenario(), beliefs, engine=engine,
-                                force=force, failures=failures)
+                                force=force, failures=failures, pool=pool)
 
 
 def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:

@@ -10,6 +10,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import xarray as xr
 
 __all__ = ["atomic_write_text", "atomic_write_bytes", "save_datatree", "load_datatree",
@@ -54,14 +55,54 @@ def atomic_write_text(path, text: str) -> Path:
 
 
 def save_datatree(dt: xr.DataTree, path) -> Path:
-    """Write a DataTree to netCDF-4 (h5netcdf engine) atomically; returns the path."""
+    """Write a DataTree to netCDF-4 (h5netcdf engine) atomically; returns the path.
+
+    The tree is remembered as :func:`load_datatree` would read it back (when every attribute is
+    of a kind whose netCDF round trip is known), so that a run's figures and report do not read
+    again what it has just written (a netCDF read costs as much as the write).
+    """
+    path = Path(path)
     with atomic_path(path, suffix=".nc") as tmp:
         dt.to_netcdf(tmp, engine=NETCDF_ENGINE)
-    return Path(path)
+    read_back = _as_read(dt)
+    if read_back is not None:
+        _remember(_file_key(path), read_back)
+    return path
 
 
 _LOADED: dict[tuple, xr.DataTree] = {}
 _LOADED_MAX = 64
+
+# attribute types -> the type netCDF-4 (h5netcdf) gives them back
+_ATTR_READ_BACK = {str: str, int: np.int64, float: np.float64, np.int64: np.int64,
+                   np.float64: np.float64}
+
+
+def _as_read(dt: xr.DataTree) -> xr.DataTree | None:
+    """A deep copy of ``dt`` with its attributes typed as a netCDF read returns them, or None
+    when one is of another kind (then the file is read)."""
+    out = dt.copy(deep=True)
+    for node in out.subtree:
+        for holder in (node, *node.variables.values()):
+            for k, v in holder.attrs.items():
+                if isinstance(v, list) and v and all(type(x) is str for x in v):
+                    continue  # a list of strings reads back as one
+                kind = _ATTR_READ_BACK.get(type(v))
+                if kind is None:
+                    return None
+                holder.attrs[k] = kind(v)
+    return out
+
+
+def _file_key(path: Path) -> tuple:
+    st = path.stat()
+    return (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def _remember(key: tuple, dt: xr.DataTree) -> None:
+    if len(_LOADED) >= _LOADED_MAX:
+        _LOADED.pop(next(iter(_LOADED)))
+    _LOADED[key] = dt
 
 
 def load_datatree(path) -> xr.DataTree:
@@ -70,20 +111,18 @@ def load_datatree(path) -> xr.DataTree:
     Raises ``FileNotFoundError`` / ``ValueError`` naming the file when it is missing or corrupt.
     Reads are memoised per process on the file's identity (path, inode, size, mtime): the
     report reads each belief three times (figures twice, diagnostics once), and opening a
-    netCDF DataTree costs ~0.3 s.  A rewritten file is read again; callers get a deep copy.
+    netCDF DataTree costs ~0.3 s; :func:`save_datatree` seeds the memo.  A rewritten file is
+    read again; callers get a deep copy.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such DataTree file")
-    st = path.stat()
-    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    key = _file_key(path)
     if key not in _LOADED:
         try:
             with xr.open_datatree(path, engine=NETCDF_ENGINE) as dt:
                 loaded = dt.load()
         except (OSError, ValueError, KeyError) as e:
             raise ValueError(f"{path}: not a readable netCDF DataTree ({type(e).__name__}: {e})") from e
-        if len(_LOADED) >= _LOADED_MAX:
-            _LOADED.pop(next(iter(_LOADED)))
-        _LOADED[key] = loaded
+        _remember(key, loaded)
     return _LOADED[key].copy(deep=True)

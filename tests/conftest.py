@@ -6,6 +6,9 @@ import pytest
 # NUTS runs chains in parallel on host devices; the count must be set before JAX starts.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# the demo draws its figures in this process: a spawned figure process per demo test would add
+# its imports (~2.5 s of a CPU) to each (tests/test_reports.py runs the pool once)
+os.environ.setdefault("PROBGRASP_FIGURE_WORKERS", "0")
 
 from probgrasp.jaxconfig import configure  # noqa: E402
 

@@ -798,3 +798,40 @@ def test_report_from_a_real_particle_filter_episode(tmp_path):
     text = html.read_text()
     assert "fig-fig4d_planner" in text and "fig-fig4_particle_clouds" in text
     assert text.count("<tr><td>") >= n
+
+
+def test_figures_drawn_in_a_pool_are_the_ones_drawn_here(run_dir, tmp_path):
+    from probgrasp.report import run_figures
+    from probgrasp.reports.figures import figure_pool
+
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    # one figure the pool draws of each kind (the paper's, a view) and one this process draws
+    redrawn = ["fig4_particle_clouds", "pf-bayes-attempt1-pair", "stability_landscape"]
+    for name in redrawn:
+        (copy / "figures" / f"{name}.png").unlink()
+    with figure_pool() as pool:
+        figs = run_figures(copy, pool=pool)
+    assert [(f.name, f.caption) for f in figs] == [(f.name, f.caption) for f in run_figures(run_dir)]
+    for name in redrawn:
+        assert (copy / "figures" / f"{name}.png").read_bytes() == \
+            (run_dir / "figures" / f"{name}.png").read_bytes(), name
+
+
+def test_a_saved_tree_is_remembered_as_a_fresh_read_gives_it(run_dir, tmp_path):
+    path = tmp_path / "belief.nc"
+    dt = load_datatree(next((run_dir / "beliefs" / "pf-bayes").glob("*.nc")))
+    dt.attrs.update(count=3, scale=0.5, names=["a", "b"])  # Python types, as the writers set them
+    save_datatree(dt, path)
+    remembered = load_datatree(path)
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1))  # another file identity: read it
+    fresh = load_datatree(path)
+
+    def typed_attrs(tree):
+        return [(node.path, v, k, type(a).__name__, repr(a)) for node in tree.subtree
+                for v, holder in (("", node), *node.variables.items()) for k, a in holder.attrs.items()]
+
+    assert remembered.identical(fresh)
+    assert typed_attrs(remembered) == typed_attrs(fresh)
+    assert type(fresh.attrs["count"]) is np.int64

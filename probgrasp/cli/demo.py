@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
 import typer
 
 from probgrasp.cli.common import (
+    CLIError,
     check_engines_fit,
     check_memory,
     engine_names,
@@ -46,8 +48,15 @@ def demo(
     check_memory(sc, [(name, fitted[name], {})])
     from probgrasp.demo import run_demo
     from probgrasp.report import build_report, run_figures
+    from probgrasp.reports.figures import figure_pool, figure_workers
 
-    with progress() as bar, staged_run_dir(out, force=force) as stage:
+    try:
+        workers = figure_workers()
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    # made first: its process imports the figure libraries while this one runs the episode
+    with contextlib.ExitStack() as stack, progress() as bar, staged_run_dir(out, force=force) as stage:
+        pool = stack.enter_context(figure_pool(workers)) if workers else None
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
         write_plugins_json(stage, plugins)
         t0 = time.perf_counter()
@@ -55,7 +64,7 @@ def demo(
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        run_figures(stage, engine=name)
+        run_figures(stage, engine=name, pool=pool)
         timings["figures_s"] = time.perf_counter() - t0
         run = RunDir(stage)
         run.write_json(run.timings_file, timings)  # the report shows the phases before it

@@ -21,7 +21,8 @@ module            what it draws
 ``health``        ESS / distinct ancestors per attempt and the tempering schedule
 ``arviz_views``   ArviZ trace, rank, pair and energy plots
 ``calibration``   SBC rank histograms and ECDF-difference bands
-``run``           :func:`generate_run_figures`: the figures of one run directory, in report order
+``run``           :func:`generate_run_figures`: the figures of one run directory, in report order;
+                  :func:`figure_pool`: the process that draws some of them meanwhile
 ================  ==================================================================================
 """
 
@@ -43,7 +44,7 @@ from probgrasp.reports.figures.likelihoods import (  # noqa: E402
     tactile_density,
 )
 from probgrasp.reports.figures.overlay import marginals_overlay  # noqa: E402
-from probgrasp.reports.figures.run import generate_run_figures  # noqa: E402
+from probgrasp.reports.figures.run import figure_pool, figure_workers, generate_run_figures  # noqa: E402
 from probgrasp.reports.figures.style import FigureInfo, save_figure  # noqa: E402
 
 __all__ = [
@@ -64,5 +65,7 @@ __all__ = [
     "arviz_pair",
     "arviz_energy",
     "generate_run_figures",
+    "figure_pool",
+    "figure_workers",
     "plot_sbc",
 ]

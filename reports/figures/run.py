@@ -1,10 +1,20 @@
 """The figures of a run directory: which ones it gets, in report order, each made only when
-missing, from the beliefs the caller loaded (``probgrasp.rundir.RunDir.beliefs_by_engine``)."""
+missing, from the beliefs the caller loaded (``probgrasp.rundir.RunDir.beliefs_by_engine``).
+
+With a ``pool`` (:func:`figure_pool`), the figures drawn from the beliefs alone (Fig. 4, the ESS
+panels, the ArviZ views: matplotlib, no model evaluation) go to another process while this one
+draws those that evaluate the model with JAX (Fig. 3, the landscape, the grid overlay):
+matplotlib holds the GIL, so threads would not help.
+"""
 
 from __future__ import annotations
 
 import functools
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 import matplotlib.pyplot as plt
 
@@ -21,8 +31,54 @@ from probgrasp.reports.figures.style import FigureInfo, save_figure
 from probgrasp.reports.references import grid_references, reference_available
 
 
+class _Job(NamedTuple):
+    name: str
+    builder: object  # () -> figure; picklable where ``pooled``
+    caption: str
+    pooled: bool  # drawn from the beliefs alone: may go to another process
+
+
+WORKERS_ENV = "PROBGRASP_FIGURE_WORKERS"
+
+
+def figure_workers() -> int:
+    """How many processes draw a run's figures beside the calling one: ``$PROBGRASP_FIGURE_WORKERS``
+    (0: none), else 1 where the machine has a second CPU.  A bad value is a ``ValueError``."""
+    raw = os.environ.get(WORKERS_ENV, "").strip()
+    if not raw:
+        return 1 if (os.cpu_count() or 1) > 1 else 0
+    if not raw.isdigit():
+        raise ValueError(f"{WORKERS_ENV}: expected an integer >= 0, got {raw!r}")
+    return int(raw)
+
+
+def figure_pool(workers: int = 1) -> ProcessPoolExecutor:
+    """A pool of ``workers`` spawned processes for :func:`generate_run_figures`, already importing
+    the figure libraries (about 2.5 s of a CPU on the bench machine), so that made early (before
+    the episode) that cost is hidden; use it as a context manager."""
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    for _ in range(workers):
+        pool.submit(_warm)
+    return pool
+
+
+def _warm() -> None:
+    import arviz_plots  # noqa: F401 - imported by the views on first use; here ahead of them
+
+
+def _draw(builder, path) -> Exception | None:
+    """Make one figure and save it to ``path`` (in a pool's process); its exception or None."""
+    try:
+        save_figure(builder(), path)
+    except Exception as e:  # noqa: BLE001 - handed back, handled like the serial path's
+        plt.close("all")
+        return e
+    return None
+
+
 def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: str | None = None,
-                         force: bool = False, failures: list | None = None) -> list[FigureInfo]:
+                         force: bool = False, failures: list | None = None,
+                         pool: ProcessPoolExecutor | None = None) -> list[FigureInfo]:
     """Every figure of a run, made into ``fig_dir`` only when missing there (or ``force``).
 
     ``scenario`` and ``beliefs`` (engine name -> its belief DataTrees in attempt order) are
@@ -30,28 +86,57 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
     ``engine`` picks the engine whose episode Fig. 4 shows (default, or when it has no beliefs:
     the first). Returns the figures in report order with captions. With a ``failures`` list, a
     figure that cannot be made is skipped and ``(name, error)`` appended to it; without one, the
-    error propagates.
+    error propagates.  With a ``pool`` (:func:`figure_pool`), the figures drawn from the beliefs
+    alone are made there, side by side with the others (the same files).
     """
     fig_dir = Path(fig_dir)
     beliefs = {name: list(dts) for name, dts in beliefs.items() if len(dts)}
     if engine not in beliefs:
         engine = next(iter(beliefs), None)
-
-    out: list[FigureInfo] = []
-
-    def make(name, builder, caption_key=None, prefix=""):
-        path = fig_dir / f"{name}.png"
-        if force or not path.exists():
+    jobs = _jobs(scenario, beliefs, engine)
+    todo = [j for j in jobs if force or not (fig_dir / f"{j.name}.png").exists()]
+    errors: dict[str, Exception] = {}
+    futures = {}
+    if pool is not None:
+        fig_dir.mkdir(parents=True, exist_ok=True)
+        futures = {j.name: pool.submit(_draw, j.builder, fig_dir / f"{j.name}.png")
+                   for j in todo if j.pooled}
+    try:
+        for j in todo:
+            if j.name in futures:
+                continue
             try:
-                result = builder()
+                result = j.builder()
             except Exception as e:  # one broken figure must not sink the report: record it
                 if failures is None:
                     raise
-                failures.append((name, f"{type(e).__name__}: {e}"))
+                errors[j.name] = e
                 plt.close("all")
-                return
-            save_figure(result, path)
-        out.append(FigureInfo(name, path, prefix + CAPTIONS[caption_key or name]))
+                continue
+            save_figure(result, fig_dir / f"{j.name}.png")
+        for name, future in futures.items():
+            error = future.result()
+            if error is not None:
+                if failures is None:
+                    raise error
+                errors[name] = error
+    finally:
+        for future in futures.values():
+            future.cancel()
+        plt.close("all")
+    if failures is not None:
+        failures.extend((j.name, f"{type(errors[j.name]).__name__}: {errors[j.name]}")
+                        for j in jobs if j.name in errors)
+    return [FigureInfo(j.name, fig_dir / f"{j.name}.png", j.caption) for j in jobs
+            if j.name not in errors]
+
+
+def _jobs(scenario: Scenario, beliefs: dict, engine: str | None) -> list[_Job]:
+    """Every figure of the run, in report order."""
+    out: list[_Job] = []
+
+    def make(name, builder, caption_key=None, prefix="", pooled=False):
+        out.append(_Job(name, builder, prefix + CAPTIONS[caption_key or name], pooled))
 
     def updated(name):  # the beliefs after each attempt (the prior alone if none was made)
         dts = beliefs[name]
@@ -60,10 +145,12 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
 
     make("fig3_likelihoods", lambda: fig3_likelihoods(scenario))
     if engine is not None:
-        make("fig4_particle_clouds", lambda: fig4_particle_clouds(beliefs[engine], scenario))
+        make("fig4_particle_clouds", functools.partial(fig4_particle_clouds, beliefs[engine], scenario),
+             pooled=True)
         planned = [dt for dt in beliefs[engine] if "planner" in dt.children]
         if planned:
-            make("fig4d_planner", lambda: fig4d_planner(planned, scenario.stability.threshold))
+            make("fig4d_planner", functools.partial(fig4d_planner, planned, scenario.stability.threshold),
+                 pooled=True)
         make("stability_landscape", lambda: stability_landscape(updated(engine), scenario))
     if beliefs:
         # the dense grid is the reference wherever it applies (pose-only models), computed from
@@ -82,7 +169,8 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
         runs = {n: dts for n, dts in beliefs.items() if not is_exact(dts[-1])}
         has_ess, has_temper = ess_panels(runs)
         if has_ess or has_temper:  # nothing to draw for exact engines: no empty figure
-            make("ess_tempering", lambda: ess_tempering(runs), "ess_tempering" if has_temper else "ess")
+            make("ess_tempering", functools.partial(ess_tempering, runs),
+                 "ess_tempering" if has_temper else "ess", pooled=True)
     for name in beliefs:
         for dt in updated(name):
             if is_exact(dt):
@@ -94,11 +182,10 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
             # trace and rank plots read chains: MCMC chains or independent replicates, never the
             # storage order of one weighted particle set
             if chains or str(dt.attrs.get("kind", "")) == "mcmc":
-                make(f"{tag}-trace", functools.partial(arviz_trace, dt), "trace", prefix)
+                make(f"{tag}-trace", functools.partial(arviz_trace, dt), "trace", prefix, True)
             if chains:  # rank plots compare chains
-                make(f"{tag}-rank", functools.partial(arviz_rank, dt), "rank", prefix)
-            make(f"{tag}-pair", functools.partial(arviz_pair, dt), "pair", prefix)
+                make(f"{tag}-rank", functools.partial(arviz_rank, dt), "rank", prefix, True)
+            make(f"{tag}-pair", functools.partial(arviz_pair, dt), "pair", prefix, True)
             if "sample_stats" in dt.children and "energy" in dt["sample_stats"]:
-                make(f"{tag}-energy", functools.partial(arviz_energy, dt), "energy", prefix)
-    plt.close("all")
+                make(f"{tag}-energy", functools.partial(arviz_energy, dt), "energy", prefix, True)
     return out
