@@ -54,9 +54,7 @@ def demo(
         workers = figure_workers()
     except ValueError as e:
         raise CLIError(str(e)) from None
-    # made first: its process imports the figure libraries while this one runs the episode
-    with contextlib.ExitStack() as stack, progress() as bar, staged_run_dir(out, force=force) as stage:
-        pool = stack.enter_context(figure_pool(workers)) if workers else None
+    with progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
         write_plugins_json(stage, plugins)
         t0 = time.perf_counter()
@@ -64,7 +62,9 @@ def demo(
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        run_figures(stage, engine=name, pool=pool)
+        # made here, not before the episode: its imports would compete with the episode
+        with figure_pool(workers) if workers else contextlib.nullcontext() as pool:
+            run_figures(stage, engine=name, pool=pool)
         timings["figures_s"] = time.perf_counter() - t0
         run = RunDir(stage)
         run.write_json(run.timings_file, timings)  # the report shows the phases before it

@@ -53,17 +53,10 @@ def figure_workers() -> int:
 
 
 def figure_pool(workers: int = 1) -> ProcessPoolExecutor:
-    """A pool of ``workers`` spawned processes for :func:`generate_run_figures`, already importing
-    the figure libraries (about 2.5 s of a CPU on the bench machine), so that made early (before
-    the episode) that cost is hidden; use it as a context manager."""
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
-    for _ in range(workers):
-        pool.submit(_warm)
-    return pool
-
-
-def _warm() -> None:
-    import arviz_plots  # noqa: F401 - imported by the views on first use; here ahead of them
+    """A pool of ``workers`` spawned processes for :func:`generate_run_figures` (a context
+    manager).  Spawned, not forked: this process has started JAX's threads.  Each first imports
+    the figure libraries (~2.5 s of a CPU here), while this process draws its own share."""
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
 
 
 def _draw(builder, path) -> Exception | None:
