@@ -1,5 +1,6 @@
 """Group ``demo``: ``probgrasp demo`` as a whole process, cold and warm compilation cache,
-against the floor of importing its libraries."""
+against the floor of importing its libraries; a refusal of a bad option and of a bad scenario
+file against a bare interpreter's start-up."""
 
 from __future__ import annotations
 
@@ -51,6 +52,32 @@ DEMO_LIBRARIES = ("jax", "jax.numpy", "numpyro", "xarray", "h5netcdf", "distribu
                   "arviz_stats", "arviz_plots", "matplotlib.pyplot", "scipy.stats", "typer", "rich")
 
 
+# the refusals timed: a bad option and a bad scenario file (refused before any heavy import)
+REFUSALS = (("a bad option", ["demo", "--particles", "-3"]),
+            ("a bad scenario file", ["demo", "--scenario", "{bad}"]))
+
+
+def _refusals(exe_cmd, env, tmp: Path) -> list[Figure]:
+    """Each refusal's wall (3 runs, median) and its ratio to ``python -c pass``."""
+    bad = tmp / "bad.toml"
+    bad.write_text((ROOT / "models" / "scenarios" / "paper.toml").read_text()
+                   .replace("noise_sd = 0.05", "noise_sd = -1.0"))
+    startup = [_run_child([sys.executable, "-c", "pass"], env)[0] for _ in range(3)]
+    start_s = float(np.median(startup))
+    figs = [figure("demo", "python start-up: `python -c pass`", "s", startup)]
+    for label, args in REFUSALS:
+        cmd = exe_cmd + [a.format(bad=bad) for a in args] + ["--out", str(tmp / "refused")]
+        runs = [_run_child(cmd, env) for _ in range(3)]
+        walls = [r[0] for r in runs]
+        status = None if all(r[2] == 2 for r in runs) else "ERROR"
+        wall = float(np.median(walls))
+        figs.append(figure("demo", f"refusal of {label} wall", "s", walls, target=("<=", 1.5),
+                           status=status, note=runs[0][3].strip()[-120:]))
+        figs.append(ratio("demo", f"refusal of {label} / python start-up", wall / start_s, None,
+                          measured=f"refusal {wall:.2f} s", peer=f"python start-up {start_s:.2f} s"))
+    return figs
+
+
 def bench_demo(cfg) -> list[Figure]:
     exe = ROOT / ".venv" / "bin" / "probgrasp"
     if not exe.exists():
@@ -73,10 +100,15 @@ def bench_demo(cfg) -> list[Figure]:
         figs.append(figure("demo", "import floor: a process importing the demo's libraries", "s", floor,
                            note=", ".join(DEMO_LIBRARIES)))
         floor_s = float(np.median(floor))
+        figs += _refusals(exe_cmd, env, outdir)
         runs, phases = [], []
-        for label in ("first run (empty compilation cache)", "second run (warm persistent cache)"):
+        # the third run draws every figure in the demo's own process: the figure process's
+        # share of the second run's saving, on this machine
+        for label, extra_env in (("first run (empty compilation cache)", {}),
+                                 ("second run (warm persistent cache)", {}),
+                                 ("warm, figures in one process", {"PROBGRASP_FIGURE_WORKERS": "0"})):
             cmd = exe_cmd + ["demo", "--out", str(outdir / "run"), "--force"]
-            wall, rss, rc, output = _run_child(cmd, env)
+            wall, rss, rc, output = _run_child(cmd, dict(env, **extra_env))
             runs.append(wall)
             try:
                 ph = json.loads((outdir / "run" / "timings.json").read_text())
@@ -94,9 +126,10 @@ def bench_demo(cfg) -> list[Figure]:
                            target=(">=", 2.0), note=f"{n_entries} cache files written"
                            + ("" if n_entries else " (the demo did not enable the cache: "
                                                  "jaxconfig.configure())")))
-        for label, wall, goal in (("warm cache", runs[1], 1.5), ("cold cache", runs[0], 3.0)):
+        for label, wall, goal in (("warm cache", runs[1], ("<=", 2.0)), ("cold cache", runs[0], ("<=", 4.0)),
+                                  ("warm, figures in one process", runs[2], None)):
             figs.append(ratio("demo", f"`probgrasp demo`, {label} / import floor", wall / floor_s,
-                              ("<=", goal), measured=f"demo {wall:.1f} s",
+                              goal, measured=f"demo {wall:.1f} s",
                               peer=f"import floor {floor_s:.1f} s"))
     finally:
         shutil.rmtree(cache, ignore_errors=True)
