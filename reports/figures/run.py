@@ -13,6 +13,7 @@ import functools
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import NamedTuple
 
@@ -92,11 +93,11 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
     futures = {}
     if pool is not None:
         fig_dir.mkdir(parents=True, exist_ok=True)
-        futures = {j.name: pool.submit(_draw, j.builder, fig_dir / f"{j.name}.png")
+        futures = {j: pool.submit(_draw, j.builder, fig_dir / f"{j.name}.png")
                    for j in todo if j.pooled}
     try:
         for j in todo:
-            if j.name in futures:
+            if j in futures:
                 continue
             try:
                 result = j.builder()
@@ -107,12 +108,15 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
                 plt.close("all")
                 continue
             save_figure(result, fig_dir / f"{j.name}.png")
-        for name, future in futures.items():
-            error = future.result()
+        for j, future in futures.items():
+            try:
+                error = future.result()
+            except BrokenProcessPool:  # the process died (killed, out of memory): draw it here
+                error = _draw(j.builder, fig_dir / f"{j.name}.png")
             if error is not None:
                 if failures is None:
                     raise error
-                errors[name] = error
+                errors[j.name] = error
     finally:
         for future in futures.values():
             future.cancel()
