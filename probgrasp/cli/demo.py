@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
 import typer
 
 from probgrasp.cli.common import (
+    CLIError,
     check_engines_fit,
     check_memory,
     engine_names,
@@ -15,7 +17,6 @@ from probgrasp.cli.common import (
     plugin_option,
     progress,
     scenario_from,
-    setup_jax,
     versions,
 )
 
@@ -35,7 +36,6 @@ def demo(
                              "scenario's stability.stop)"),
 ):
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
-    setup_jax()
     from probgrasp.plugins import write_plugins_json
     from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
@@ -48,7 +48,12 @@ def demo(
     check_memory(sc, [(name, fitted[name], {})])
     from probgrasp.demo import run_demo
     from probgrasp.report import build_report, run_figures
+    from probgrasp.reports.figures import figure_pool, figure_workers
 
+    try:
+        workers = figure_workers()
+    except ValueError as e:
+        raise CLIError(str(e)) from None
     with progress() as bar, staged_run_dir(out, force=force) as stage:
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
         write_plugins_json(stage, plugins)
@@ -57,7 +62,9 @@ def demo(
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        run_figures(stage, engine=name)
+        # made here, not before the episode: its imports would compete with the episode
+        with figure_pool(workers) if workers else contextlib.nullcontext() as pool:
+            run_figures(stage, engine=name, pool=pool)
         timings["figures_s"] = time.perf_counter() - t0
         run = RunDir(stage)
         run.write_json(run.timings_file, timings)  # the report shows the phases before it
