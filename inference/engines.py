@@ -1,6 +1,6 @@
 """The engine registry: a name (CLI ``--engine``, comparison lists, sweep files) -> an engine.
 
-The five shipped engines are registered here; a user's engine registers from their own module
+The six shipped engines are registered here; a user's engine registers from their own module
 with :func:`register_engine` (a ``--plugin`` file or module) or through the entry-point group
 ``probgrasp.engines`` (``name = "package.module:factory"``, loaded the first time the registry
 is read).  A factory is called as ``factory(model, scenario, **overrides)`` and returns an
@@ -187,6 +187,13 @@ def _nuts(model, scenario, **kw):
     return NUTSEngine(model, scenario, **kw)
 
 
+def _manifold(model, scenario, **kw):
+    """Importance sampling on the newest touch's contact manifold (exact weights, any noise)."""
+    from probgrasp.inference.manifold import ManifoldEngine
+
+    return ManifoldEngine(model, scenario, **kw)
+
+
 def _grid(model, scenario, **kw):
     """Dense-grid reference posterior over the pose (pose-only models)."""
     from probgrasp.inference.grid import GridEngine
@@ -195,7 +202,7 @@ def _grid(model, scenario, **kw):
 
 
 for _name, _factory in (("pf-paper", _pf_paper), ("pf-bayes", _pf_bayes), ("smc", _smc),
-                        ("nuts", _nuts), ("grid", _grid)):
+                        ("nuts", _nuts), ("grid", _grid), ("manifold", _manifold)):
     register_engine(_name, _factory, source="builtin")
 
 BUILTIN_ENGINES = tuple(_REGISTRY)
