@@ -148,8 +148,9 @@ class ManifoldEngine(SequentialEngine):
                           extra={"defensive_weight": jnp.zeros((), jnp.float32)})
 
     # -- the proposal ------------------------------------------------------------------------
-    def _geometry(self, obs, a):
-        """Grasp, readings and scored fingers of slot ``a``, and the prior in its gripper frame."""
+    def _geometry(self, obs, a, t):
+        """Grasp, readings and scored fingers of slot ``a``, the prior in its gripper frame, and
+        the other scored fingers of attempts ``<= t``."""
         sc = self.scenario
         g = obs.grasp[a].astype(jnp.float32)
         d = obs.distance[a].astype(jnp.float32)
@@ -162,7 +163,11 @@ class ManifoldEngine(SequentialEngine):
         vs = c * c * var[0] + s * s * var[1]
         vt = s * s * var[0] + c * c * var[1]
         cst = c * s * (var[1] - var[0])
+        slots = jnp.arange(obs.capacity)
+        other = (obs.mask & (slots <= t) & (slots != a))[:, None] & obs.touched
         return dict(g=g, d=d, scored=scored, c=c, s=s, ms=ms, vs=vs, mt=mt, slope=cst / vs,
+                    og=obs.grasp.astype(jnp.float32), od=obs.distance.astype(jnp.float32),
+                    oscored=other.astype(jnp.float32),
                     vt_s=jnp.maximum(vt - cst * cst / vs, 1e-12), mu_th=mu[2],
                     sd_th=jnp.sqrt(var[2]))
 
@@ -182,16 +187,31 @@ class ManifoldEngine(SequentialEngine):
         both = geo["scored"][0] * geo["scored"][1]
         return both * (geo["d"][0] + geo["d"][1] - T[..., 0] - T[..., 1]) / (math.sqrt(2) * sd)
 
-    def _t0_conditional(self, geo, s0, T):
-        """Mean and variance of ``t0 | s0, theta0``: prior's ``t0 | s0`` x the scored fingers."""
-        sd2 = self.scenario.sensor.noise_sd ** 2
+    def _t0_conditional(self, geo, s0, th, T):
+        """Mean and variance of ``t0 | s0, theta0``: the prior's ``t0 | s0`` x the manifold
+        attempt's scored fingers x every other scored finger, linearised in ``t0`` (secant over
+        +-1 sd of the first two factors' product)."""
+        sc = self.scenario
+        sd2 = sc.sensor.noise_sd ** 2
         a1, a2 = geo["scored"][0], geo["scored"][1]
         y1 = geo["d"][0] - T[..., 0]
         y2 = T[..., 1] - geo["d"][1]
         mp = geo["mt"] + geo["slope"] * (s0 - geo["ms"])
         prec = 1.0 / geo["vt_s"] + (a1 + a2) / sd2
-        m = (mp / geo["vt_s"] + (a1 * y1 + a2 * y2) / sd2) / prec
-        return m, 1.0 / prec
+        m0 = (mp / geo["vt_s"] + (a1 * y1 + a2 * y2) / sd2) / prec
+        h = jax.lax.rsqrt(prec)
+        plus = raw_distances(sc.shape, sc.gripper_model, geo["og"],
+                             self._pose(geo, s0, m0 + h, th)[..., None, :])
+        minus = raw_distances(sc.shape, sc.gripper_model, geo["og"],
+                              self._pose(geo, s0, m0 - h, th)[..., None, :])
+        slope = (plus - minus) / (2 * h[..., None, None])
+        mid = 0.5 * (plus + minus)
+        # a finger the geometry has miss (or start inside) reads nothing about t0 here
+        use = geo["oscored"] * ((mid > 0) & (mid < sc.gripper.max_opening))
+        p_other = jnp.sum(use * slope * slope, (-2, -1)) / sd2
+        shift = jnp.sum(use * slope * (geo["od"] - mid), (-2, -1)) / sd2
+        prec = prec + p_other
+        return m0 + shift / prec, 1.0 / prec
 
     def _nodes(self, geo):
         lo = geo["mu_th"] - BOX_SD * geo["sd_th"]
@@ -224,7 +244,7 @@ class ManifoldEngine(SequentialEngine):
         frac = jnp.where(gauss, jnp.clip(-z0 / jnp.where(z1 != z0, z1 - z0, 1.0), 0.0, 1.0), 0.5)
         th = nodes[:-1] + frac * h
         T = self._offsets(geo, s0, th)
-        m, v = self._t0_conditional(geo, s0, T)
+        m, v = self._t0_conditional(geo, s0, th, T)
         k = jnp.broadcast_to(jnp.arange(nodes.shape[0] - 1), th.shape)
         lg = self._log_g_theta(th, nodes, k, z0, z1, a, b, gauss) - 0.5 * (_LOG_2PI + jnp.log(v))
         pose = self._pose(geo, s0, m, th)
@@ -273,7 +293,7 @@ class ManifoldEngine(SequentialEngine):
         cap = obs.capacity
         slots = jnp.arange(cap)
         score = jnp.where(slots <= t, obs.touched.sum(-1) * cap + slots, -1)
-        geo = self._geometry(obs, jnp.argmax(score))
+        geo = self._geometry(obs, jnp.argmax(score), t)
         nodes = self._nodes(geo)
         box = self._s0_boxes(geo, nodes, log_target)
         return geo, nodes, box, log_target
@@ -294,7 +314,7 @@ class ManifoldEngine(SequentialEngine):
         k = jnp.clip(jnp.searchsorted(nodes, th, side="right") - 1, 0, nodes.shape[0] - 2)
         comps = self._components(geo, nodes, s0[:, None])
         z0, z1, a, b, gauss = (jnp.take_along_axis(x, k[:, None], -1)[:, 0] for x in comps)
-        m, v = self._t0_conditional(geo, s0, self._offsets(geo, s0, th))
+        m, v = self._t0_conditional(geo, s0, th, self._offsets(geo, s0, th))
         log_qm = (log_cell[cell] - jnp.log(ds) + jnp.take_along_axis(log_pi[cell], k[:, None], -1)[:, 0]
                   + self._log_g_theta(th, nodes, k, z0, z1, a, b, gauss)
                   - 0.5 * (_LOG_2PI + jnp.log(v) + jnp.square(t0 - m) / v))
@@ -329,7 +349,7 @@ class ManifoldEngine(SequentialEngine):
         x = _tn_sample(u, ak, jnp.where(gk, bk, ak + 1.0))
         frac = jnp.where(gk, (x - z0k) / jnp.where(z1k != z0k, z1k - z0k, 1.0), u)
         th = nodes[k] + jnp.clip(frac, 0.0, 1.0) * (nodes[k + 1] - nodes[k])
-        m, v = self._t0_conditional(geo, s0, self._offsets(geo, s0, th))
+        m, v = self._t0_conditional(geo, s0, th, self._offsets(geo, s0, th))
         t0 = m + jnp.sqrt(v) * jax.random.normal(k_t, (n,))
         pose = jnp.where(from_prior[:, None], p_pose, self._pose(geo, s0, t0, th))
         return pose, from_prior
