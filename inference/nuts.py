@@ -25,7 +25,16 @@ split R-hat < 1.05 on every site) and, in ``extra``, the divergences, step size 
 per-chain draw statistics (``diverging``, ``energy``, ...) for ArviZ's ``sample_stats``.
 NUTS is a local sampler: with a precise sensor its chains lock into one ``theta0`` mode each,
 which shows up as R-hat >> 1 and as per-chain mode masses of 0 or 1
-(``info.extra["chain_mass_theta0_positive"]``).
+(``info.extra["chain_mass_theta0_positive"]``).  So that the chains can find every mode, they
+start from a weighted population of the posterior (``init="population"``, default): for a
+pose-only model the :mod:`~probgrasp.inference.manifold` engine's exact importance sample of the
+same history, otherwise prior draws weighted by the likelihood; chain ``c`` starts at the
+population's ``(c + u)/C`` quantile of ``theta0`` (systematic over the ``theta0``-sorted weights),
+so two modes of comparable mass both get chains.  What NUTS cannot check it flags: besides the
+R-hat and divergence rule, ``converged`` is False when the population holds both ``theta0``
+signs (mass in ``[MODE_MIN, 1 - MODE_MIN]``) but every chain ends in one, or when the chains'
+pooled mode mass differs from the population's by more than :data:`MODE_MASS_TOL`
+(``extra["start_mass_theta0_positive"]``).  ``init="prior"`` starts every chain at a prior draw.
 """
 
 from __future__ import annotations
@@ -43,19 +52,30 @@ from numpyro.infer import MCMC, NUTS, init_to_sample
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import initialize_model
 
-from probgrasp.inference.belief import Belief
+from probgrasp.inference.belief import Belief, normalise_log_weights
 from probgrasp.inference.contract import blank_info
+from probgrasp.inference.manifold import ManifoldEngine
 from probgrasp.inference.steps.weigh import LOG_LIK_FLOOR
 from probgrasp.models.feynman_kac import feynman_kac
-from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites, log_likelihood_fn
+from probgrasp.models.grasp_model import (
+    POSE_SITES,
+    GraspModel,
+    joint_model,
+    latent_sites,
+    log_likelihood_fn,
+)
 from probgrasp.models.observations import Observations
 from probgrasp.models.scenario import Scenario
 
-__all__ = ["NUTSEngine", "NUTSState", "EXTRA_FIELDS", "RHAT_MAX"]
+__all__ = ["NUTSEngine", "NUTSState", "EXTRA_FIELDS", "RHAT_MAX", "MODE_MASS_TOL", "MODE_MIN",
+           "START_POPULATION"]
 
 EXTRA_FIELDS = ("diverging", "energy", "num_steps", "accept_prob", "adapt_state.step_size")
 RHAT_MAX = 1.05  # split R-hat above this flags non-convergence (Vehtari et al. 2021 use 1.01
 # for final results; 1.05 keeps 4 x 500 draws of a well-mixed chain from tripping it by chance)
+MODE_MASS_TOL = 0.2  # C = 4 quantile starts put a mode's mass on a 1/4 lattice: 0.125 at worst
+MODE_MIN = 0.02  # population mass of the smaller theta0 sign above which both signs are modes
+START_POPULATION = 2000  # particles of the start population
 
 
 class NUTSState(NamedTuple):
@@ -73,16 +93,20 @@ class NUTSEngine:
     records = frozenset({"acceptance", "steps", "converged", "unexplained"})
     extra_dims = {
         "divergences": ("chain",), "step_size": ("chain",), "r_hat_max": (), "ess_bulk_min": (),
-        "chain_mass_theta0_positive": ("chain",), "diverging": ("chain", "draw"),
+        "chain_mass_theta0_positive": ("chain",), "start_mass_theta0_positive": (),
+        "diverging": ("chain", "draw"),
         "energy": ("chain", "draw"), "n_steps": ("chain", "draw"),
         "acceptance_rate": ("chain", "draw"), "step_size_draw": ("chain", "draw"),
     }
 
     def __init__(self, model: GraspModel, scenario: Scenario, chains: int | None = None,
                  warmup: int | None = None, samples: int | None = None,
-                 chain_method: str | None = None, driver: str = "jit"):
+                 chain_method: str | None = None, driver: str = "jit", init: str = "population"):
         if driver not in ("jit", "mcmc"):
             raise ValueError(f"driver: must be 'jit' or 'mcmc', got {driver!r}")
+        if init not in ("population", "prior"):
+            raise ValueError(f"init: must be 'population' or 'prior', got {init!r}")
+        self.init_from = init
         self.model, self.scenario, self.driver = model, scenario, driver
         cfg = scenario.nuts
         self.chains = int(chains or cfg.chains)
@@ -94,6 +118,12 @@ class NUTSEngine:
             raise ValueError(f"chain_method: must be 'parallel' or 'vectorized', got {chain_method!r}")
         self.chain_method = chain_method
         self.sites = latent_sites(model, scenario)
+        self._fk = feynman_kac(model, scenario)
+        self._population = None
+        if init == "population" and tuple(self.sites) == POSE_SITES:
+            self._population = ManifoldEngine(model, scenario, n_particles=START_POPULATION)
+        tr = handlers.trace(handlers.seed(model.object_prior, 0)).get_trace(scenario)
+        self._transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
         self._model_fn = functools.partial(joint_model, model, scenario)
         self.mcmc = None
         self.n_traces = 0
@@ -121,20 +151,14 @@ class NUTSEngine:
         jax.eval_shape(build, jax.random.key(0))
         potential_fn_gen, postprocess_fn_gen = gens["potential"], gens["postprocess"]
         init_kernel, sample_kernel = hmc(potential_fn_gen=potential_fn_gen, algo="NUTS")
-        tr = handlers.trace(handlers.seed(self.model.object_prior, 0)).get_trace(self.scenario)
-        transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
         n_total, warmup = self.warmup + self.samples, self.warmup
         target = self.scenario.nuts.target_accept
-        prior = self.model.object_prior
-        scenario, sites = self.scenario, self.sites
+        sites = self.sites
 
-        def one_chain(key, obs):
+        def one_chain(key, z0, obs):
             self.n_traces += 1  # Python side effect: runs only when the sampler is (re)traced
-            k_init, k_run = jax.random.split(key)
-            draw = handlers.trace(handlers.seed(prior, k_init)).get_trace(scenario)
-            z0 = {s: transforms[s].inv(draw[s]["value"]) for s in sites}
             state = init_kernel(z0, warmup, target_accept_prob=target, model_args=(obs,),
-                                rng_key=k_run)
+                                rng_key=key)
 
             def step(st, _):
                 st = sample_kernel(st, model_args=(obs,))
@@ -151,8 +175,37 @@ class NUTSEngine:
             return {s: params[s] for s in sites}, extra
 
         if self.chain_method == "parallel":
-            return jax.pmap(one_chain, in_axes=(0, None))
-        return jax.jit(jax.vmap(one_chain, in_axes=(0, None)))
+            return jax.pmap(one_chain, in_axes=(0, 0, None))
+        return jax.jit(jax.vmap(one_chain, in_axes=(0, 0, None)))
+
+    def _starts(self, rng_key, obs):
+        """Unconstrained start per chain ``site -> (chains,)`` and the population's mass of
+        ``theta0 > 0`` (NaN without a ``theta0`` site or with ``init="prior"``)."""
+        k_pop, k_pick = jax.random.split(rng_key)
+        c = self.chains
+        if self.init_from == "prior":
+            draws = self._fk.prior_draw(k_pop, c)
+            return {s: self._transforms[s].inv(jnp.asarray(draws[s])) for s in self.sites}, np.nan
+        if self._population is not None:
+            pop = self._population
+            st, _ = pop.update(k_pop, pop.init(k_pop), obs)
+            parts, lw = st.particles, st.log_weights
+        else:  # prior draws weighted by the likelihood of the history
+            parts = self._fk.prior_draw(k_pop, START_POPULATION)
+            lw = self._population_log_lik(parts, obs)
+        w = np.exp(np.asarray(normalise_log_weights(jnp.where(jnp.isnan(lw), -jnp.inf, lw)), np.float64))
+        key_site = "theta0" if "theta0" in parts else self.sites[0]
+        order = np.argsort(np.asarray(parts[key_site]))
+        cdf = np.cumsum(w[order])
+        u = (np.arange(c) + float(jax.random.uniform(k_pick))) / c
+        idx = order[np.minimum(np.searchsorted(cdf, u * cdf[-1]), len(order) - 1)]
+        starts = {s: self._transforms[s].inv(jnp.asarray(np.asarray(parts[s])[idx])) for s in self.sites}
+        mass = float(np.sum(w * (np.asarray(parts["theta0"]) > 0))) if "theta0" in parts else np.nan
+        return starts, mass
+
+    @functools.cached_property
+    def _population_log_lik(self):
+        return jax.jit(jax.vmap(log_likelihood_fn(self.model, self.scenario), (0, None)))
 
     def init(self, rng_key) -> NUTSState:
         """Prior draws in the ``(chains, samples)`` layout (the belief before any attempt)."""
@@ -160,16 +213,19 @@ class NUTSEngine:
         return NUTSState({s: draws[s].reshape(self.chains, self.samples) for s in self.sites}, None)
 
     def update(self, rng_key, state: NUTSState, obs: Observations):
-        """Run warm-up + sampling on the whole history (state is not needed: NUTS restarts)."""
+        """Run warm-up + sampling on the whole history from the start population's chains
+        (state is not needed: NUTS restarts)."""
+        k_start, k_run = jax.random.split(rng_key)
+        z0, start_mass = self._starts(k_start, obs)
         if self.driver == "mcmc":
-            self.mcmc.run(rng_key, obs, extra_fields=EXTRA_FIELDS)
+            self.mcmc.run(k_run, obs, extra_fields=EXTRA_FIELDS, init_params=z0)
             draws = self.mcmc.get_samples(group_by_chain=True)
             extra = self.mcmc.get_extra_fields(group_by_chain=True)
         else:
-            draws, extra = self._run(jax.random.split(rng_key, self.chains), obs)
+            draws, extra = self._run(jax.random.split(k_run, self.chains), z0, obs)
         draws = {s: jnp.asarray(draws[s]) for s in self.sites}
         extra = {k: np.asarray(v) for k, v in extra.items()}
-        info = self.diagnostics(draws, extra)
+        info = self.diagnostics(draws, extra, start_mass)
         t = int(obs.count) - 1
         if t >= 0:  # the contract's rule: no draw explains the newest reading
             ll = np.asarray(self._new_log_lik(draws, obs.only(t)))
@@ -183,9 +239,10 @@ class NUTSEngine:
         one = log_likelihood_fn(self.model, self.scenario)
         return jax.jit(jax.vmap(jax.vmap(one, (0, None)), (0, None)))
 
-    def diagnostics(self, draws: dict, extra: dict):
+    def diagnostics(self, draws: dict, extra: dict, start_mass: float = np.nan):
         """The update's :class:`EngineInfo`: acceptance, leapfrog steps and a convergence verdict
-        (no divergences, split R-hat below :data:`RHAT_MAX` on every site)."""
+        (no divergences, split R-hat below :data:`RHAT_MAX` on every site, and the chains'
+        ``theta0`` modes agree with the start population's, ``start_mass``: see the module doc)."""
         x = {s: np.asarray(v, np.float64) for s, v in draws.items()}
         rhat = [float(split_gelman_rubin(v)) for v in x.values()] if self.chains > 1 else []
         div = np.asarray(extra["diverging"]).sum(-1)
@@ -204,7 +261,14 @@ class NUTSEngine:
             "step_size_draw": np.asarray(extra["adapt_state.step_size"]),
         }
         if "theta0" in x:
-            more["chain_mass_theta0_positive"] = (x["theta0"] > 0).mean(-1)
+            chain_mass = (x["theta0"] > 0).mean(-1)
+            more["chain_mass_theta0_positive"] = chain_mass
+            more["start_mass_theta0_positive"] = np.asarray(start_mass, np.float64)
+            if np.isfinite(start_mass):
+                both = MODE_MIN < start_mass < 1 - MODE_MIN
+                one_mode = bool(np.all(chain_mass > 0.5) or np.all(chain_mass < 0.5))
+                off = abs(float(chain_mass.mean()) - start_mass) > MODE_MASS_TOL
+                converged = converged and not (both and one_mode) and not off
         return blank_info(
             acceptance=np.asarray(np.mean(extra["accept_prob"]), np.float32),
             steps=np.asarray(np.round(np.mean(extra["num_steps"])), np.int32),

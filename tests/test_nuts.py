@@ -2,6 +2,7 @@
 
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax_compiles import logged_compiles
@@ -10,9 +11,10 @@ from test_grid import linear_obs, paper_first_grasp
 from probgrasp.inference.belief import belief_summary
 from probgrasp.inference.contract import sample_stats
 from probgrasp.inference.grid import grid_posterior
-from probgrasp.inference.nuts import NUTSEngine
-from probgrasp.models import Scenario, get_model, load_scenario
+from probgrasp.inference.nuts import MODE_MIN, NUTSEngine
+from probgrasp.models import Observations, Scenario, get_model, load_scenario
 from probgrasp.models.oracle import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
+from probgrasp.sim import sense
 
 SITES = ("x0", "y0", "theta0")
 
@@ -63,11 +65,42 @@ def test_a_stuck_chain_is_not_converged(linear_engine):
         assert not bool(eng.diagnostics(stuck, extra).converged)
 
 
+def test_mode_flags_from_the_start_population(linear_engine):
+    """Chains that all end in one theta0 sign while the population holds both are not converged;
+    nor are chains whose pooled mode mass is off the population's by more than MODE_MASS_TOL."""
+    _, _, eng = linear_engine
+    c, d = eng.chains, 50
+    rng = np.random.default_rng(1)
+    extra = {"diverging": np.zeros((c, d), bool), "adapt_state.step_size": np.full((c, d), 0.1),
+             "energy": np.zeros((c, d)), "num_steps": np.ones((c, d)), "accept_prob": np.ones((c, d))}
+    one_mode = {s: rng.normal(size=(c, d)) for s in SITES}
+    one_mode["theta0"] = -15 + rng.normal(size=(c, d))  # every chain at theta0 < 0, well mixed
+    assert bool(eng.diagnostics(one_mode, extra, start_mass=0.0).converged)
+    assert bool(eng.diagnostics(one_mode, extra, start_mass=MODE_MIN / 2).converged)
+    assert not bool(eng.diagnostics(one_mode, extra, start_mass=0.3).converged)  # a mode unvisited
+    info = eng.diagnostics(one_mode, extra, start_mass=0.3)
+    assert float(info.extra["start_mass_theta0_positive"]) == 0.3
+    # the population has no mass at theta0 > 0 but the chains are there: off by 1 > MODE_MASS_TOL
+    other = dict(one_mode, theta0=-one_mode["theta0"])
+    assert not bool(eng.diagnostics(other, extra, start_mass=0.0).converged)
+
+
+def test_chains_start_at_quantiles_of_the_population(linear_engine):
+    _, obs, eng = linear_engine
+    z0, mass = eng._starts(jax.random.key(3), obs.upto(1))
+    th = np.asarray(z0["theta0"])
+    assert set(z0) == set(SITES) and th.shape == (eng.chains,) and np.all(np.isfinite(th))
+    assert np.all(np.diff(th) >= 0)  # systematic picks over the theta0-sorted weights
+    assert 0.0 <= mass <= 1.0
+
+
 def test_nuts_engine_arguments():
     with pytest.raises(ValueError, match="driver"):
         NUTSEngine(get_model("paper"), Scenario(), driver="nope")
     with pytest.raises(ValueError, match="chain_method"):
         NUTSEngine(get_model("paper"), Scenario(), chain_method="sequentially")
+    with pytest.raises(ValueError, match="init"):
+        NUTSEngine(get_model("paper"), Scenario(), init="random")
 
 
 @pytest.mark.slow
@@ -114,3 +147,21 @@ def test_nuts_on_the_paper_first_grasp_locks_into_modes(name):
             # 500 draws, ESS ~100-500 per chain: 0.35 sd is >= 3.5 MC se
             assert abs(x.mean() - m) < 0.35 * sd, (c, s)
             assert abs(x.std() / sd - 1) < 0.25, (c, s)
+
+
+@pytest.mark.slow
+def test_nuts_finds_the_right_mode_after_an_off_centre_grasp():
+    """Issue 26's case (noise 0.01, off-centre first grasp): chains started from the manifold
+    population sit in the grid's mode (mode mass within 0.05) or the update is flagged."""
+    sc = load_scenario("precise-sensor")
+    model = get_model("paper")
+    g = jnp.asarray([0.2, -0.1, 6.0])
+    d, t = sense(jax.random.key(5), sc.shape, sc.gripper_model, g, jnp.asarray(sc.object.true_pose),
+                 sc.sensor.noise_sd, 0.0)
+    obs = Observations.empty(sc.loop.max_attempts).append(g, d, t)
+    gp = grid_posterior(model, sc, obs)
+    eng = NUTSEngine(model, sc, chains=4, warmup=300, samples=300)
+    st, info = eng.update(jax.random.key(0), eng.init(jax.random.key(1)), obs)
+    mass = float(belief_summary(eng.belief(st))["mass_theta0_positive"])
+    assert abs(mass - gp.mass_theta0_positive) < 0.05 or not bool(info.converged)
+    assert abs(float(info.extra["start_mass_theta0_positive"]) - gp.mass_theta0_positive) < 0.05
