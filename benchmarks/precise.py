@@ -5,10 +5,10 @@
 Table: for each noise in :data:`NOISES` (the ``precise-sensor`` scenario with ``sensor.noise_sd``
 replaced; 0.05 is the paper's, 0.002 the shipped ``precise-2e-3``) and each of ``R`` held-out
 recordings (true pose drawn from the prior, an off-centre first grasp and a second grasp near the
-truth, all from seeds :data:`RECORDING_SEED` + r, which no test uses), every engine assimilates
-the two attempts at the scenario's N = 2,000 and is scored after each against the grid
-(:func:`probgrasp.inference.grid.grid_posterior`, its flags shown): mean error in reference sd
-per coordinate, sd ratio, mode mass (``theta0 > 0``) difference, log-evidence difference,
+truth turned by ~90 degrees, all from seeds :data:`RECORDING_SEED` + r, which no test uses),
+every engine assimilates the two attempts at the scenario's N = 2,000 and is scored after each
+against the grid (:func:`probgrasp.inference.grid.grid_posterior`, its flags shown): mean error
+in reference sd per coordinate, sd ratio, mode mass (``theta0 > 0``) difference, log-evidence difference,
 ESS/N, seconds per update (compile excluded: one warm-up update per engine and noise first)
 and flags.  Loop: ``E`` closed-loop episodes per engine at noise 0.01 and 0.002 with true poses
 drawn from the prior (seeds :data:`EPISODE_SEED` + e): attempts, share truly stable, share of
@@ -62,7 +62,10 @@ def recording(sc, r):
     mu, sd = jnp.asarray(sc.prior.mean), jnp.asarray(sc.prior.sigma_init)
     pose = mu + sd * jax.random.normal(k_pose, (3,))
     g1 = mu + jnp.asarray([0.15, 0.15, 4.0]) * jax.random.normal(k_g1, (3,))  # off-centre
-    g2 = pose + jnp.asarray([0.1, 0.1, 5.0]) * jax.random.normal(k_g2, (3,))  # near the truth
+    # near the truth, turned by ~90 degrees: closing along the long axis pins x0, so the
+    # posterior is a compact blob the grid can resolve (a grasp parallel to the first leaves a
+    # thin ridge along x0 that no lattice of MAX_POINTS cells resolves at noise 0.002)
+    g2 = pose + jnp.asarray([0.0, 0.0, 90.0]) + jnp.asarray([0.1, 0.1, 5.0]) * jax.random.normal(k_g2, (3,))
     obs = Observations.empty(sc.loop.max_attempts)
     for g, k in ((g1, k_s1), (g2, k_s2)):
         d, t = sense(k, sc.shape, sc.gripper_model, g, pose, sc.sensor.noise_sd, sc.sensor.contact_error)

@@ -27,16 +27,16 @@ Proposal ``q_m(s0, theta0, t0) = q(s0) q(theta0 | s0) q(t0 | s0, theta0)``:
 * ``t0 | s0, theta0``: the exact Gaussian conditional of the prior's ``t0 | s0`` times the scored
   fingers' ``N(t0; y_j, sd^2)`` (``y1 = d1 - T1``, ``y2 = T2 - d2``; a finger that reported no
   touch gives no term, so a miss falls back on the prior).
-* ``theta0 | s0``: the prior's ``theta0`` range (mean +- 6 sd) is cut at ``K`` nodes (plus one at
-  ``theta_g``, where ``W`` has its kink); on interval ``k`` the residual ``z = (d1 + d2 - W)/(sqrt 2
-  sd)`` is taken linear between the nodes, and ``theta0`` is drawn from ``N(z; 0, 1)`` truncated to
-  the interval (uniform where ``z`` is flat on it, where ``|z| > Z_CUT`` on all of it, or where a
-  finger is unscored).  Interval ``k`` is picked with probability ``pi_k``: the importance ratio
-  ``p(O_k, T_1:t) / g_k(O_k)`` of the exact target at the component's representative point
-  ``O_k`` (its ``z = 0`` point, clipped to the interval, with ``t0`` at its conditional mean) --
-  the component's mass when it matches the target's shape.  The target there includes every
-  earlier attempt, so later attempts pick the branches where the manifold meets the earlier
-  ones.
+* ``theta0 | s0``: the prior's ``theta0`` range (mean +- 6 sd) is cut at ``K`` nodes (plus the
+  kinks of ``W``, ``theta_g + k 90`` degrees, jaws square to a side); on interval ``k`` the
+  residual ``z = (d1 + d2 - W)/(sqrt 2 sd)`` is taken linear between the nodes, and ``theta0`` is
+  drawn from ``N(z; 0, 1)`` truncated to the interval (uniform where ``z`` is flat on it, where
+  ``|z| > Z_CUT`` on all of it, or where a finger is unscored). Interval ``k`` is picked with
+  probability ``pi_k``: the importance ratio ``p(O_k, T_1:t) / g_k(O_k)`` of the exact target at
+  the component's representative point ``O_k`` (its ``z = 0`` point, clipped to the interval, with
+  ``t0`` at its conditional mean) -- the component's mass when it matches the target's shape. The
+  target there includes every earlier attempt, so later attempts pick the branches where the
+  manifold meets the earlier ones.
 * ``s0``: piecewise uniform on ``M`` cells, cell probabilities ``(1 - FLOOR) h_m / sum h +
   FLOOR / M`` with ``h_m = sum_k pi_k`` at the cell centre (the posterior's ``s0`` profile); the
   box starts at the prior's ``s0`` mean +- 6 sd and is narrowed ``PASSES - 1`` times to the cells
@@ -82,7 +82,7 @@ __all__ = ["ManifoldEngine", "ALPHA", "CELL_FLOOR", "S_CELLS", "THETA_INTERVALS"
 ALPHA = 0.05  # weight of the prior in the defensive mixture
 CELL_FLOOR = 0.05  # share of the s0 cells' probability spread uniformly over the box
 S_CELLS = 128  # cells of the s0 profile
-THETA_INTERVALS = 256  # intervals of the theta0 range (+1 split at theta_g)
+THETA_INTERVALS = 256  # intervals of the theta0 range (+5 splits at the kinks theta_g + k 90)
 PASSES = 3  # s0 boxes: the prior's, then narrowed twice
 BOX_SD = 6.0  # prior sd either side of the prior mean in the first s0 box and the theta0 range
 MASS_LOG_CUT = 40.0  # nats below the largest cell that still count as mass (grid.py's rule)
@@ -217,7 +217,9 @@ class ManifoldEngine(SequentialEngine):
         lo = geo["mu_th"] - BOX_SD * geo["sd_th"]
         hi = geo["mu_th"] + BOX_SD * geo["sd_th"]
         base = jnp.linspace(lo, hi, THETA_INTERVALS + 1)
-        return jnp.sort(jnp.concatenate([base, jnp.clip(geo["g"][2], lo, hi)[None]]))
+        # W has its kinks where the jaws are square to a side: theta0 = theta_g + k 90 degrees
+        kinks = jnp.clip(geo["g"][2] + 90.0 * jnp.arange(-2, 3), lo, hi)
+        return jnp.sort(jnp.concatenate([base, kinks]))
 
     def _components(self, geo, nodes, s0):
         """Per interval at ``s0`` (broadcast ``(..., 1)`` against nodes): ``z`` at the nodes, the

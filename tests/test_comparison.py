@@ -41,7 +41,7 @@ def test_energy_distance_oracle():
 
 
 def test_make_engine_names():
-    assert BUILTIN_ENGINES == ("pf-paper", "pf-bayes", "smc", "nuts", "grid")
+    assert BUILTIN_ENGINES == ("pf-paper", "pf-bayes", "smc", "nuts", "grid", "manifold")
     with pytest.raises(ValueError, match="unknown engine"):
         make_engine("mcmc", get_model("paper"), Scenario())
 

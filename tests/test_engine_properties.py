@@ -153,7 +153,7 @@ def test_floor_matches_the_particle_filter():
     assert LOG_LIK_FLOOR == FLOOR
 
 
-@pytest.mark.parametrize("name", ["pf-paper", "pf-bayes", "smc"])
+@pytest.mark.parametrize("name", ["pf-paper", "pf-bayes", "smc", "manifold"])
 @settings(**FAST)
 @given(seq=attempts(), seed=st.integers(0, 2**16))
 def test_random_touch_sequences_keep_beliefs_valid_and_flag_collapse(name, seq, seed):
@@ -201,7 +201,7 @@ def test_random_scenarios_keep_beliefs_valid(scenario, grasps, seed):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["pf-paper", "pf-bayes", "smc", "nuts", "grid"])
+@pytest.mark.parametrize("name", ["pf-paper", "pf-bayes", "smc", "nuts", "grid", "manifold"])
 @settings(**{**FAST, "max_examples": 6})
 @given(scenario=scenarios(), grasps=grasp_seq, seed=st.integers(0, 2**16))
 def test_random_scenarios_all_engines_slow(name, scenario, grasps, seed):

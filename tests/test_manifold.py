@@ -130,3 +130,16 @@ def test_new_measurement_does_not_recompile(engine, two_attempts):
         st, _ = engine.update(jax.random.key(7), st, new)
         jax.block_until_ready(st.log_weights)
     assert not [c for c in compiles if "Compiling" in c and "_update" in c], compiles
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("attempts", ["one", "two"])
+def test_manifold_is_calibrated_at_paper_size(attempts):
+    # the settings of test_calibration's engines at the paper's size (N = 2000, R = 500, L = 99,
+    # Holm over the sites at 1 %); chunks of 50 replications bound the vmapped profile's memory
+    from probgrasp.inference.studies.calibration import DEFAULT_GRASPS, run_sbc
+
+    res = run_sbc("manifold", MODEL, Scenario(), replications=500, num_draws=99,
+                  grasps=DEFAULT_GRASPS[attempts], rng_key=jax.random.PRNGKey(13), alpha=0.01,
+                  chunk_size=50)
+    assert res.all_passed, res.p_values
