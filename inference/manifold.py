@@ -24,9 +24,10 @@ smooth ``W``), and ``t0`` follows from ``d1 - d2``.
 
 Proposal ``q_m(s0, theta0, t0) = q(s0) q(theta0 | s0) q(t0 | s0, theta0)``:
 
-* ``t0 | s0, theta0``: the exact Gaussian conditional of the prior's ``t0 | s0`` times the scored
-  fingers' ``N(t0; y_j, sd^2)`` (``y1 = d1 - T1``, ``y2 = T2 - d2``; a finger that reported no
-  touch gives no term, so a miss falls back on the prior).
+* ``t0 | s0, theta0``: Gaussian, the prior's ``t0 | s0`` times the scored fingers'
+  ``N(t0; y_j, sd^2)`` (``y1 = d1 - T1``, ``y2 = T2 - d2``; a finger that reported no touch gives
+  no term, so a miss falls back on the prior) times every other attempt's scored fingers,
+  linearised in ``t0`` (a secant over +-1 sd of the first two factors).
 * ``theta0 | s0``: the prior's ``theta0`` range (mean +- 6 sd) is cut at ``K`` nodes (plus the
   kinks of ``W``, ``theta_g + k 90`` degrees, jaws square to a side); on interval ``k`` the
   residual ``z = (d1 + d2 - W)/(sqrt 2 sd)`` is taken linear between the nodes, and ``theta0`` is
