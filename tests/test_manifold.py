@@ -63,17 +63,21 @@ def test_refuses_a_model_with_more_than_the_pose():
 
 
 def test_weights_are_prior_times_likelihood_over_the_proposal(engine, two_attempts):
-    lj = jax.vmap(log_joint_fn(MODEL, SCENARIO), (0, None))
-    for t, (obs, st, _) in enumerate(two_attempts):
-        pose = jnp.stack([st.particles[s] for s in ("x0", "y0", "theta0")], -1)
+    @jax.jit  # one executable, not one per eager op
+    def recompute(particles, obs, t):
+        pose = jnp.stack([particles[s] for s in ("x0", "y0", "theta0")], -1)
         log_qm, log_q = engine.log_proposal(obs, t, pose)
-        log_w = np.asarray(lj(st.particles, obs) - log_q, np.float64)
+        lj = jax.vmap(log_joint_fn(MODEL, SCENARIO), (0, None))(particles, obs)
+        return log_qm, log_q, lj, jax.vmap(engine.fk.log_prior)(particles)
+
+    for t, (obs, st, _) in enumerate(two_attempts):
+        log_qm, log_q, lj, lp0 = recompute(st.particles, obs, t)
+        log_w = np.asarray(lj - log_q, np.float64)
         log_w -= np.log(np.sum(np.exp(log_w - log_w.max()))) + log_w.max()
         # float32 densities of a sharp proposal: 1e-3 nats
         np.testing.assert_allclose(np.asarray(st.log_weights), log_w, atol=2e-3)
         # the defensive prior bounds every weight: w <= likelihood / ALPHA
-        assert np.all(np.asarray(log_q) >= np.log(ALPHA) + np.asarray(
-            jax.vmap(engine.fk.log_prior)(st.particles)) - 1e-4)
+        assert np.all(np.asarray(log_q) >= np.log(ALPHA) + np.asarray(lp0) - 1e-4)
         assert np.mean(np.isfinite(np.asarray(log_qm))) > 0.8  # most draws are on the manifold
 
 
@@ -81,19 +85,26 @@ def test_proposal_over_theta_integrates_to_one(engine):
     # q_m(theta0 | s0) summed on a fine lattice (midpoint rule) at the two likeliest s0 cells:
     # the truncated-Gaussian pieces, their mixture weights and the cell probability are exact
     obs = _obs([[0.0, 0.0, 0.0]])
-    geo, nodes, box, _ = engine._plan(obs, 0)
-    lo, ds, log_cell, _ = box
-    for m in np.argsort(np.asarray(log_cell))[-2:]:
+    h = 0.002
+    n_th = 36_000  # the theta0 range is the prior mean +- 6 sd = 72 degrees
+
+    @jax.jit  # one executable, not one per eager op
+    def integral(obs, rank):
+        geo, nodes, box, _ = engine._plan(obs, 0)
+        lo, ds, log_cell, _ = box
+        m = jnp.argsort(log_cell)[-1 - rank]
         s0 = lo + (m + 0.5) * ds
-        h = 0.002
-        th = jnp.arange(float(nodes[0]) + h / 2, float(nodes[-1]), h)
+        th = nodes[0] + h * (jnp.arange(n_th) + 0.5)
         m_t, v = engine._t0_conditional(geo, s0, th, engine._offsets(geo, s0, th))
-        pose = engine._pose(geo, s0, m_t, th)
-        log_qm, _ = engine._log_q(geo, nodes, box, pose)
+        log_qm, _ = engine._log_q(geo, nodes, box, engine._pose(geo, s0, m_t, th))
         # remove the t0 Gaussian at its mean and the s0 cell density: q(theta0 | s0) remains
         log_cond = log_qm + 0.5 * jnp.log(2 * jnp.pi * v) - (log_cell[m] - jnp.log(ds))
-        total = float(jnp.sum(jnp.exp(log_cond)) * h)
-        assert abs(total - 1.0) < 5e-3, total
+        return jnp.sum(jnp.exp(log_cond)) * h, nodes[-1] - nodes[0]
+
+    for rank in (0, 1):  # the two likeliest s0 cells
+        total, width = integral(obs, rank)
+        assert abs(float(width) - n_th * h) < 1e-3
+        assert abs(float(total) - 1.0) < 5e-3, float(total)
 
 
 def test_evidence_and_moments_match_the_grid(engine, two_attempts):
