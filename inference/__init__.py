@@ -17,6 +17,8 @@ module                     what it holds
 ``smc``                    BlackJAX adaptive tempered SMC within each attempt (``smc``)
 ``nuts``                   NumPyro NUTS on the whole history (``nuts``)
 ``grid``                   the dense-grid reference posterior (``grid``, pose-only models)
+``manifold``               importance sampling on the newest touch's contact manifold
+                           (``manifold``, pose-only models; precise sensors)
 ``resampling``             systematic, stratified, multinomial, residual (BlackJAX signature)
 ``belief``                 ``Belief`` and weighted statistics
 ``planner``                paper Alg. 2: ``plan_relative_motion``, ``expected_stability`` (eq. 4)
