@@ -8,8 +8,8 @@ import pytest
 from probgrasp.models import MeasurementError, Observations, Scenario, ScenarioError, load_scenario
 from probgrasp.models.scenario import builtin_scenarios
 
-SHIPPED = ("paper", "tolerance", "precise-sensor", "three-directions", "student-t", "logistic-plateau",
-           "unknown-size")
+SHIPPED = ("paper", "tolerance", "precise-sensor", "precise-2e-3", "three-directions", "student-t",
+           "logistic-plateau", "unknown-size")
 
 
 def test_every_shipped_scenario_is_there():
@@ -45,6 +45,7 @@ def test_variants_differ_from_paper_only_where_they_say():
     diffs = {
         "tolerance": {("stability", "outcome")},
         "precise-sensor": {("sensor", "noise_sd")},
+        "precise-2e-3": {("sensor", "noise_sd")},
         "three-directions": {("offline_grasps",)},
         "student-t": {("model",)},
         "logistic-plateau": {("stability", "outcome")},
