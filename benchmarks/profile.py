@@ -6,8 +6,9 @@ time goes*, is written from its output).  Parts (``--only``, comma-separated):
 
 * ``episode``: one paper episode (pf-paper, N = 2000, key 0) against its plans (Alg. 2), its
   PF updates and one evaluation of the planner's objective (500 x 2,000 grasp-particle pairs);
-* ``pf``: one Alg. 1 iteration at N = 1e5 against its likelihood, systematic resampling,
-  jitter (threefry normals), weighted moments and ESS;
+* ``pf``: one Alg. 1 iteration at N = 1e5 against its parts (``benchmarks.suite.pf.pf_parts``:
+  the likelihood and resampling of its floor, the weighing with the convergence test's moments,
+  the jitter, the genealogy count);
 * ``smc``: one SMC attempt (N = 2000) against its tempering steps x moves, the model's
   log-density of the population and the random numbers of one random-walk move, plus the
   update time at N = 500 ... 32,000 (the slope says whether the cost is per particle);
@@ -20,7 +21,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import math
 import os
 import subprocess
 import sys
@@ -102,11 +102,8 @@ def profile_episode():
 
 
 def profile_pf(n=100_000):
-    from probgrasp.inference.belief import ess_from_log_weights, normalise_log_weights, weighted_moments
+    from benchmarks.suite.pf import interleaved_medians, pf_parts
     from probgrasp.inference.particle_filter import PaperFilterEngine
-    from probgrasp.inference.resampling import systematic
-    from probgrasp.inference.steps.jitter import jitter
-    from probgrasp.inference.steps.weigh import log_potentials
     from probgrasp.models import Scenario, get_model
 
     sc = Scenario().replace(**{"filter.max_iterations": 1})
@@ -114,23 +111,14 @@ def profile_pf(n=100_000):
     obs, _ = paper_observations(sc, 1)
     eng = PaperFilterEngine(model, sc, n_particles=n)
     st = eng.init(jax.random.key(1))
-    whole = _ms(jax.jit(eng.update), jax.random.key(2), st, obs)
-    print(f"pf: one Alg. 1 iteration, N={n:.0e}")
+    calls = {"whole update (max_iterations = 1)": (jax.jit(eng.update), (jax.random.key(2), st, obs)),
+             **pf_parts(eng, st, obs)}
+    med = interleaved_medians(calls, 20)
+    whole = med.pop("whole update (max_iterations = 1)") * 1e3
+    print(f"pf: one Alg. 1 iteration, N={n:.0e} (parts timed interleaved with the whole)")
     _row("whole update (max_iterations = 1)", whole, whole)
-    _row("likelihood of the new attempt (NumPyro model, vmapped)",
-         _ms(jax.jit(lambda p, o: log_potentials(eng.fk, p, o, 0)), st.particles, obs), whole)
-    w = jnp.full((n,), 1.0 / n)
-    _row("systematic resampling (indices)",
-         _ms(jax.jit(lambda k, w: systematic(k, w, n)), jax.random.key(0), w), whole)
-    _row("jitter: 3 threefry normals per particle",
-         _ms(jax.jit(lambda k, p: jitter(k, p, eng.scales, eng.sites)), jax.random.key(0), st.particles),
-         whole)
-    x = jnp.stack([st.particles[s] for s in eng.sites], -1)
-    lw = jnp.full((n,), -math.log(n))
-    _row("weighted moments (x2 per iteration: convergence test)",
-         _ms(jax.jit(weighted_moments), x, lw), whole)
-    _row("normalise + ESS (several per update: diagnostics)",
-         _ms(jax.jit(lambda v: (normalise_log_weights(v), ess_from_log_weights(v))), lw), whole)
+    for k, v in med.items():
+        _row(k + (" (floor)" if k in ("likelihood", "resample") else ""), v * 1e3, whole)
 
 
 def profile_smc():

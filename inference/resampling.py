@@ -42,7 +42,9 @@ def systematic(rng_key, weights, num_samples: int):
     cdf = cdf / cdf[-1]
     below = jnp.clip(jnp.ceil(cdf * num_samples - u), 0, num_samples).astype(jnp.int32)
     hist = jnp.zeros((num_samples + 1,), jnp.int32).at[below].add(1)
-    idx = jnp.cumsum(hist)[:num_samples]
+    # integer sums are exact in any order: the tree scan is ~2x faster than cumsum on CPU (the
+    # float cdf keeps the sequential cumsum, so that a zero weight repeats its predecessor)
+    idx = jax.lax.associative_scan(jnp.add, hist)[:num_samples]
     return jnp.clip(idx, 0, weights.shape[0] - 1).astype(jnp.int32)
 
 

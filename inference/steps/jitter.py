@@ -3,6 +3,13 @@
 Scales: ``filter.sigma_1`` for the pose sites ``x0, y0, theta0``; for any other latent site
 (``length``, ``width`` of the unknown-size model) ``0.1 x`` its prior sd, estimated once from
 4096 prior draws when the engine is built.
+
+The normals are drawn from 16-bit uniforms, two from each 32-bit threefry word (half the
+hashing of ``jax.random.normal``, which was a fifth of an Alg. 1 iteration): ``sqrt(2)
+erfinv(u)`` on the midpoints of 65,536 equal cells of ``(-1, 1)``, so the draws are the
+normal's quantiles at a resolution of ``2^-16``, truncated at ``|z| <= 4.17`` (the normal mass
+beyond it is ``3e-5``) -- a jitter kernel indistinguishable from ``N(0, 1)`` at any particle
+count the filter runs.
 """
 
 from __future__ import annotations
@@ -10,11 +17,12 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from probgrasp.models import POSE_SITES, feynman_kac
 
-__all__ = ["jitter", "jitter_scales"]
+__all__ = ["jitter", "jitter_scales", "normals16"]
 
 
 def jitter_scales(model, scenario, sites=None) -> dict:
@@ -38,10 +46,17 @@ def _jitter_scales(model, scenario, sites) -> tuple:
     return tuple(out.items())
 
 
+def normals16(rng_key, shape, dtype=jnp.float32):
+    """Standard normals of ``shape`` from 16-bit uniforms (see the module docstring)."""
+    size = int(np.prod(shape))
+    bits = jax.random.bits(rng_key, ((size + 1) // 2,), jnp.uint32)
+    half = jnp.concatenate([bits >> 16, bits & 0xFFFF])[:size].astype(dtype)
+    u = (half + 0.5) * (2.0 / 65536) - 1.0
+    return (np.sqrt(2.0) * jax.scipy.special.erfinv(u)).reshape(shape)
+
+
 def jitter(rng_key, particles: dict, scales: dict, sites):
-    """``particles + scales * N(0, 1)``, one key per site (split in ``sites`` order)."""
-    keys = jax.random.split(rng_key, len(sites))
-    return {
-        s: particles[s] + scales[s] * jax.random.normal(k, particles[s].shape, particles[s].dtype)
-        for s, k in zip(sites, keys, strict=True)
-    }
+    """``particles + scales * z``, ``z`` standard normal (:func:`normals16`, one draw for all sites)."""
+    first = particles[sites[0]]
+    z = normals16(rng_key, (len(sites),) + first.shape, first.dtype)
+    return {s: particles[s] + scales[s] * z[i] for i, s in enumerate(sites)}

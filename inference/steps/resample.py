@@ -6,8 +6,9 @@ import jax
 import jax.numpy as jnp
 
 from probgrasp.inference.belief import normalise_log_weights
+from probgrasp.inference.contract import distinct_count
 
-__all__ = ["resample", "distinct_values", "distinct_after_moves"]
+__all__ = ["resample", "distinct_values", "distinct_after_moves", "distinct_ancestors"]
 
 
 def resample(resampler, rng_key, particles: dict, log_weights):
@@ -32,3 +33,13 @@ def distinct_after_moves(ancestors, moved, n):
     unmoved_anc = jnp.where(moved, n, ancestors)  # index n: a discard slot
     hit = jnp.zeros((n + 1,), jnp.int32).at[unmoved_anc].max(1)
     return (jnp.sum(moved) + jnp.sum(hit[:n])).astype(jnp.float32)
+
+
+def distinct_ancestors(ancestors, n: int):
+    """Distinct values of an ancestor index ``(N,)`` in ``[0, n)``: counting the changes when
+    it is sorted (systematic and stratified resampling return sorted indices, and a composition
+    of sorted indices is sorted), the contract's scatter otherwise (twice as slow)."""
+    is_sorted = jnp.all(ancestors[1:] >= ancestors[:-1])
+    return jax.lax.cond(is_sorted,
+                        lambda a: (1 + jnp.sum(a[1:] != a[:-1])).astype(jnp.float32),
+                        lambda a: distinct_count(a, n), ancestors)

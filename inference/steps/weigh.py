@@ -60,20 +60,22 @@ def collapse_exponent(log_weights, ll):
     total = logsumexp(log_weights + ll)
     collapsed = ~jnp.isfinite(total) | unexplained(ll)
     ll_safe = jnp.where(finite, ll, -jnp.inf)
-    ess0 = ess_from_log_weights(jnp.where(jnp.any(finite), jnp.where(finite, log_weights, -jnp.inf),
-                                          log_weights))
-    target = COLLAPSE_ESS_FRACTION * ess0
 
     def ess_at(beta):
         return ess_from_log_weights(log_weights + jnp.where(finite, beta * ll_safe, -jnp.inf))
 
-    def bisect(_, lohi):
-        lo, hi = lohi
-        mid = 0.5 * (lo + hi)
-        ok = ess_at(mid) >= target
-        return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
-
     def search():
+        # inside the branch: the starting ESS costs three passes over N, paid only on collapse
+        ess0 = ess_from_log_weights(jnp.where(jnp.any(finite), jnp.where(finite, log_weights, -jnp.inf),
+                                              log_weights))
+        target = COLLAPSE_ESS_FRACTION * ess0
+
+        def bisect(_, lohi):
+            lo, hi = lohi
+            mid = 0.5 * (lo + hi)
+            ok = ess_at(mid) >= target
+            return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
         lo, _ = jax.lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros(()), jnp.ones(())))
         # the smallest positive exponent bisection can return, so a collapsed update still moves
         return jnp.maximum(lo, 2.0 ** -_BISECTION_STEPS)
