@@ -89,6 +89,10 @@ What callers may rely on
   explains: its best log-likelihood is below ``LOG_LIK_FLOOR``), or (:func:`degenerate`) an
   ESS before resampling / a number of distinct ancestors below :func:`collapse_threshold`
   (1 % of the particles or 20, whichever is larger).
+* ``converged`` is False when the engine knows its belief is not what its inner loop aims at,
+  for weighted engines whose moves should make the particles independent draws (smc, pf-bayes)
+  also when they did not (:mod:`probgrasp.inference.steps.mixing`: the per-coordinate ESS of
+  the particles' families below 5 % of N, ``extra["mixing_ess"]``).
 """
 
 from __future__ import annotations
@@ -143,7 +147,8 @@ class EngineInfo(NamedTuple):
     steps: Any  # inner steps: tempering steps, Alg. 1 iterations, MH moves, leapfrog steps, passes
     unexplained: Any  # bool: no particle explains the new reading (weight collapse; tempered in or skipped)
     collapsed: Any  # bool: unexplained, or degenerate (see degenerate)
-    converged: Any  # bool: the inner loop reached its goal (schedule at 1, Alg. 1 converged, R-hat ok)
+    converged: Any  # bool: the inner loop reached its goal (schedule at 1, Alg. 1 converged, R-hat ok,
+    # the moves mixed: inference.steps.mixing)
     extra: dict  # engine-specific arrays, dims in Engine.extra_dims
 
 

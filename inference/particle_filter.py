@@ -32,7 +32,10 @@ population before the update that have descendants after it, through every resam
 update (paper mode resamples once per Alg. 1 iteration, so the genealogy is composed);
 ``distinct_particles`` (Bayes mode) the distinct particle values after the Metropolis moves.
 Paper mode jitters every particle with continuous noise, so its particles are distinct by
-construction and it does not record ``distinct_particles``.
+construction and it does not record ``distinct_particles``.  Both record the mixing check
+(:mod:`~probgrasp.inference.steps.mixing`, ``extra["mixing_ess"]``); in Bayes mode an update
+whose moves left a few families of copies reports ``converged = False`` (paper mode records it
+only: its repeated weighing is not meant to give posterior draws).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from probgrasp.inference.contract import blank_info
 from probgrasp.inference.resampling import get_resampler
 from probgrasp.inference.sequential import SequentialEngine
 from probgrasp.inference.steps.jitter import jitter_scales
+from probgrasp.inference.steps.mixing import init_lineage
 from probgrasp.inference.steps.paper import build_paper_iteration
 from probgrasp.inference.steps.resample_move import build_resample_move
 from probgrasp.inference.steps.weigh import max_weight
@@ -59,11 +63,12 @@ class _FilterEngine(SequentialEngine):
     ``EngineInfo.extra``: ``ess_after`` (ESS at the end of the update), ``resampled``,
     ``temper`` (the newest likelihood's exponent), ``max_log_lik`` (best log-likelihood
     increment over particles), ``ancestors`` (``(N,)`` ancestor in the population before the
-    update of every particle after it).
+    update of every particle after it), ``mixing_ess`` (the smallest per-coordinate family ESS
+    of the mixing check, :mod:`probgrasp.inference.steps.mixing`).
     """
 
     extra_dims = {"ess_after": (), "resampled": (), "temper": (), "max_log_lik": (),
-                  "ancestors": ("particle",)}
+                  "ancestors": ("particle",), "mixing_ess": ()}
     _common_records = frozenset({"ess_before_resampling", "distinct_ancestors", "max_weight",
                                  "steps", "collapsed", "converged"})
     _build = None  # the step factory of the subclass
@@ -86,13 +91,16 @@ class _FilterEngine(SequentialEngine):
         return f"{type(self).__name__}({self.model.name!r}, n={self.n_particles})"
 
     def init_carry(self):
-        return jnp.ones((self._capacity,))  # likelihood exponent per attempt slot
+        # likelihood exponent per attempt slot, and the families of the mixing check
+        return jnp.ones((self._capacity,)), init_lineage(self.n_particles)
 
     def prepare(self, state, obs):
-        return state._replace(carry=_fit_exponents(state.carry, obs.capacity))
+        exponents, lineage = state.carry
+        return state._replace(carry=(_fit_exponents(exponents, obs.capacity), lineage))
 
     def finish(self, state):
-        return state._replace(carry=_fit_exponents(state.carry, self._capacity))
+        exponents, lineage = state.carry
+        return state._replace(carry=(_fit_exponents(exponents, self._capacity), lineage))
 
     def _blank_info(self, state, acceptance, distinct_particles):
         n = self.n_particles
@@ -102,7 +110,8 @@ class _FilterEngine(SequentialEngine):
             acceptance=jnp.asarray(acceptance), distinct_particles=jnp.asarray(distinct_particles),
             extra=dict(ess_after=ess_from_log_weights(state.log_weights), resampled=jnp.zeros((), bool),
                        temper=jnp.ones(()), max_log_lik=jnp.zeros(()),
-                       ancestors=jnp.arange(n, dtype=jnp.int32)),
+                       ancestors=jnp.arange(n, dtype=jnp.int32),
+                       mixing_ess=jnp.full((), jnp.nan, jnp.float32)),
         )
 
 

@@ -48,12 +48,15 @@ class ParticleState(NamedTuple):
     carry: Any  # engine-specific (likelihood exponents, adapted proposal scale, ...)
 
 
-def assimilate_pending(attempt, rng_key, state: ParticleState, obs: Observations, info0: EngineInfo):
-    """Run ``attempt(fold_in(rng_key, t), state, obs, t)`` for every unseen attempt ``t``.
+def assimilate_pending(attempt, rng_key, state: ParticleState, obs: Observations, info0: EngineInfo,
+                       joint: bool = False):
+    """Run ``attempt(fold_in(rng_key, t), state, obs, t)`` for every unseen attempt ``t``, or
+    (``joint``) ``attempt(fold_in(rng_key, t), state, obs, t, obs.count)`` once for all of them.
 
-    Returns ``(state, info)``: the info of the newest attempt with the log-evidence increments
-    of all assimilated attempts summed.  ``info0`` (same structure) is returned when there is
-    nothing to assimilate.
+    Returns ``(state, info)``: the info of the newest attempt (of the joint step) with the
+    log-evidence increments of all assimilated attempts summed.  ``info0`` (same structure) is
+    returned when there is nothing to assimilate.  With one attempt pending (the closed loop)
+    both ways run the same computation with the same key.
     """
     count = jnp.asarray(obs.count, jnp.int32)
 
@@ -63,6 +66,9 @@ def assimilate_pending(attempt, rng_key, state: ParticleState, obs: Observations
     def body(carry):
         st, _, total = carry
         t = st.n_assimilated
+        if joint:
+            st, info = attempt(jax.random.fold_in(rng_key, t), st, obs, t, count)
+            return st._replace(n_assimilated=count), info, total + info.log_evidence_increment
         st, info = attempt(jax.random.fold_in(rng_key, t), st, obs, t)
         return st._replace(n_assimilated=t + 1), info, total + info.log_evidence_increment
 
@@ -78,9 +84,11 @@ class SequentialEngine:
 
     Subclasses set ``name``, ``has_evidence``, ``records``, ``extra_dims``, assign ``self.attempt``
     a step ``(rng_key, state, obs, t) -> (state, EngineInfo)`` built by a factory of
-    :mod:`probgrasp.inference.steps`, and implement ``blank_info(state)`` (the info returned
-    when no attempt is pending, same structure); they may override ``init_carry()`` and
-    ``prepare(state, obs)`` / ``finish(state)`` (run around the loop).
+    :mod:`probgrasp.inference.steps` (with ``joint_pending`` True: ``(rng_key, state, obs, t,
+    t_end)``, the attempts ``t ... t_end - 1`` in one step), and implement
+    ``blank_info(state)`` (the info returned when no attempt is pending, same structure); they
+    may override ``init_carry()`` and ``prepare(state, obs)`` / ``finish(state)`` (run around
+    the loop).
     """
 
     jittable = True
@@ -88,6 +96,7 @@ class SequentialEngine:
     has_evidence = True
     records: frozenset = frozenset()
     extra_dims: dict = {}
+    joint_pending = False  # attempt(key, state, obs, t, t_end) assimilates all pending at once
 
     def __init__(self, model, scenario, n_particles: int):
         if not (isinstance(n_particles, int) and n_particles >= 2):
@@ -151,7 +160,8 @@ class SequentialEngine:
 
     def _update(self, rng_key, state, obs):
         state = self.prepare(state, obs)
-        state, info = assimilate_pending(self.attempt, rng_key, state, obs, self.blank_info(state))
+        state, info = assimilate_pending(self.attempt, rng_key, state, obs, self.blank_info(state),
+                                         joint=self.joint_pending)
         return self.finish(state), info
 
     def belief(self, state: ParticleState) -> Belief:

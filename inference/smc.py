@@ -5,7 +5,11 @@ One update assimilates the newest attempt ``t``: the population that represented
 ``pi_l(O) ~ P(O | T_1:t-1) P(T_t | O)^l`` for ``0 = l_0 < l_1 < ... < l_K = 1`` with each
 ``l_k`` chosen so the ESS stays at ``scenario.smc.target_ess`` (``blackjax.adaptive_tempered_smc``
 kernel; the step is :mod:`probgrasp.inference.steps.tempering`).  So the cost of an update
-depends on how informative the new attempt is, not on how many attempts came before.  The split
+depends on how informative the new attempt is, not on how many attempts came before.  When
+several attempts are pending (a recording given at once: ``infer``, the offline comparison),
+the RMH engine tempers their summed likelihood in one schedule instead of one schedule each:
+no intermediate belief is needed, and one schedule takes fewer steps (6-8 against 2 x 7 for
+the paper's two grasps).  The closed loop has one attempt pending and is unchanged.  The split
 is the model's Feynman–Kac pieces (:class:`probgrasp.models.FeynmanKac`): "prior" = the prior x
 the attempts before ``t``, "likelihood" = attempt ``t``'s ``logG_t``.
 
@@ -27,7 +31,10 @@ lower when the buffer ran out and the rest of the likelihood was applied in one 
 ``distinct_ancestors`` composes the ancestor indices of every resampling of the update;
 ``extra`` holds the schedule (``tempering``), the acceptance and ESS fraction per step, in buffers
 of :data:`~probgrasp.inference.steps.tempering.MAX_TEMPERING_STEPS` of which the first ``steps``
-entries are used.
+entries are used.  ``converged`` is False when the schedule did not reach 1 or when the moves
+did not mix (:mod:`probgrasp.inference.steps.mixing`: the per-coordinate family ESS of the
+population, ``extra["mixing_ess"]``, below 5 % of N): on a precise sensor the tempering can
+leave the descendants of a few dozen prior draws that the random-walk moves do not spread out.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from probgrasp.inference.belief import ess_from_log_weights
 from probgrasp.inference.contract import blank_info
 from probgrasp.inference.sequential import ParticleState, SequentialEngine
 from probgrasp.inference.steps.kernels import KERNELS
+from probgrasp.inference.steps.mixing import init_lineage
 from probgrasp.inference.steps.tempering import MAX_TEMPERING_STEPS, build_adaptive_tempering
 from probgrasp.inference.steps.weigh import max_weight
 from probgrasp.models.grasp_model import GraspModel
@@ -54,7 +62,9 @@ __all__ = ["SMCEngine"]
 class SMCEngine(SequentialEngine):
     """Sequential adaptive tempered SMC under the engine contract (jittable).
 
-    The engine-specific carry of the state is the adapted proposal scale (rmh) / step size (hmc).
+    The engine-specific carry of the state is the adapted proposal scale (rmh) / step size (hmc)
+    and the particles' families of the mixing check
+    (:class:`probgrasp.inference.steps.mixing.Lineage`).
     """
 
     name = "smc"
@@ -63,7 +73,7 @@ class SMCEngine(SequentialEngine):
                          "distinct_particles", "max_weight", "acceptance", "steps", "collapsed",
                          "converged"})
     extra_dims = {"tempering": ("step",), "acceptance_step": ("step",), "ess_step": ("step",),
-                  "ess_final": ()}
+                  "ess_final": (), "mixing_ess": ()}
 
     def __init__(self, model: GraspModel, scenario: Scenario, kernel: str | None = None,
                  n_particles: int | None = None, mcmc_steps: int | None = None):
@@ -77,6 +87,9 @@ class SMCEngine(SequentialEngine):
         tr = handlers.trace(handlers.seed(model.object_prior, 0)).get_trace(scenario)
         self._transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
         self.target_acceptance = self._inner.target_acceptance(scenario.smc)
+        # several pending attempts (a recording given at once) in one tempering schedule, where
+        # the move can (rmh): no intermediate belief is needed, and it takes fewer steps
+        self.joint_pending = self._inner.pending_loglik is not None
         self.attempt = build_adaptive_tempering(
             self.fk, self._inner, self.constrain, self.unconstrain, self.blank_info,
             n=self.n_particles, mcmc_steps=self.mcmc_steps, target_ess=scenario.smc.target_ess,
@@ -109,7 +122,8 @@ class SMCEngine(SequentialEngine):
         return st._replace(particles={s: v.astype(jnp.float32) for s, v in st.particles.items()})
 
     def init_carry(self):
-        return jnp.asarray(self._inner.init_scale(len(self.sites)), jnp.float32)
+        return (jnp.asarray(self._inner.init_scale(len(self.sites)), jnp.float32),
+                init_lineage(self.n_particles))
 
     def blank_info(self, state):
         k = MAX_TEMPERING_STEPS
@@ -121,7 +135,7 @@ class SMCEngine(SequentialEngine):
             max_weight=max_weight(state.log_weights), acceptance=jnp.zeros((), jnp.float32),
             # step buffers: only the first ``steps`` entries are meaningful (the contract trims)
             extra=dict(tempering=jnp.ones((k,), jnp.float32), acceptance_step=zeros, ess_step=zeros,
-                       ess_final=ess),
+                       ess_final=ess, mixing_ess=jnp.full((), jnp.nan, jnp.float32)),
         )
 
 

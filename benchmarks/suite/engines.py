@@ -120,9 +120,11 @@ def _bench_engine(cfg, name, model, sc, obs, ref_mean, ref_sd, ours) -> list[Fig
                 means.append(m)
                 sds.append(s_)
             note_extra = ""
+            if eng.jittable:
+                figs += _bench_one_update(cfg, name, eng, jitted, state0, obs, ref_mean, ref_sd, ours)
         ess, err, sd_err = accuracy(means, sds, ref_mean, ref_sd)
         med = float(np.median(totals))
-        ours[name] = {"time": med, "ess": ess}
+        ours.setdefault(name, {}).update(time=med, ess=ess)
         figs.append(figure("engines", label, "ms", [t * 1e3 for t in per_attempt], compile_s=comp_s,
                            target=target, extra=extra,
                            note=f"{len(means)} replicates; worst mean error {np.median(err):.2f} grid sd, "
@@ -138,3 +140,31 @@ def _bench_engine(cfg, name, model, sc, obs, ref_mean, ref_sd, ours) -> list[Fig
                            note=f"{type(e).__name__}: {e}"[:300]))
         traceback.print_exc()
     return figs
+
+
+def _bench_one_update(cfg, name, eng, jitted, state0, obs, ref_mean, ref_sd, ours) -> list[Figure]:
+    """The posterior after 2 attempts from one update with both pending (a recording given at
+    once, what the particles library computes): an engine with ``joint_pending`` tempers them
+    in one schedule, the others loop over them inside the call."""
+    t0 = time.perf_counter()
+    upd = jitted.lower(jax.random.key(1), state0, obs).compile()
+    comp_s = time.perf_counter() - t0
+    jax.block_until_ready(upd(jax.random.key(1), state0, obs))  # warm-up
+    totals, means, sds, steps = [], [], [], []
+    for r in range(cfg.replicates):
+        t0 = time.perf_counter()
+        st, info = jax.block_until_ready(upd(jax.random.key(300 + r), state0, obs))
+        totals.append(time.perf_counter() - t0)
+        m, s_ = _moments(eng.belief(st))
+        means.append(m)
+        sds.append(s_)
+        steps.append(int(info.steps))
+    ess, err, _ = accuracy(means, sds, ref_mean, ref_sd)
+    med = float(np.median(totals))
+    ours.setdefault(name, {}).update(one_update_time=med, one_update_ess=ess)
+    how = "one tempering schedule" if eng.joint_pending else "a loop over the attempts"
+    return [figure("engines", f"{name} posterior after 2 attempts, one update (both pending)", "ms",
+                   [t * 1e3 for t in totals], compile_s=comp_s,
+                   note=f"{how}; {np.median(steps):.0f} steps; ESS_acc {ess:.0f}, worst mean error "
+                   f"{np.median(err):.2f} grid sd",
+                   extra={"ess_acc": ess, "err_sd": err.tolist()})]

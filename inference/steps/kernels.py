@@ -8,11 +8,13 @@ the earlier attempts it moves under, the initial adapted scale and its acceptanc
     gradient-free (the contact model has kinks at corners), proposal covariance
     ``scale^2 * Cov(particles)``; the earlier attempts are summed one slot at a time
     (:meth:`models.FeynmanKac.log_lik_before`), so the density costs ``t + 1`` contact
-    evaluations instead of a trace of the whole fixed-capacity buffer.
+    evaluations instead of a trace of the whole fixed-capacity buffer.  Several pending
+    attempts are tempered in together (one schedule for their summed likelihood).
 ``hmc``
     BlackJAX HMC (5 leapfrog steps) with the particle variance as inverse mass matrix and an
     adapted step size; it differentiates the density, so the earlier attempts come from one
-    fixed-length masked trace (:meth:`models.FeynmanKac.slot_log_density`, no while loop).
+    fixed-length masked trace (:meth:`models.FeynmanKac.slot_log_density`, no while loop);
+    pending attempts are tempered in one at a time.
 """
 
 from __future__ import annotations
@@ -38,6 +40,9 @@ class InnerKernel(NamedTuple):
     history_density: Callable  # (fk, constrain, obs, t) -> log p(O) + ljac + earlier attempts
     init_scale: Callable  # (n_sites) -> the initial adapted scale / step size
     target_acceptance: Callable  # (smc spec) -> acceptance rate the scale adapts towards
+    # (fk, obs, t, t_end) -> params -> sum of logG_s over s in [t, t_end): several pending
+    # attempts tempered in one run; None: one attempt at a time
+    pending_loglik: Callable | None = None
 
 
 def proposal_covariance(tstate):
@@ -74,6 +79,14 @@ def _rmh_history(fk, constrain, obs, t):
     return logprior_fn
 
 
+def _rmh_pending(fk, obs, t, t_end):
+    # a loop of traced length: fine for the gradient-free move (HMC could not differentiate it)
+    def loglik(params):
+        return jax.lax.fori_loop(t, t_end, lambda s, acc: acc + fk.log_g(params, obs, s), jnp.zeros(()))
+
+    return loglik
+
+
 # --- hmc --------------------------------------------------------------------------------------
 
 _hmc = blackjax.mcmc.hmc.build_kernel()
@@ -103,7 +116,7 @@ def _hmc_history(fk, constrain, obs, t):
 KERNELS = {
     "rmh": InnerKernel("rmh", _rmh_step, blackjax.mcmc.random_walk.init, _rmh_parameters,
                        _rmh_history, lambda d: 2.38 / math.sqrt(d),
-                       lambda spec: spec.target_acceptance),
+                       lambda spec: spec.target_acceptance, _rmh_pending),
     # HMC's usual optimum is higher than RWM's
     "hmc": InnerKernel("hmc", _hmc_step, blackjax.mcmc.hmc.init, _hmc_parameters, _hmc_history,
                        lambda d: 0.5, lambda spec: max(spec.target_acceptance, 0.65)),

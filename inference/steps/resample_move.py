@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from probgrasp.inference.belief import ess_from_log_weights
 from probgrasp.inference.contract import blank_info, distinct_count
+from probgrasp.inference.steps.mixing import mixing_check
 from probgrasp.inference.steps.move import rwmh, stack, unstack
 from probgrasp.inference.steps.resample import distinct_after_moves, resample
 from probgrasp.inference.steps.weigh import (
@@ -29,8 +30,9 @@ __all__ = ["build_resample_move"]
 
 
 def build_resample_move(fk, n: int, resampler, scales: dict, filter_spec):
-    """``attempt(rng_key, state, obs, t)`` of pf-bayes; the state's carry is the likelihood
-    exponent of every attempt slot."""
+    """``attempt(rng_key, state, obs, t)`` of pf-bayes; the state's carry is ``(likelihood
+    exponent of every attempt slot, :class:`.mixing.Lineage`)``; an update whose moves did not
+    mix (:func:`.mixing.mixing_check`) reports ``converged = False``."""
     sites = fk.sites
     steps = filter_spec.rejuvenation_steps
 
@@ -39,7 +41,8 @@ def build_resample_move(fk, n: int, resampler, scales: dict, filter_spec):
         ll = log_potentials(fk, st.particles, obs, t)
         weight_collapse, beta, ll = collapse_exponent(st.log_weights, ll)
         lw, log_z = apply_increment(st.log_weights, ll, beta)
-        exponents = st.carry.at[t].set(beta)
+        exponents, lineage = st.carry
+        exponents = exponents.at[t].set(beta)
         ess_before = ess_from_log_weights(lw)
         w_max = max_weight(lw)
         do_res = ess_before < filter_spec.ess_threshold * n
@@ -61,18 +64,20 @@ def build_resample_move(fk, n: int, resampler, scales: dict, filter_spec):
             x, _, acc, moved = rwmh(k_mh, x, lw, logp, target, steps, floor)
             particles = unstack(x, sites)
         collapsed = collapsed_flag(weight_collapse, ess_before, idx, n)
+        lineage, mixing_ess, lost = mixing_check(lineage, idx, stack(particles, sites), jnp.exp(lw), n,
+                                                   collapsed)
         info = blank_info(
             log_evidence_increment=log_z, ess_before_resampling=ess_before,
             distinct_ancestors=distinct_count(idx, n),
             distinct_particles=distinct_after_moves(idx, moved, n), max_weight=w_max,
             acceptance=acc, steps=jnp.asarray(steps, jnp.int32), unexplained=weight_collapse,
             collapsed=collapsed,
-            converged=jnp.ones((), bool),
+            converged=~lost,
             extra=dict(ess_after=ess_from_log_weights(lw), resampled=do_res, temper=beta,
-                       max_log_lik=jnp.max(ll), ancestors=idx),
+                       max_log_lik=jnp.max(ll), ancestors=idx, mixing_ess=mixing_ess),
         )
         st = st._replace(particles=particles, log_weights=lw, log_evidence=st.log_evidence + log_z,
-                         collapsed=collapsed, carry=exponents)
+                         collapsed=collapsed, carry=(exponents, lineage))
         return st, info
 
     return attempt

@@ -13,6 +13,8 @@ an inner move of :mod:`.kernels` whose scale adapts after every tempering step,
 
 from __future__ import annotations
 
+import functools
+
 import blackjax.smc.adaptive_tempered as adaptive_tempered
 import blackjax.smc.resampling as bj_resampling
 import jax
@@ -21,6 +23,7 @@ from jax.scipy.special import logsumexp
 
 from probgrasp.inference.belief import ess_from_log_weights, normalise_log_weights
 from probgrasp.inference.contract import blank_info, degenerate, distinct_count
+from probgrasp.inference.steps.mixing import mixing_check
 from probgrasp.inference.steps.resample import distinct_values
 from probgrasp.inference.steps.weigh import max_weight, unexplained
 
@@ -111,19 +114,25 @@ def finish(loglik_fn, out, no_explanation, n):
 
 def build_adaptive_tempering(fk, inner, constrain, unconstrain, blank, *, n, mcmc_steps,
                              target_ess, target_acceptance):
-    """``attempt(rng_key, state, obs, t)`` of smc.
+    """``attempt(rng_key, state, obs, t, t_end=None)`` of smc: temper in attempt ``t``, or the
+    attempts ``t ... t_end - 1`` in one schedule (``inner.pending_loglik`` not None).
 
     ``inner``: an :class:`.kernels.InnerKernel`; ``constrain(z) -> (params, log|J|)`` and
     ``unconstrain(params) -> z`` the engine's parameterisation; ``blank(state)`` the info of
-    an attempt that is skipped.  The state's carry is the adapted scale / step size.
+    an attempt that is skipped.  The state's carry is ``(adapted scale / step size,``
+    :class:`.mixing.Lineage` ``)``; an update whose moves did not mix
+    (:func:`.mixing.mixing_check`) reports ``converged = False``.
     """
 
-    def attempt(rng_key, state, obs, t):
+    def attempt(rng_key, state, obs, t, t_end=None):
         logprior_fn = inner.history_density(fk, constrain, obs, t)
+        # attempt t alone (a one-slot history: the tempered term evaluates one contact), or the
+        # attempts t ... t_end - 1 together (the kernel's pending_loglik)
+        log_lik = (functools.partial(fk.log_g, obs=obs, t=t) if t_end is None
+                   else inner.pending_loglik(fk, obs, t, t_end))
 
-        # attempt t alone: a one-slot history, so the tempered term evaluates one contact
         def loglik_fn(z):
-            ll = fk.log_g(constrain(z)[0], obs, t)
+            ll = log_lik(constrain(z)[0])
             return jnp.where(jnp.isnan(ll), -jnp.inf, ll)
 
         kernel = adaptive_tempered.build_kernel(
@@ -137,14 +146,20 @@ def build_adaptive_tempering(fk, inner, constrain, unconstrain, blank, *, n, mcm
             weights = jnp.exp(normalise_log_weights(state.log_weights))
             t0 = adaptive_tempered.init(position)._replace(weights=weights)
             # the carried population may be weighted; the first kernel step resamples it
-            out = temper(rng_key, kernel, t0, state.carry, info0.extra, n=n, mcmc_steps=mcmc_steps,
+            scale0, lineage = state.carry
+            out = temper(rng_key, kernel, t0, scale0, info0.extra, n=n, mcmc_steps=mcmc_steps,
                          target_acceptance=target_acceptance, target_ess=target_ess,
                          parameters=inner.parameters)
             tstate, lw, logz, scale, collapsed, info = finish(loglik_fn, out, no_explanation, n)
+            # out[-1]: the genealogy of the update, composed through its tempering steps
+            lineage, mixing_ess, lost = mixing_check(lineage, out[-1], tstate.particles, jnp.exp(lw), n,
+                                                        collapsed)
+            info = info._replace(converged=info.converged & ~lost,
+                                 extra=dict(info.extra, mixing_ess=mixing_ess))
             params, _ = constrain(tstate.particles)
             new_state = state._replace(particles=params, log_weights=lw,
                                        log_evidence=state.log_evidence + logz, collapsed=collapsed,
-                                       carry=scale)
+                                       carry=(scale, lineage))
             return new_state, info
 
         def skip():
