@@ -32,10 +32,10 @@ population before the update that have descendants after it, through every resam
 update (paper mode resamples once per Alg. 1 iteration, so the genealogy is composed);
 ``distinct_particles`` (Bayes mode) the distinct particle values after the Metropolis moves.
 Paper mode jitters every particle with continuous noise, so its particles are distinct by
-construction and it does not record ``distinct_particles``.  Both record the mixing check
-(:mod:`~probgrasp.inference.steps.mixing`, ``extra["mixing_ess"]``); in Bayes mode an update
-whose moves left a few families of copies reports ``converged = False`` (paper mode records it
-only: its repeated weighing is not meant to give posterior draws).
+construction and it does not record ``distinct_particles``.  Bayes mode runs the mixing check
+(:mod:`~probgrasp.inference.steps.mixing`, ``extra["mixing_ess"]``): an update whose moves
+left a few families of copies reports ``converged = False``; paper mode does not (its repeated
+weighing is not meant to give posterior draws).
 """
 
 from __future__ import annotations
@@ -63,15 +63,16 @@ class _FilterEngine(SequentialEngine):
     ``EngineInfo.extra``: ``ess_after`` (ESS at the end of the update), ``resampled``,
     ``temper`` (the newest likelihood's exponent), ``max_log_lik`` (best log-likelihood
     increment over particles), ``ancestors`` (``(N,)`` ancestor in the population before the
-    update of every particle after it), ``mixing_ess`` (the smallest per-coordinate family ESS
-    of the mixing check, :mod:`probgrasp.inference.steps.mixing`).
+    update of every particle after it); pf-bayes also ``mixing_ess`` (the smallest
+    per-coordinate family ESS of the mixing check, :mod:`probgrasp.inference.steps.mixing`).
     """
 
     extra_dims = {"ess_after": (), "resampled": (), "temper": (), "max_log_lik": (),
-                  "ancestors": ("particle",), "mixing_ess": ()}
+                  "ancestors": ("particle",)}
     _common_records = frozenset({"ess_before_resampling", "distinct_ancestors", "max_weight",
                                  "steps", "collapsed", "converged"})
     _build = None  # the step factory of the subclass
+    checks_mixing = False  # the step runs the mixing check (carries a Lineage, records mixing_ess)
 
     def __init__(self, model, scenario, n_particles: int | None = None, resampler=None):
         n = scenario.filter.n_particles if n_particles is None else n_particles
@@ -92,7 +93,7 @@ class _FilterEngine(SequentialEngine):
 
     def init_carry(self):
         # likelihood exponent per attempt slot, and the families of the mixing check
-        return jnp.ones((self._capacity,)), init_lineage(self.n_particles)
+        return jnp.ones((self._capacity,)), (init_lineage(self.n_particles) if self.checks_mixing else ())
 
     def prepare(self, state, obs):
         exponents, lineage = state.carry
@@ -111,7 +112,7 @@ class _FilterEngine(SequentialEngine):
             extra=dict(ess_after=ess_from_log_weights(state.log_weights), resampled=jnp.zeros((), bool),
                        temper=jnp.ones(()), max_log_lik=jnp.zeros(()),
                        ancestors=jnp.arange(n, dtype=jnp.int32),
-                       mixing_ess=jnp.full((), jnp.nan, jnp.float32)),
+                       **({"mixing_ess": jnp.full((), jnp.nan, jnp.float32)} if self.checks_mixing else {})),
         )
 
 
@@ -146,6 +147,8 @@ class BayesFilterEngine(_FilterEngine):
 
     name = "pf-bayes"
     has_evidence = True
+    checks_mixing = True
+    extra_dims = {**_FilterEngine.extra_dims, "mixing_ess": ()}
     records = _FilterEngine._common_records | {"log_evidence_increment", "acceptance",
                                                "distinct_particles"}
     _build = staticmethod(build_resample_move)

@@ -58,5 +58,7 @@ def normals16(rng_key, shape, dtype=jnp.float32):
 def jitter(rng_key, particles: dict, scales: dict, sites):
     """``particles + scales * z``, ``z`` standard normal (:func:`normals16`, one draw for all sites)."""
     first = particles[sites[0]]
-    z = normals16(rng_key, (len(sites),) + first.shape, first.dtype)
+    # materialised once: without the barrier XLA fused the draw into every site's add and
+    # computed all of it once per site (3x the hashing; 165 against 48 ms at N = 1e6)
+    z = jax.lax.optimization_barrier(normals16(rng_key, (len(sites),) + first.shape, first.dtype))
     return {s: particles[s] + scales[s] * z[i] for i, s in enumerate(sites)}

@@ -22,7 +22,6 @@ from jax.scipy.special import logsumexp
 
 from probgrasp.inference.contract import blank_info, degenerate
 from probgrasp.inference.steps.jitter import jitter
-from probgrasp.inference.steps.mixing import mixing_check
 from probgrasp.inference.steps.resample import distinct_ancestors
 from probgrasp.inference.steps.weigh import collapse_exponent, log_potentials
 
@@ -54,12 +53,11 @@ def site_moments(particles: dict, w, sites):
 
 def build_paper_iteration(fk, n: int, resampler, scales: dict, filter_spec):
     """``attempt(rng_key, state, obs, t)`` of pf-paper; the state's carry is ``(likelihood
-    exponent of every attempt slot (1, or < 1 after a collapse), :class:`.mixing.Lineage`)``;
-    ``converged`` is False when Alg. 1 hit ``filter.max_iterations``.  The mixing check
-    (:func:`.mixing.mixing_check`) is recorded (``extra["mixing_ess"]``) but not acted on:
-    Alg. 1 re-weighs the same reading on purpose, so its cloud is not a set of posterior
-    draws and the check's yardstick (the accuracy of independent draws) does not apply; on a
-    precise sensor its failure shows as weight collapse.
+    exponent of every attempt slot (1, or < 1 after a collapse), ())``; ``converged`` is False
+    when Alg. 1 hit ``filter.max_iterations``.  No mixing check (:mod:`.mixing`): Alg. 1
+    re-weighs the same reading on purpose, so its cloud is not a set of posterior draws and the
+    check's yardstick (the accuracy of independent draws) does not apply; on a precise sensor
+    its failure shows as weight collapse.
 
     Each iteration costs one likelihood evaluation of the population plus O(N) work: the
     weights are normalised once and their ESS and the convergence test's moments read off
@@ -110,19 +108,17 @@ def build_paper_iteration(fk, n: int, resampler, scales: dict, filter_spec):
             cond, body, (jnp.ones((), jnp.int32), particles, mean_k, idx, conv))
         n_anc = distinct_ancestors(anc, n)
         collapsed = weight_collapse | degenerate(ess_first, n_anc, n)
-        exponents, lineage = st.carry
-        lineage, mixing_ess, _ = mixing_check(
-            lineage, anc, jnp.stack([particles[s] for s in sites], -1), jnp.full((n,), 1.0 / n), n, collapsed)
+        exponents, rest = st.carry
         info = blank_info(
             log_evidence_increment=log_z, ess_before_resampling=ess_first,
             distinct_ancestors=n_anc, max_weight=w_max, steps=k,
             unexplained=weight_collapse, collapsed=collapsed, converged=conv,
             extra=dict(ess_after=jnp.asarray(float(n)), resampled=jnp.ones((), bool), temper=beta,
-                       max_log_lik=jnp.max(ll0), ancestors=anc, mixing_ess=mixing_ess),
+                       max_log_lik=jnp.max(ll0), ancestors=anc),
         )
         st = st._replace(particles=particles, log_weights=jnp.full((n,), -log_n),
                          log_evidence=st.log_evidence + log_z, collapsed=collapsed,
-                         carry=(exponents.at[t].set(beta), lineage))
+                         carry=(exponents.at[t].set(beta), rest))
         return st, info
 
     return attempt
