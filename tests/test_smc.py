@@ -67,6 +67,26 @@ def test_smc_linear_gaussian_closed_form(linear_runs, t):
     assert np.all(np.isfinite(np.asarray(st.log_weights)))
 
 
+def test_smc_tempers_pending_attempts_in_one_schedule(linear_runs):
+    """Both attempts pending in one update (a recording given at once): one schedule for their
+    summed likelihood reaches the same posterior and evidence as one schedule per attempt, in
+    no more tempering steps (same compiled update as the sequential runs)."""
+    sc, obs, eng, runs = linear_runs
+    keys = jax.random.split(jax.random.key(7), 8)
+    res = [eng.update(jax.random.fold_in(k, 1), eng.init(k), obs.upto(2)) for k in keys]
+    st, info = jax.tree.map(lambda *x: np.stack(x), *res)
+    mean, cov, log_ev = linear_gaussian_posterior(sc, obs.upto(2))
+    sd = np.sqrt(np.diag(cov))
+    m, s, _ = replicate_moments(eng, st)
+    # the tolerances of the sequential closed-form test (8 replicates x ESS ~500)
+    assert np.all(np.abs(m.mean(0) - mean) < 0.1 * sd)
+    assert np.all(np.abs(s.mean(0) / sd - 1) < 0.05)
+    assert abs(np.asarray(st.log_evidence).mean() - log_ev) < 0.1
+    assert np.all(np.asarray(st.n_assimilated) == 2) and np.all(np.asarray(info.converged))
+    seq_steps = np.asarray(runs[0][1].steps) + np.asarray(runs[1][1].steps)
+    assert np.mean(np.asarray(info.steps)) <= np.mean(seq_steps)
+
+
 def test_smc_new_measurement_does_not_recompile(linear_runs):
     sc, _, eng, _ = linear_runs  # its update was compiled by the fixture's runs
     obs = linear_obs(sc, grasps=((0.0, 0.0, 0.0), (0.1, -0.2, -10.0), (0.0, -0.1, 5.0)), seed=4)
