@@ -13,6 +13,7 @@ from probgrasp.models import Scenario, get_model, load_scenario
 
 N = 2000
 ESS = jax.jit(lineage_ess, static_argnums=3)
+CHECK = jax.jit(mixing_check, static_argnums=4)  # jitted: one executable instead of one per op
 
 
 def _draws(seed, n=N, d=3):
@@ -35,7 +36,7 @@ def test_copies_count_as_their_families():
     x = _draws(1, 100)[families]
     ess = np.asarray(ESS(x, w, families, N))
     assert np.all(np.abs(ess / 100 - 1) < 0.25), ess
-    lineage, _, lost = mixing_check(init_lineage(N), families, x, w, N)
+    lineage, _, lost = CHECK(init_lineage(N), families, x, w, N)
     assert bool(lost) and bool(lineage.lost)  # 100 < 5 % of 2000
 
 
@@ -45,11 +46,11 @@ def test_one_family_is_lost_and_families_carry_over_a_failed_update():
     assert np.all(np.asarray(ESS(_draws(2), w, one, N)) == 1.0)
     # the update after a failed one is checked against the last healthy population: an
     # identity genealogy cannot make a single family independent again
-    lineage, _, _ = mixing_check(init_lineage(N), one, _draws(3), w, N)
-    _, ess, lost = mixing_check(lineage, jnp.arange(N, dtype=jnp.int32), _draws(4), w, N)
+    lineage, _, _ = CHECK(init_lineage(N), one, _draws(3), w, N)
+    _, ess, lost = CHECK(lineage, jnp.arange(N, dtype=jnp.int32), _draws(4), w, N)
     assert bool(lost) and float(ess) == 1.0
     # ... while after a healthy update the families start again from every particle
-    healthy, _, ok_lost = mixing_check(init_lineage(N), jnp.arange(N, dtype=jnp.int32), _draws(5), w, N)
+    healthy, _, ok_lost = CHECK(init_lineage(N), jnp.arange(N, dtype=jnp.int32), _draws(5), w, N)
     assert not bool(ok_lost) and not bool(healthy.lost)
 
 
