@@ -20,7 +20,9 @@ the engine records (reduced over replicates, :data:`REDUCE`) and a list of :clas
                      particle count N (1 % of N, at least 20): a handful of particles carry the
                      whole belief.
 ``unexplained``      the engine recorded that no particle explains the new reading.
-``converged``        the engine recorded that its inner loop did not reach its goal.
+``converged``        the engine recorded that its inner loop did not reach its goal, or (its
+                     ``mixing_ess``, :mod:`probgrasp.inference.steps.mixing`) that its moves did not
+                     mix: the belief is a few families of copies, whatever its ESS says.
 ``smc_acceptance``   in some tempering step the mean MCMC acceptance is < ``SMC_ACCEPT_MIN`` =
                      0.05: the move step no longer moves particles, so resampling duplicates
                      pile up and the population degenerates (the paper's SMC has no such step;
@@ -40,6 +42,7 @@ import xarray as xr
 
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
 from probgrasp.inference.contract import INFO_FIELDS, collapse_threshold
+from probgrasp.inference.steps.mixing import mixing_threshold
 from probgrasp.reports.format import LABELS
 
 __all__ = [
@@ -265,7 +268,14 @@ def diagnose(dt: xr.DataTree, *, ci_prob: float = CI_PROB, ci_kind: str = CI_KIN
                           "reading (the engine's 'unexplained')"))
     if stats.get("converged") is False:
         steps = stats.get("steps")
-        flags.append(Flag("converged", "the engine's inner loop did not converge"
+        mixing = _recorded(ss, "mixing_ess")  # the sequential engines' mixing check, when it ran
+        if mixing is not None and mixing < mixing_threshold(n_particles):
+            stats["mixing_ess"] = mixing
+            what = (f"the moves did not mix: {mixing:.0f} effective family draws < "
+                    f"{mixing_threshold(n_particles):g} (inference.steps.mixing)")
+        else:
+            what = "the engine's inner loop did not converge"
+        flags.append(Flag("converged", what
                           + (f" ({LABELS['steps']}: {steps:.0f})" if steps is not None else "")))
 
     if ss is not None and "diverging" in ss:

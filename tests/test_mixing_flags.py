@@ -10,6 +10,8 @@ from test_grid import paper_first_grasp
 from probgrasp.inference.smc import SMCEngine
 from probgrasp.inference.steps.mixing import init_lineage, lineage_ess, mixing_check, mixing_threshold
 from probgrasp.models import Scenario, get_model, load_scenario
+from probgrasp.reports.datatree import belief_to_datatree
+from probgrasp.reports.diagnostics import diagnose
 
 N = 2000
 ESS = jax.jit(lineage_ess, static_argnums=3)
@@ -67,6 +69,10 @@ def test_smc_is_flagged_on_a_precise_sensor():
         assert not bool(info.converged), seed
         assert float(info.extra["mixing_ess"]) < mixing_threshold(N), seed
         assert bool(st.carry[1].lost)
+    # ... and the report's headline gives that reason, not a generic one
+    dt = belief_to_datatree(eng.belief(st), engine=eng, info=info, scenario=sc, obs=obs, attempt=1, seed=1)
+    said = [f.message for f in diagnose(dt).flags if f.code == "converged"]
+    assert said and "did not mix" in said[0], said
 
 
 @pytest.mark.slow
