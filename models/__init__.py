@@ -29,7 +29,7 @@ _WHERE = {
     "stability_log_prob": "grasp_model", "stability_model": "grasp_model",
     "stability_prob_fn": "grasp_model", "stability_prob_matrix": "grasp_model",
     "tactile_model": "grasp_model", "touch_and_distance": "grasp_model",
-    "MeasurementError": "observations", "Observations": "observations",
+    "MeasurementError": "physics", "Observations": "observations",
     "posterior_predictive": "predictive", "prior_predictive": "predictive",
     "ObservationFileError": "recorded", "Recording": "recorded", "read_observations": "recorded",
     "write_observations": "recorded",

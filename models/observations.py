@@ -13,11 +13,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Observations", "MeasurementError", "check_measurement", "validate_buffer"]
+from probgrasp.models.physics import MeasurementError
 
-
-class MeasurementError(ValueError):
-    """A measurement passed through the Python API is malformed (shape, NaN, negative ...)."""
+__all__ = ["Observations", "check_measurement", "validate_buffer"]
 
 
 class Observations(NamedTuple):

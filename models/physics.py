@@ -19,11 +19,16 @@ import math
 
 import numpy as np
 
-from probgrasp.models.observations import MeasurementError
-
-__all__ = ["stroke", "check_reading", "check_observations", "looks_like_radians", "radians_warning"]
+__all__ = ["MeasurementError", "stroke", "check_reading", "check_observations", "looks_like_radians",
+           "radians_warning"]
 
 _RADIAN_BOUND = math.pi + 0.01  # |theta| at most pi (as written, e.g. 3.1416) for every grasp
+
+
+class MeasurementError(ValueError):
+    """A measurement passed through the Python API is malformed (shape, NaN, negative ...) or
+    physically impossible.  Defined here, in a module without JAX, so that a refusal of a bad
+    reading or recording imports nothing heavy."""
 
 
 def stroke(scenario) -> float:

@@ -35,8 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from probgrasp.models.observations import MeasurementError, Observations
-from probgrasp.models.physics import check_reading, radians_warning, stroke
+from probgrasp.models.physics import MeasurementError, check_reading, radians_warning, stroke
 
 __all__ = [
     "COLUMNS",
@@ -79,8 +78,12 @@ class Recording:
     def has_outcomes(self) -> bool:
         return bool(np.any(~np.isnan(self.stable)))
 
-    def observations(self, capacity: int | None = None) -> Observations:
-        """The attempts as an :class:`Observations` buffer (observed outcomes included)."""
+    def observations(self, capacity: int | None = None):
+        """The attempts as an :class:`~probgrasp.models.observations.Observations` buffer
+        (observed outcomes included)."""
+        # imported here: reading and validating a recording needs no JAX, a refusal stays light
+        from probgrasp.models.observations import Observations
+
         obs = Observations.from_arrays(self.grasp, self.distance, self.touched, capacity=capacity)
         for i, s in enumerate(self.stable):
             if not np.isnan(s):

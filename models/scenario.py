@@ -255,10 +255,10 @@ class Scenario:
         if self.object.shape == "polygon":
             if len(self.object.vertices) < 3:
                 raise ScenarioError("object.vertices: a polygon needs at least 3 vertices")
-            from probgrasp.sim.shapes import ConvexPolygon
+            from probgrasp.sim.polygon import convex_vertices  # light: no JAX on a refusal
 
             try:
-                ConvexPolygon(self.object.vertices)
+                convex_vertices(self.object.vertices)
             except ValueError as e:
                 raise ScenarioError(f"object.vertices: {str(e).split(': ', 1)[-1]}") from None
         from probgrasp.models.registry import available_models

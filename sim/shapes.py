@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from probgrasp.sim.polygon import convex_vertices
+
 __all__ = ["Rectangle", "ConvexPolygon", "ParallelJawGripper", "Shape"]
 
 
@@ -59,19 +61,7 @@ class ConvexPolygon:
     points: tuple = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
 
     def __post_init__(self):
-        pts = np.asarray(self.points, dtype=float)
-        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 3:
-            raise ValueError(f"ConvexPolygon.points: need at least 3 (x, y) pairs, got {pts.shape}")
-        if not np.all(np.isfinite(pts)):
-            raise ValueError("ConvexPolygon.points: vertices must be finite")
-        c = pts.mean(0)
-        order = np.argsort(np.arctan2(pts[:, 1] - c[1], pts[:, 0] - c[0]))
-        pts = pts[order]
-        e = np.roll(pts, -1, 0) - pts
-        cross = e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0]
-        if np.any(cross <= 0):
-            raise ValueError("ConvexPolygon.points: vertices are not strictly convex")
-        object.__setattr__(self, "points", tuple(map(tuple, pts.tolist())))
+        object.__setattr__(self, "points", convex_vertices(self.points))
 
     def vertices(self):
         return jnp.asarray(self.points)

@@ -62,6 +62,12 @@ def test_refusals_and_help_import_nothing_heavy(tmp_path):
     bad = _scenario_file(tmp_path, Scenario().to_toml().replace("noise_sd = 0.05", "noise_sd = -1.0"))
     a_file = _scenario_file(tmp_path, "x", name="not_a_dir.txt")
     out = str(tmp_path / "r")
+    concave = _scenario_file(tmp_path, PAPER.replace('shape = "rectangle"', 'shape = "polygon"').replace(
+        "vertices = []", "vertices = [[2.0, 0.0], [0.2, 0.2], [0.0, 2.0], [-2.0, 0.0], [0.0, -2.0]]"),
+        name="concave.toml")
+    bad_obs = _scenario_file(tmp_path, "x,y,theta,d1,d2,touched1,touched2\n0,0,0,1.0,oops,1,1\n",
+                             name="obs.csv")
+    session = _fake_session(tmp_path / "sess")
     refusals = [
         ["demo", "--particles", "-3", "--out", out], ["demo", "--scenario", str(bad), "--out", out],
         ["demo", "--engine", "nope", "--out", out], ["demo", "--out", str(a_file)],
@@ -70,6 +76,16 @@ def test_refusals_and_help_import_nothing_heavy(tmp_path):
         ["compare-models", "--models", "paper,nope", "--out", out],
         ["report", str(tmp_path)], ["sweep", str(tmp_path / "missing.toml")],
         ["session", "new", str(tmp_path / "s"), "--engine", "nope"],
+        ["demo", "--scenario", str(concave), "--out", out],
+        ["infer", "--observations", str(bad_obs), "--out", out],
+        ["infer", "--observations", str(tmp_path / "missing.csv"), "--out", out],
+        ["infer", "--observations", str(_scenario_file(  # d1 beyond the 4.0 stroke
+            tmp_path, "x,y,theta,d1,d2,touched1,touched2\n0,0,0,9.0,1,1,1\n", name="far.csv")), "--out", out],
+        ["session", "plan", str(tmp_path)], ["session", "show", str(tmp_path / "missing")],
+        ["session", "observe", str(tmp_path), "--d1", "1", "--d2", "1"],
+        ["session", "observe", session, "--d1", "-1", "--d2", "1"],
+        ["session", "observe", session, "--d1", "1", "--d2", "1", "--touched1", "maybe"],
+        ["session", "observe", session, "--d1", "9", "--d2", "1"],  # beyond the 4.0 stroke
     ]
     helps = [[], ["--help"], ["session", "--help"]] + [
         [*c, "--help"] for c in (["demo"], ["compare"], ["report"], ["calibrate"], ["scenarios"],
@@ -83,6 +99,32 @@ def test_refusals_and_help_import_nothing_heavy(tmp_path):
     errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(errors) == len(refusals) and all(ln.startswith("error: ") for ln in errors), errors
     assert res["heavy"] == [], res["heavy"]
+
+
+def _fake_session(directory: Path) -> str:
+    """A directory whose session.json holds the paper's scenario: enough for the light checks
+    of ``session observe`` (a real one would take an engine build to create)."""
+    directory.mkdir()
+    (directory / "session.json").write_text(json.dumps({"format": 2, "scenario": PAPER}))
+    return str(directory)
+
+
+def test_light_session_refusals_say_what_read_session_says(tmp_path):
+    """The CLI refuses a directory that is not a session before importing probgrasp.session,
+    in the words of its read_session."""
+    from probgrasp.inference.session import SessionError
+    from probgrasp.session import read_session
+
+    for directory in (tmp_path / "missing", tmp_path):
+        with pytest.raises(SessionError) as e:
+            read_session(directory)
+        for command in ("plan", "show"):
+            assert run_cli("session", command, directory).stderr.strip() == f"error: {e.value}"
+
+
+def test_reading_beyond_the_stroke_is_refused_before_the_update(tmp_path):
+    proc = run_cli("session", "observe", _fake_session(tmp_path / "s"), "--d1", "9", "--d2", "1")
+    assert_one_line_error(proc, "d1", "stroke", "[0, 4]")
 
 
 def assert_one_line_error(proc, *needles):

@@ -175,7 +175,7 @@ def add_command(app: typer.Typer, fn, name: str | None = None) -> None:
 
 # (module, class) of the errors the one-line contract knows
 _KNOWN_ERRORS = (("probgrasp.models.scenario", "ScenarioError"),
-                 ("probgrasp.models.observations", "MeasurementError"),
+                 ("probgrasp.models.physics", "MeasurementError"),
                  ("probgrasp.rundir", "RunDirError"), ("probgrasp.plugins", "PluginError"),
                  ("probgrasp.inference.session", "SessionError"),
                  ("probgrasp.inference.contract", "EngineContractError"))

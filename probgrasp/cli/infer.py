@@ -18,7 +18,6 @@ from probgrasp.cli.common import (
     plugin_option,
     progress,
     scenario_from,
-    setup_jax,
     versions,
 )
 
@@ -75,8 +74,7 @@ def infer(
     (name,) = engine_names(engine, "--engine", single=True)
     check_destination(out, force=force)
     check_writable(out)
-    setup_jax()  # the checks above are light; reading the file imports the models (JAX)
-    from probgrasp.models import read_observations
+    from probgrasp.models.recorded import read_observations  # light: a bad file imports no JAX
 
     recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
     for warning in recording.check_physics(sc):  # an impossible reading: FILE:LINE: column: what

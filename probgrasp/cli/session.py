@@ -93,6 +93,40 @@ def _grasp(text):
     return vals
 
 
+def _session_record(directory: Path) -> dict | None:
+    """Before any heavy import: a directory that is not a session is refused here, with the
+    words of :func:`probgrasp.session.read_session` (which imports JAX with its module); the raw
+    ``session.json`` record, or None when it is unreadable (``read_session`` then says why)."""
+    from probgrasp.rundir import RunDir
+
+    path = RunDir(directory).session_file
+    if not directory.is_dir():
+        raise CLIError(f"session {directory}: no such directory (create it with probgrasp session new)")
+    if not path.is_file():
+        raise CLIError(f"session {directory}: not a session ({path.name} missing)")
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
+def _check_reading(directory: Path, rec: dict | None, distance, touched) -> None:
+    """A reading beyond the stroke of the session's gripper, refused before any heavy import
+    (:func:`probgrasp.models.physics.check_reading`, which the session's update applies too)."""
+    from probgrasp.models.physics import MeasurementError, check_reading, stroke
+    from probgrasp.models.scenario import Scenario, ScenarioError
+
+    try:  # a scenario whose model is a plugin's is not known yet: the update checks it
+        sc = Scenario.from_toml(rec["scenario"])
+    except (ScenarioError, KeyError, TypeError):
+        return
+    try:
+        check_reading(distance, touched, stroke(sc))
+    except MeasurementError as e:
+        raise CLIError(f"session {directory}: {e}") from None
+
+
 def _existing_session(directory: Path) -> None:
     from probgrasp.session import read_session
 
@@ -132,6 +166,7 @@ def session_plan(directory: Path = typer.Argument(help="a session directory", me
     (Alg. 2 on the current belief; stop: the last grasp is believed stable, was observed stable,
     or the attempt cap is reached -- then grasp is the one to lift at)."""
     with _locked(directory):
+        _session_record(directory)
         setup_jax()
         _existing_session(directory)
         from probgrasp.session import GraspSession, plan_line
@@ -156,12 +191,15 @@ def session_observe(
     """Record the readings of the planned grasp (or of --grasp) and update the belief; prints the
     attempt as one JSON line (unexplained: no pose the engine holds explains the reading; null
     for an engine that does not record it)."""
-    with _locked(directory):  # first: the options' parsers import the models (JAX)
-        setup_jax()
+    with _locked(directory):  # first: a busy session is refused before the options
         d1, d2 = _distance(d1, "--d1"), _distance(d2, "--d2")
         t1, t2 = _flag(touched1, "--touched1"), _flag(touched2, "--touched2")
         s_obs = _flag(stable, "--stable")
         g = _grasp(grasp)
+        rec = _session_record(directory)
+        if rec is not None:
+            _check_reading(directory, rec, (d1, d2), (t1, t2))
+        setup_jax()  # the checks above are light: a refusal imports no JAX
         _existing_session(directory)
         from probgrasp.models import MeasurementError
         from probgrasp.session import GraspSession, observe_line
@@ -189,6 +227,7 @@ def session_observe(
 def session_show(directory: Path = typer.Argument(help="a session directory", metavar="DIR")):  # noqa: B008
     """Print the session's history, current belief and status as JSON (from its files alone: no
     engine is built, no plugin loaded)."""
+    _session_record(directory)  # light: a directory that is not a session imports no JAX
     setup_jax()
     from probgrasp.session import show_session
 
