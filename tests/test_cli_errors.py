@@ -74,6 +74,8 @@ def test_refusals_and_help_import_nothing_heavy(tmp_path):
         ["compare", "--seeds", "-1", "--out", out], ["compare", "--engines", "pf-paper,nope", "--out", out],
         ["calibrate", "--engine", "smc", "--draws", "0", "--out", out],
         ["compare-models", "--models", "paper,nope", "--out", out],
+        ["compare-models", "--models", "paper,student-t", "--draws", "7", "--out", out],
+        ["compare-models", "--models", "paper,student-t", "--observations", str(bad_obs), "--out", out],
         ["report", str(tmp_path)], ["sweep", str(tmp_path / "missing.toml")],
         ["session", "new", str(tmp_path / "s"), "--engine", "nope"],
         ["demo", "--scenario", str(concave), "--out", out],
@@ -351,6 +353,23 @@ def test_resume_without_an_interrupted_run(tmp_path):
 def test_duplicate_engines_are_refused(tmp_path):
     proc = run_cli("compare", "--engines", "smc,pf-paper,smc", "--out", tmp_path / "r")
     assert_clean_error(proc, "--engines", "smc", "more than once")
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--draws", "7"], "give --draws >= 8, got 7"),  # 4 replicates x 7 draws: a PSIS tail of 5
+    (["--draws", "10", "--replicates", "1"], "give --draws >= 30, got 10"),
+    (["--engine", "grid", "--draws", "29"], "grid is exact: it runs once"),  # --replicates 4 or not
+])
+def test_too_few_draws_for_psis_loo_name_the_option(tmp_path, monkeypatch, args, needle):
+    """ArviZ's PSIS-LOO needs 30 draws over all runs (under 25: "n_draws_tail must be at least
+    5", an internal error before; 25-29: a NaN Pareto k); refused before any work."""
+    import probgrasp.compare_models
+
+    monkeypatch.setattr(probgrasp.compare_models, "run_compare_models",
+                        lambda *a, **k: pytest.fail("work started"))
+    proc = run_cli("compare-models", "--models", "paper,student-t", *args, "--out", tmp_path / "r")
+    assert_clean_error(proc, "--draws:", needle)
     assert not (tmp_path / "r").exists()
 
 

@@ -32,6 +32,20 @@ def _model_names(text: str) -> list[str]:
     return names
 
 
+# PSIS-LOO (arviz_stats 1.3) fits a generalised Pareto tail to floor(S / 5) of the S draws when
+# S <= 225: it refuses a tail under 5 draws ("n_draws_tail must be at least 5") and a tail of 5
+# gives a NaN Pareto k (measured for S = 25..29), so S >= 30
+PSIS_MIN_DRAWS = 30
+
+
+def _check_draws(draws: int, runs: int, why: str = "") -> None:
+    """``runs`` runs of ``draws`` draws each must give PSIS-LOO its :data:`PSIS_MIN_DRAWS`."""
+    if draws * runs < PSIS_MIN_DRAWS:
+        need = -(-PSIS_MIN_DRAWS // runs)
+        raise CLIError(f"--draws: PSIS-LOO needs at least {PSIS_MIN_DRAWS} posterior draws over the "
+                       f"{runs} run(s){why}; give --draws >= {need}, got {draws}")
+
+
 def compare_models_cmd(
     models: str = typer.Option(..., "--models", help="comma-separated models to compare, e.g. "
                                "paper,student-t,per-finger-bias,unknown-size (or a plugin's)"),
@@ -50,7 +64,8 @@ def compare_models_cmd(
     replicates: int = typer.Option(4, help="independent runs per model (the evidence's error bar; "
                                    "an exact engine runs once)"),
     particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
-    draws: int = typer.Option(1000, help="posterior draws per replicate for PSIS-LOO"),
+    draws: int = typer.Option(1000, help="posterior draws per replicate for PSIS-LOO (at least "
+                              f"{PSIS_MIN_DRAWS} over all replicates)"),
     out: Path = typer.Option("runs/compare-models", help="run directory to write"),  # noqa: B008
     force: bool = typer.Option(False, "--force", help="replace an existing run directory"),
     plugin: list[str] = plugin_option(),  # noqa: B008
@@ -67,8 +82,7 @@ def compare_models_cmd(
         raise CLIError("--simulate-from: not with --observations (the readings come from the file)")
     if replicates < 1:
         raise CLIError(f"--replicates: must be >= 1, got {replicates}")
-    if draws < 10:
-        raise CLIError(f"--draws: must be >= 10, got {draws}")
+    _check_draws(draws, replicates)  # each run gives --draws draws: at most --replicates runs
     (name,) = engine_names(engine, "--engine", single=True)
     if simulate_from is not None:
         from probgrasp.models import available_models
@@ -78,10 +92,17 @@ def compare_models_cmd(
                            f"{', '.join(available_models())}")
     check_destination(out, force=force)
     check_writable(out)
-    setup_jax()  # the checks above are light; the engines and the readings import JAX
+    recording = None
+    if observations is not None:
+        from probgrasp.models.recorded import read_observations  # light: a bad file imports no JAX
+
+        recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
+        for warning in recording.check_physics(sc):  # an impossible reading: FILE:LINE: column: what
+            typer.echo(f"warning: {warning}", err=True)
+    setup_jax()  # the checks above are light; the engines import JAX
     from probgrasp.inference.engines import make_engine
     from probgrasp.inference.studies.model_comparison import check_engine
-    from probgrasp.models import get_model, read_observations
+    from probgrasp.models import get_model
 
     model_objs = [get_model(n) for n in model_names]
     for m in model_objs:  # every refusal is one line before any work
@@ -90,12 +111,9 @@ def compare_models_cmd(
             check_engine(e)
         except ValueError as err:
             raise CLIError(f"--engine: {name}: {m.name}: {str(err).split(': ', 1)[-1]}") from None
+        if e.kind == "exact":  # an exact engine runs once, whatever --replicates says
+            _check_draws(draws, 1, f" ({name} is exact: it runs once)")
     seed = sc.seed if seed is None else seed
-    recording = None
-    if observations is not None:
-        recording = read_observations(observations)  # ObservationFileError: FILE:LINE: column: what
-        for warning in recording.check_physics(sc):  # an impossible reading: FILE:LINE: column: what
-            typer.echo(f"warning: {warning}", err=True)
     from probgrasp.compare_models import run_compare_models
 
     with progress() as bar, staged_run_dir(out, force=force) as stage:
