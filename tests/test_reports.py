@@ -295,6 +295,12 @@ def test_particle_clouds_mark_the_true_pose_have_tick_labels_and_units(run_dir):
         (mark,) = _true_pose_marks(ax)
         np.testing.assert_allclose(np.ravel(mark.get_data()), SC.object.true_pose[:2])
         assert "(units)" in ax.get_xlabel() and "(units)" in ax.get_ylabel()
+        # the theta0 ticks: one line of NaN-separated segments, each 2 x 0.025 object lengths
+        (ticks,) = [ln for ln in ax.get_lines() if ln.get_label() == "theta0 of a draw"]
+        seg = np.asarray(ticks.get_xydata()).reshape(-1, 3, 2)
+        assert seg.shape[0] == 14 and np.isnan(seg[:, 2]).all()
+        np.testing.assert_allclose(np.hypot(*(seg[:, 1] - seg[:, 0]).T), 0.05 * SC.object.length,
+                                   rtol=1e-5)  # float32 draws
     plt.close(fig)
     # a run from recorded measurements may know no true pose: nothing drawn for it
     unknown = [dt.copy(deep=True) for dt in dts]
@@ -414,8 +420,12 @@ def test_every_attempt_gets_its_figures(run_dir):
     plt.close(fig)
     planned = [dt for dt in dts if "planner" in dt.children]
     fig = fig4d_planner(planned)
-    assert [ax.get_title() for ax in fig.axes if ax.axison] == [
+    shown = [ax for ax in fig.axes if ax.axison]
+    assert [ax.get_title() for ax in shown] == [
         f"(d) planning attempt {t + 1}" for t in range(len(planned))]
+    for ax, dt in zip(shown, planned, strict=True):  # every planner particle in the histogram
+        (hist,) = ax.patches
+        assert hist.get_data().values.sum() == dt["planner"]["candidate_p"].size
     plt.close(fig)
 
 

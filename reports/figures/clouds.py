@@ -53,11 +53,13 @@ def fig4_particle_clouds(dts, scenario: Scenario | None = None, *, n_ticks: int 
         pick = rng.permutation(x.size)[:max_points]
         ax.plot(x[pick], y[pick], ".", color="green", ms=2.5, alpha=0.6, zorder=2,
                 label="posterior draws")
-        ticks = rng.permutation(x.size)[:n_ticks]
-        for j, i in enumerate(ticks):
-            dx, dy = tick * np.cos(np.radians(th[i])), tick * np.sin(np.radians(th[i]))
-            ax.plot([x[i] - dx, x[i] + dx], [y[i] - dy, y[i] + dy], color="blue", lw=1, zorder=3,
-                    label="theta0 of a draw" if j == 0 else None)
+        i = rng.permutation(x.size)[:n_ticks]
+        dx, dy = tick * np.cos(np.radians(th[i])), tick * np.sin(np.radians(th[i]))
+        # one line, its segments split by NaN: one artist to draw, not one per tick
+        nan = np.full(i.size, np.nan)
+        ax.plot(np.stack([x[i] - dx, x[i] + dx, nan], 1).ravel(),
+                np.stack([y[i] - dy, y[i] + dy, nan], 1).ravel(), color="blue", lw=1, zorder=3,
+                label="theta0 of a draw")
         if true_pose is not None:
             r = _rectangle(scenario, true_pose)
             ax.plot(r[:, 0], r[:, 1], color="black", lw=1, label="true object")
@@ -115,7 +117,9 @@ def fig4d_planner(plans, threshold: float = 0.5) -> Figure:
         ax.set_axis_off()
     for k, (ax, plan) in enumerate(zip(axes.flat, plans, strict=False)):
         _, cand_p, _, p_best = _plan_arrays(plan)
-        ax.hist(cand_p, bins=np.linspace(0, 1, 41), color="tab:purple", alpha=0.8)
+        bins = np.linspace(0, 1, 41)
+        # the histogram as one filled outline (a hist draws a patch per bin, 40 artists)
+        ax.stairs(np.histogram(cand_p, bins=bins)[0], bins, fill=True, color="tab:purple", alpha=0.8)
         ax.axvline(p_best, color="black", ls="--", label=f"chosen grasp P(S) = {p_best:.2f}")
         ax.axvline(threshold, color="grey", ls=":", label=f"threshold {threshold:g}")
         ax.set_xlabel("expected P(S | G, O) of a planner particle")
