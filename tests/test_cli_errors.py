@@ -62,14 +62,32 @@ def test_refusals_and_help_import_nothing_heavy(tmp_path):
     bad = _scenario_file(tmp_path, Scenario().to_toml().replace("noise_sd = 0.05", "noise_sd = -1.0"))
     a_file = _scenario_file(tmp_path, "x", name="not_a_dir.txt")
     out = str(tmp_path / "r")
+    concave = _scenario_file(tmp_path, PAPER.replace('shape = "rectangle"', 'shape = "polygon"').replace(
+        "vertices = []", "vertices = [[2.0, 0.0], [0.2, 0.2], [0.0, 2.0], [-2.0, 0.0], [0.0, -2.0]]"),
+        name="concave.toml")
+    bad_obs = _scenario_file(tmp_path, "x,y,theta,d1,d2,touched1,touched2\n0,0,0,1.0,oops,1,1\n",
+                             name="obs.csv")
+    session = _fake_session(tmp_path / "sess")
     refusals = [
         ["demo", "--particles", "-3", "--out", out], ["demo", "--scenario", str(bad), "--out", out],
         ["demo", "--engine", "nope", "--out", out], ["demo", "--out", str(a_file)],
         ["compare", "--seeds", "-1", "--out", out], ["compare", "--engines", "pf-paper,nope", "--out", out],
         ["calibrate", "--engine", "smc", "--draws", "0", "--out", out],
         ["compare-models", "--models", "paper,nope", "--out", out],
+        ["compare-models", "--models", "paper,student-t", "--draws", "7", "--out", out],
+        ["compare-models", "--models", "paper,student-t", "--observations", str(bad_obs), "--out", out],
         ["report", str(tmp_path)], ["sweep", str(tmp_path / "missing.toml")],
         ["session", "new", str(tmp_path / "s"), "--engine", "nope"],
+        ["demo", "--scenario", str(concave), "--out", out],
+        ["infer", "--observations", str(bad_obs), "--out", out],
+        ["infer", "--observations", str(tmp_path / "missing.csv"), "--out", out],
+        ["infer", "--observations", str(_scenario_file(  # d1 beyond the 4.0 stroke
+            tmp_path, "x,y,theta,d1,d2,touched1,touched2\n0,0,0,9.0,1,1,1\n", name="far.csv")), "--out", out],
+        ["session", "plan", str(tmp_path)], ["session", "show", str(tmp_path / "missing")],
+        ["session", "observe", str(tmp_path), "--d1", "1", "--d2", "1"],
+        ["session", "observe", session, "--d1", "-1", "--d2", "1"],
+        ["session", "observe", session, "--d1", "1", "--d2", "1", "--touched1", "maybe"],
+        ["session", "observe", session, "--d1", "9", "--d2", "1"],  # beyond the 4.0 stroke
     ]
     helps = [[], ["--help"], ["session", "--help"]] + [
         [*c, "--help"] for c in (["demo"], ["compare"], ["report"], ["calibrate"], ["scenarios"],
@@ -83,6 +101,32 @@ def test_refusals_and_help_import_nothing_heavy(tmp_path):
     errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(errors) == len(refusals) and all(ln.startswith("error: ") for ln in errors), errors
     assert res["heavy"] == [], res["heavy"]
+
+
+def _fake_session(directory: Path) -> str:
+    """A directory whose session.json holds the paper's scenario: enough for the light checks
+    of ``session observe`` (a real one would take an engine build to create)."""
+    directory.mkdir()
+    (directory / "session.json").write_text(json.dumps({"format": 2, "scenario": PAPER}))
+    return str(directory)
+
+
+def test_light_session_refusals_say_what_read_session_says(tmp_path):
+    """The CLI refuses a directory that is not a session before importing probgrasp.session,
+    in the words of its read_session."""
+    from probgrasp.inference.session import SessionError
+    from probgrasp.session import read_session
+
+    for directory in (tmp_path / "missing", tmp_path):
+        with pytest.raises(SessionError) as e:
+            read_session(directory)
+        for command in ("plan", "show"):
+            assert run_cli("session", command, directory).stderr.strip() == f"error: {e.value}"
+
+
+def test_reading_beyond_the_stroke_is_refused_before_the_update(tmp_path):
+    proc = run_cli("session", "observe", _fake_session(tmp_path / "s"), "--d1", "9", "--d2", "1")
+    assert_one_line_error(proc, "d1", "stroke", "[0, 4]")
 
 
 def assert_one_line_error(proc, *needles):
@@ -309,6 +353,23 @@ def test_resume_without_an_interrupted_run(tmp_path):
 def test_duplicate_engines_are_refused(tmp_path):
     proc = run_cli("compare", "--engines", "smc,pf-paper,smc", "--out", tmp_path / "r")
     assert_clean_error(proc, "--engines", "smc", "more than once")
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--draws", "7"], "give --draws >= 8, got 7"),  # 4 replicates x 7 draws: a PSIS tail of 5
+    (["--draws", "10", "--replicates", "1"], "give --draws >= 30, got 10"),
+    (["--engine", "grid", "--draws", "29"], "grid is exact: it runs once"),  # --replicates 4 or not
+])
+def test_too_few_draws_for_psis_loo_name_the_option(tmp_path, monkeypatch, args, needle):
+    """ArviZ's PSIS-LOO needs 30 draws over all runs (under 25: "n_draws_tail must be at least
+    5", an internal error before; 25-29: a NaN Pareto k); refused before any work."""
+    import probgrasp.compare_models
+
+    monkeypatch.setattr(probgrasp.compare_models, "run_compare_models",
+                        lambda *a, **k: pytest.fail("work started"))
+    proc = run_cli("compare-models", "--models", "paper,student-t", *args, "--out", tmp_path / "r")
+    assert_clean_error(proc, "--draws:", needle)
     assert not (tmp_path / "r").exists()
 
 
