@@ -45,8 +45,8 @@ from probgrasp import sim
 from probgrasp.client import SessionClient
 from probgrasp.inference.session import attempt_keys
 from probgrasp.models import load_scenario
-from probgrasp.rundir import RunDir
-from probgrasp.session import GraspSession, read_session
+from probgrasp.rundir import RunDir, read_session
+from probgrasp.session import GraspSession
 
 HERE = Path(__file__).parent
 

@@ -23,20 +23,17 @@ import numpy as np
 
 from probgrasp.inference.belief import belief_summary, flat_particles
 from probgrasp.inference.contract import check_belief, check_info, info_to_json
+from probgrasp.inference.errors import SessionError
 from probgrasp.inference.planner import expected_stability
 from probgrasp.inference.planning import plan_grasp, stop_rule
 from probgrasp.models import latent_sites
-from probgrasp.models.observations import MeasurementError, Observations, check_measurement
-from probgrasp.models.physics import check_observations, check_reading, stroke
+from probgrasp.models.observations import Observations, check_measurement
+from probgrasp.models.physics import MeasurementError, check_observations, check_reading, stroke
 
 __all__ = [
-    "SessionError", "infer_recording", "RecordedRun", "attempt_keys", "session_keys", "built_engine",
+    "infer_recording", "RecordedRun", "attempt_keys", "session_keys", "built_engine",
     "belief_record", "plan_attempt", "observe_attempt",
 ]
-
-
-class SessionError(RuntimeError):
-    """A session directory is missing, corrupt, full, or used out of order; the message says why."""
 
 
 # --- keys and the per-attempt step ------------------------------------------------------------

@@ -23,8 +23,11 @@ import os
 import shutil
 from pathlib import Path
 
+from probgrasp.inference.errors import SessionError
+
 __all__ = ["RunDir", "RunDirError", "RunDirBusy", "KINDS", "staged_run_dir", "check_destination",
-           "check_writable", "output_errors", "write_json", "read_json"]
+           "check_writable", "output_errors", "write_json", "read_json", "read_session", "SESSION_FORMAT",
+           "CONVERT_HINT"]
 
 # what made a run directory: the run's record (summary.json, or the one record of the runs without
 # one) says it as "kind", written by RunDir.write_record
@@ -560,3 +563,42 @@ class RunDir:
         from probgrasp.reports.io import atomic_write_text
 
         return atomic_write_text(path, text)
+
+
+# --- sessions: the committed record, read with light modules only (the CLI refuses a bad session
+# before JAX is imported, with the words the session itself uses) ---------------------------------
+
+SESSION_FORMAT = 2  # session.json; 1: the pickled states (steps/<t>/state.pkl), refused
+CONVERT_HINT = ("re-create it with `probgrasp session new` and replay its readings (session.json "
+                "lists them) with `probgrasp session observe`")
+
+
+def read_session(directory) -> dict:
+    """The committed ``session.json`` of ``directory`` (validated); :class:`SessionError` if not."""
+    directory = Path(directory)
+    path = RunDir(directory).session_file
+    if not directory.is_dir():
+        raise SessionError(f"session {directory}: no such directory (create it with probgrasp session new)")
+    if not path.is_file():
+        raise SessionError(f"session {directory}: not a session ({path.name} missing)")
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SessionError(f"session {directory}: {path.name} is corrupt ({e})") from None
+    need = ("format", "engine", "seed", "scenario", "step", "history")
+    if not isinstance(rec, dict) or any(k not in rec for k in need):
+        raise SessionError(f"session {directory}: {path.name} lacks one of {', '.join(need)}")
+    if rec["format"] == 1 or RunDir.old_state_file(RunDir(directory).step_dir(0)).exists():
+        raise SessionError(f"session {directory}: written by an older probgrasp (pickled engine "
+                           f"states, steps/<t>/state.pkl, never read: they could run code); {CONVERT_HINT}")
+    if rec["format"] != SESSION_FORMAT:
+        raise SessionError(f"session {directory}: format {rec['format']} is not supported (this "
+                           f"probgrasp writes {SESSION_FORMAT})")
+    try:
+        RunDir(directory).belief_dir(rec["engine"])  # a plain name: it becomes a path
+    except RunDirError as e:
+        raise SessionError(f"session {directory}: {path.name}: {e}") from None
+    if rec["step"] != len(rec["history"]):
+        raise SessionError(f"session {directory}: {path.name} is inconsistent (step {rec['step']}, "
+                           f"{len(rec['history'])} attempts)")
+    return rec

@@ -45,7 +45,8 @@ from starlette.routing import Route
 
 from probgrasp.inference.contract import EngineContractError
 from probgrasp.inference.engines import available_engines
-from probgrasp.inference.session import SessionError, built_engine
+from probgrasp.inference.errors import SessionError
+from probgrasp.inference.session import built_engine
 from probgrasp.memory import available_memory_bytes, belief_size, estimate_memory_bytes
 from probgrasp.models import MeasurementError, ScenarioError, get_model, load_scenario
 from probgrasp.models.recorded import parse_flag

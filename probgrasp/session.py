@@ -51,9 +51,9 @@ import numpy as np
 
 from probgrasp.inference.contract import EngineInfo
 from probgrasp.inference.engines import available_engines
+from probgrasp.inference.errors import SessionError
 from probgrasp.inference.planning import lift_decision
 from probgrasp.inference.session import (
-    SessionError,
     built_engine,
     observe_attempt,
     plan_attempt,
@@ -65,16 +65,13 @@ from probgrasp.models.scenario import declared_outcome
 from probgrasp.plugins import write_plugins_json
 from probgrasp.reports.datatree import package_versions, recorded_belief_datatree
 from probgrasp.reports.io import save_datatree
-from probgrasp.rundir import RunDir, RunDirBusy, RunDirError
+from probgrasp.rundir import SESSION_FORMAT, RunDir, RunDirBusy, RunDirError, read_session
 from probgrasp.summary import recorded_summary
 
-__all__ = ["SessionBusy", "GraspSession", "read_session", "show_session", "session_lock", "save_state",
+__all__ = ["SessionBusy", "GraspSession", "show_session", "session_lock", "save_state",
            "load_state", "load_step", "plan_line", "observe_line", "PLAN_KEYS",
-           "FORMAT", "STATE_FORMAT", "CONVERT_HINT"]
-FORMAT = 2  # session.json; 1: the pickled states (steps/<t>/state.pkl), refused
+           "STATE_FORMAT"]
 STATE_FORMAT = 1  # steps/<t>/state.json
-CONVERT_HINT = ("re-create it with `probgrasp session new` and replay its readings (session.json "
-                "lists them) with `probgrasp session observe`")
 _FAULT_ENV = "PROBGRASP_FAULT"  # fault injection for the crash tests: kill the process at a point
 
 
@@ -538,7 +535,7 @@ class GraspSession:
 
     def _record(self) -> dict:
         return {
-            "format": FORMAT,
+            "format": SESSION_FORMAT,
             "kind": "probgrasp-session",
             "engine": self.engine_name,
             "seed": self.seed,
@@ -657,32 +654,3 @@ def show_session(directory) -> dict:
     }
 
 
-def read_session(directory) -> dict:
-    """The committed ``session.json`` of ``directory`` (validated); :class:`SessionError` if not."""
-    directory = Path(directory)
-    path = RunDir(directory).session_file
-    if not directory.is_dir():
-        raise SessionError(f"session {directory}: no such directory (create it with probgrasp session new)")
-    if not path.is_file():
-        raise SessionError(f"session {directory}: not a session ({path.name} missing)")
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SessionError(f"session {directory}: {path.name} is corrupt ({e})") from None
-    need = ("format", "engine", "seed", "scenario", "step", "history")
-    if not isinstance(rec, dict) or any(k not in rec for k in need):
-        raise SessionError(f"session {directory}: {path.name} lacks one of {', '.join(need)}")
-    if rec["format"] == 1 or RunDir.old_state_file(RunDir(directory).step_dir(0)).exists():
-        raise SessionError(f"session {directory}: written by an older probgrasp (pickled engine "
-                           f"states, steps/<t>/state.pkl, never read: they could run code); {CONVERT_HINT}")
-    if rec["format"] != FORMAT:
-        raise SessionError(f"session {directory}: format {rec['format']} is not supported (this "
-                           f"probgrasp writes {FORMAT})")
-    try:
-        RunDir(directory).belief_dir(rec["engine"])  # a plain name: it becomes a path
-    except RunDirError as e:
-        raise SessionError(f"session {directory}: {path.name}: {e}") from None
-    if rec["step"] != len(rec["history"]):
-        raise SessionError(f"session {directory}: {path.name} is inconsistent (step {rec['step']}, "
-                           f"{len(rec['history'])} attempts)")
-    return rec

@@ -30,7 +30,7 @@ from probgrasp.inference.session import infer_recording
 from probgrasp.models import MeasurementError, Observations, get_model, load_scenario
 from probgrasp.models.physics import check_reading, looks_like_radians
 from probgrasp.reports.tables import headline
-from probgrasp.session import read_session
+from probgrasp.rundir import read_session
 
 HEADER = "x,y,theta,d1,d2,touched1,touched2"
 SC = load_scenario("paper")

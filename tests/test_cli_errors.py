@@ -107,17 +107,20 @@ def _fake_session(directory: Path) -> str:
     """A directory whose session.json holds the paper's scenario: enough for the light checks
     of ``session observe`` (a real one would take an engine build to create)."""
     directory.mkdir()
-    (directory / "session.json").write_text(json.dumps({"format": 2, "scenario": PAPER}))
+    (directory / "session.json").write_text(json.dumps(
+        {"format": 2, "engine": "smc", "seed": 0, "scenario": PAPER, "step": 0, "history": []}))
     return str(directory)
 
 
 def test_light_session_refusals_say_what_read_session_says(tmp_path):
-    """The CLI refuses a directory that is not a session before importing probgrasp.session,
-    in the words of its read_session."""
-    from probgrasp.inference.session import SessionError
-    from probgrasp.session import read_session
+    """The CLI refuses a directory that is not a session, or a corrupt one, in the words of
+    read_session (the light reader the session itself uses)."""
+    from probgrasp.inference.errors import SessionError
+    from probgrasp.rundir import read_session
 
-    for directory in (tmp_path / "missing", tmp_path):
+    (tmp_path / "corrupt").mkdir()
+    (tmp_path / "corrupt" / "session.json").write_text("{not json")
+    for directory in (tmp_path / "missing", tmp_path, tmp_path / "corrupt"):
         with pytest.raises(SessionError) as e:
             read_session(directory)
         for command in ("plan", "show"):

@@ -248,7 +248,7 @@ def test_state_round_trips_as_data_and_is_checked_against_the_engine(tmp_path):
     import jax
     import numpy as np
 
-    from probgrasp.inference.session import SessionError
+    from probgrasp.inference.errors import SessionError
     from probgrasp.session import load_state, save_state
 
     engine, key = _ToyEngine(), jax.random.key(7)

@@ -23,8 +23,9 @@ from run_schema import assert_valid_summary
 
 from probgrasp import sim
 from probgrasp.inference.engines import make_engine
+from probgrasp.inference.errors import SessionError
 from probgrasp.inference.grid import grid_posterior
-from probgrasp.inference.session import SessionError, infer_recording
+from probgrasp.inference.session import infer_recording
 from probgrasp.inference.studies.comparison import offline_sequence
 from probgrasp.models import (
     ObservationFileError,
@@ -34,7 +35,8 @@ from probgrasp.models import (
     write_observations,
 )
 from probgrasp.reports.io import load_datatree
-from probgrasp.session import GraspSession, read_session
+from probgrasp.rundir import read_session
+from probgrasp.session import GraspSession
 
 HEADER = "x,y,theta,d1,d2,touched1,touched2"
 

@@ -177,7 +177,7 @@ def add_command(app: typer.Typer, fn, name: str | None = None) -> None:
 _KNOWN_ERRORS = (("probgrasp.models.scenario", "ScenarioError"),
                  ("probgrasp.models.physics", "MeasurementError"),
                  ("probgrasp.rundir", "RunDirError"), ("probgrasp.plugins", "PluginError"),
-                 ("probgrasp.inference.session", "SessionError"),
+                 ("probgrasp.inference.errors", "SessionError"),
                  ("probgrasp.inference.contract", "EngineContractError"))
 
 

@@ -42,7 +42,8 @@ def report(
     setup_jax()
     if run.session_file.is_file():  # a grasp session: its views from the committed steps
         from probgrasp.inference.engines import available_engines
-        from probgrasp.session import GraspSession, read_session, session_lock
+        from probgrasp.rundir import read_session
+        from probgrasp.session import GraspSession, session_lock
 
         engine = read_session(run_dir)["engine"]
         if engine in available_engines():

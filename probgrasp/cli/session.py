@@ -93,25 +93,16 @@ def _grasp(text):
     return vals
 
 
-def _session_record(directory: Path) -> dict | None:
-    """Before any heavy import: a directory that is not a session is refused here, with the
-    words of :func:`probgrasp.session.read_session` (which imports JAX with its module); the raw
-    ``session.json`` record, or None when it is unreadable (``read_session`` then says why)."""
-    from probgrasp.rundir import RunDir
+def _session_record(directory: Path) -> dict:
+    """The session's committed record, validated with light modules only
+    (:func:`probgrasp.rundir.read_session`): a directory that is not a session is refused before
+    JAX is imported."""
+    from probgrasp.rundir import read_session
 
-    path = RunDir(directory).session_file
-    if not directory.is_dir():
-        raise CLIError(f"session {directory}: no such directory (create it with probgrasp session new)")
-    if not path.is_file():
-        raise CLIError(f"session {directory}: not a session ({path.name} missing)")
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return None
-    return rec if isinstance(rec, dict) else None
+    return read_session(directory)  # SessionError: one line naming what is wrong
 
 
-def _check_reading(directory: Path, rec: dict | None, distance, touched) -> None:
+def _check_reading(directory: Path, rec: dict, distance, touched) -> None:
     """A reading beyond the stroke of the session's gripper, refused before any heavy import
     (:func:`probgrasp.models.physics.check_reading`, which the session's update applies too)."""
     from probgrasp.models.physics import MeasurementError, check_reading, stroke
@@ -125,12 +116,6 @@ def _check_reading(directory: Path, rec: dict | None, distance, touched) -> None
         check_reading(distance, touched, stroke(sc))
     except MeasurementError as e:
         raise CLIError(f"session {directory}: {e}") from None
-
-
-def _existing_session(directory: Path) -> None:
-    from probgrasp.session import read_session
-
-    read_session(directory)  # SessionError: one line naming what is wrong
 
 
 def _echo_json(data, *, indent=None) -> None:
@@ -168,7 +153,6 @@ def session_plan(directory: Path = typer.Argument(help="a session directory", me
     with _locked(directory):
         _session_record(directory)
         setup_jax()
-        _existing_session(directory)
         from probgrasp.session import GraspSession, plan_line
 
         _load_session_plugins(directory)
@@ -196,11 +180,8 @@ def session_observe(
         t1, t2 = _flag(touched1, "--touched1"), _flag(touched2, "--touched2")
         s_obs = _flag(stable, "--stable")
         g = _grasp(grasp)
-        rec = _session_record(directory)
-        if rec is not None:
-            _check_reading(directory, rec, (d1, d2), (t1, t2))
+        _check_reading(directory, _session_record(directory), (d1, d2), (t1, t2))
         setup_jax()  # the checks above are light: a refusal imports no JAX
-        _existing_session(directory)
         from probgrasp.models import MeasurementError
         from probgrasp.session import GraspSession, observe_line
 
