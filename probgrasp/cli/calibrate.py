@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from probgrasp.cli.common import (
+    ENGINES_HELP,
     CLIError,
     check_engines_fit,
     check_memory,
@@ -19,8 +20,7 @@ from probgrasp.cli.common import (
 
 
 def calibrate(
-    engine: str = typer.Option(..., help="engine to calibrate: pf-paper, pf-bayes, smc, nuts, grid, "
-                               "or a plugin's"),
+    engine: str = typer.Option(..., help="engine to calibrate: " + ENGINES_HELP),
     scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
     replications: int = typer.Option(200, help="SBC replications (prior draw, data, posterior); "
                                      ">= 2, but below the power minimum (34 at 99 draws and 3 "

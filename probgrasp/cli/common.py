@@ -20,10 +20,11 @@ import sys
 import typer
 from typer.exceptions import Abort, Exit, TyperException
 
+from probgrasp.inference.engines import BUILTIN_ENGINES
 from probgrasp.memory import available_memory_bytes, belief_size, estimate_memory_bytes
 
-__all__ = ["CLIError", "PLUGIN_HELP", "plugin_option", "import_plugins", "setup_jax", "versions",
-           "scenario_from", "engine_names", "check_engines_fit", "check_memory", "progress",
+__all__ = ["CLIError", "ENGINES_HELP", "PLUGIN_HELP", "plugin_option", "import_plugins", "setup_jax",
+           "versions", "scenario_from", "engine_names", "check_engines_fit", "check_memory", "progress",
            "add_command", "short_help", "known_errors", "run_app"]
 
 
@@ -31,6 +32,7 @@ class CLIError(Exception):
     """A bad command-line value; the message names the option."""
 
 
+ENGINES_HELP = ", ".join(BUILTIN_ENGINES) + ", or a plugin's"  # the registry's names (light)
 PLUGIN_HELP = ("a .py file or an importable module that registers models/engines "
                "(repeatable; loaded before the scenario is read)")
 

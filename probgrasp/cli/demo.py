@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from probgrasp.cli.common import (
+    ENGINES_HELP,
     CLIError,
     check_engines_fit,
     check_memory,
@@ -23,8 +24,7 @@ from probgrasp.cli.common import (
 
 def demo(
     scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
-    engine: str = typer.Option("pf-paper", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid, "
-                               "or a plugin's"),
+    engine: str = typer.Option("pf-paper", help="belief engine: " + ENGINES_HELP),
     seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
     particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
     out: Path = typer.Option("runs/demo", help="run directory to write"),  # noqa: B008

@@ -11,6 +11,7 @@ from pathlib import Path
 import typer
 
 from probgrasp.cli.common import (
+    ENGINES_HELP,
     check_engines_fit,
     check_memory,
     engine_names,
@@ -56,8 +57,7 @@ def infer(
                                       "of objects with those keys (theta in degrees)"),
     scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file (the gripper, "
                                  "sensor and prior the data were recorded with)"),
-    engine: str = typer.Option("smc", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid, or a "
-                               "plugin's"),
+    engine: str = typer.Option("smc", help="belief engine: " + ENGINES_HELP),
     seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
     particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
     out: Path = typer.Option("runs/infer", help="run directory to write"),  # noqa: B008

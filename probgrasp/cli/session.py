@@ -21,6 +21,7 @@ from pathlib import Path
 import typer
 
 from probgrasp.cli.common import (
+    ENGINES_HELP,
     CLIError,
     add_command,
     check_engines_fit,
@@ -125,8 +126,7 @@ def _echo_json(data, *, indent=None) -> None:
 def session_new(
     directory: Path = typer.Argument(help="session directory to create", metavar="DIR"),  # noqa: B008
     scenario: str = typer.Option("paper", help="shipped scenario name or a TOML file"),
-    engine: str = typer.Option("smc", help="belief engine: pf-paper, pf-bayes, smc, nuts, grid, or a "
-                               "plugin's"),
+    engine: str = typer.Option("smc", help="belief engine: " + ENGINES_HELP),
     seed: int = typer.Option(None, help="PRNG seed (default: the scenario's)"),
     particles: int = typer.Option(None, help="particle count (default: the scenario's)"),
     force: bool = typer.Option(False, "--force", help="replace an existing session"),
