@@ -51,13 +51,18 @@ def test_nuts_linear_gaussian_and_no_recompilation(linear_engine):
     assert ss["diverging"][1].shape == (2, 300) and ss["step_size_draw"][1].shape == (2, 300)
 
 
+def _quiet_extra(c, d):
+    """NUTS's per-draw extras of chains with nothing to report (no divergence, accepted steps)."""
+    return {"diverging": np.zeros((c, d), bool), "adapt_state.step_size": np.full((c, d), 0.1),
+            "energy": np.zeros((c, d)), "num_steps": np.ones((c, d)), "accept_prob": np.ones((c, d))}
+
+
 def test_a_stuck_chain_is_not_converged(linear_engine):
     """Draws that never move give an undefined split R-hat: the verdict is not converged."""
     _, _, eng = linear_engine
     c, d = eng.chains, 50
     rng = np.random.default_rng(0)
-    extra = {"diverging": np.zeros((c, d), bool), "adapt_state.step_size": np.full((c, d), 0.1),
-             "energy": np.zeros((c, d)), "num_steps": np.ones((c, d)), "accept_prob": np.ones((c, d))}
+    extra = _quiet_extra(c, d)
     moving = {s: rng.normal(size=(c, d)) for s in SITES}
     assert bool(eng.diagnostics(moving, extra).converged)
     stuck = dict(moving, x0=np.zeros((c, d)))
@@ -71,8 +76,7 @@ def test_mode_flags_from_the_start_population(linear_engine):
     _, _, eng = linear_engine
     c, d = eng.chains, 50
     rng = np.random.default_rng(1)
-    extra = {"diverging": np.zeros((c, d), bool), "adapt_state.step_size": np.full((c, d), 0.1),
-             "energy": np.zeros((c, d)), "num_steps": np.ones((c, d)), "accept_prob": np.ones((c, d))}
+    extra = _quiet_extra(c, d)
     one_mode = {s: rng.normal(size=(c, d)) for s in SITES}
     one_mode["theta0"] = -15 + rng.normal(size=(c, d))  # every chain at theta0 < 0, well mixed
     assert bool(eng.diagnostics(one_mode, extra, start_mass=0.0).converged)
