@@ -31,7 +31,6 @@ from probgrasp.jaxconfig import configure  # noqa: E402
 
 configure(cache=False)
 
-import jax  # noqa: E402
 
 from benchmarks.suite.contact import bench_contact  # noqa: E402
 from benchmarks.suite.demo import bench_demo  # noqa: E402
@@ -39,7 +38,7 @@ from benchmarks.suite.engines import bench_engines  # noqa: E402
 from benchmarks.suite.episode import bench_episode  # noqa: E402
 from benchmarks.suite.pf import bench_pf  # noqa: E402
 from benchmarks.suite.table import print_ratios, print_table  # noqa: E402
-from benchmarks.timing import Figure, git_commit  # noqa: E402
+from benchmarks.timing import Figure, git_commit, machine  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results.json"
 GROUPS = ("contact", "pf", "episode", "engines", "demo")
@@ -77,31 +76,6 @@ def _versions() -> dict:
     return out
 
 
-def _machine() -> dict:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = None
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal"):
-                mem = round(int(line.split()[1]) / 1024**2, 1)
-    except OSError:
-        pass
-    try:
-        affinity = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        affinity = os.cpu_count()
-    return {"cpu": model, "cores": os.cpu_count(), "usable_cores": affinity, "memory_gib": mem,
-            "platform": platform.platform(), "jax_devices": [str(d) for d in jax.devices()],
-            "load_avg_at_start": list(os.getloadavg())}
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
@@ -125,6 +99,7 @@ def main(argv=None) -> int:
         ap.error(f"--only: unknown group(s) {', '.join(bad)}; choose from {', '.join(GROUPS)}")
     cfg = Config(args.quick, not args.no_particles)
     started = time.perf_counter()
+    load_avg_at_start = list(os.getloadavg())  # the machine field's name: read before any group runs
     date = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     figs: list[Figure] = []
     group_time = {}
@@ -146,7 +121,8 @@ def main(argv=None) -> int:
     total = time.perf_counter() - started
     results = {
         "date": date, "quick": args.quick, "groups": only, "git_commit": git_commit(),
-        "machine": _machine(), "versions": _versions(), "wall_s": round(total, 1),
+        "machine": {**machine(), "load_avg_at_start": load_avg_at_start}, "versions": _versions(),
+        "wall_s": round(total, 1),
         "group_wall_s": group_time,
         "peak_rss_mib_self": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "compile_s": {f.name: f.compile_s for f in figs if f.compile_s is not None},

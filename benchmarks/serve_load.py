@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import secrets
 import shutil
 import socket
@@ -41,6 +40,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from benchmarks.timing import machine
 from probgrasp import sim
 from probgrasp.client import SessionClient
 from probgrasp.inference.session import attempt_keys
@@ -78,16 +78,6 @@ def _step(plan_fn, observe_fn, robot: Robot, seed: int, t: int):
     (d1, d2), (t1, t2) = robot.read(plan["grasp"], seed, t)
     lift = plan["stop"]
     return observe_fn(d1, d2, t1, t2, 0 if lift else None)
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _quantiles(xs) -> dict:
@@ -238,8 +228,7 @@ def main(argv=None) -> int:
     med = statistics.median
     r_server, r_inproc, r_bare = med(http), med(inproc), med(bare)
     out = {
-        "machine": {"cpu": _cpu(), "cores": os.cpu_count(),
-                    "loadavg_at_end": os.getloadavg()},
+        "machine": {**machine(), "loadavg_at_end": os.getloadavg()},
         "engine": args.engine, "particles": {"filter": sc.filter.n_particles, "smc": sc.smc.n_particles},
         "server_warm_up_s": warm_server_s,
         "ratios": {

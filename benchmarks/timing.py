@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import platform
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field
@@ -14,6 +16,34 @@ __all__ = ["Figure", "figure", "ratio", "unavailable", "stats", "repeat", "compi
            "fit_slope", "git_commit"]
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def machine() -> dict:
+    """What a figure was measured on: CPU model, cores (all and usable), memory, platform, JAX
+    devices; the caller adds the load average at the moment it means."""
+    import jax
+
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                mem = round(int(line.split()[1]) / 1024**2, 1)
+    except OSError:
+        pass
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        affinity = os.cpu_count()
+    return {"cpu": model, "cores": os.cpu_count(), "usable_cores": affinity, "memory_gib": mem,
+            "platform": platform.platform(), "jax_devices": [str(d) for d in jax.devices()]}
 
 
 def git_commit(mark_dirty: bool = False) -> str | None:
