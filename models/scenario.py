@@ -25,6 +25,7 @@ from probgrasp.sim.kinds import OUTCOMES
 __all__ = [
     "ScenarioError",
     "STOP_RULES",
+    "PARTICLE_FIELDS",
     "PLANNER_KINDS",
     "Scenario",
     "ObjectSpec",
@@ -121,6 +122,9 @@ class SensorSpec:
 
 
 # the names a scenario accepts; inference/planning.py implements one of each
+# the fields one particle count sets (--particles, a served session's "particles"): every
+# sampling engine's population
+PARTICLE_FIELDS = ("filter.n_particles", "smc.n_particles")
 STOP_RULES = ("threshold", "decision")
 PLANNER_KINDS = ("paper", "info-gain", "lookahead")
 

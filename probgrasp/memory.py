@@ -6,7 +6,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["estimate_memory_bytes", "available_memory_bytes", "belief_size", "host_devices"]
+__all__ = ["estimate_memory_bytes", "available_memory_bytes", "belief_size", "host_devices",
+           "memory_shortfall"]
 
 
 def estimate_memory_bytes(scenario, engine_name: str, n_particles: int, *, populations: int = 1,
@@ -72,6 +73,27 @@ def available_memory_bytes() -> int | None:
         except (OSError, ValueError):
             pass
     return min(found) if found else None
+
+
+def memory_shortfall(scenario, runs) -> str | None:
+    """Why the runs would not fit, or None: ``runs`` is ``[(engine name, engine,
+    estimate_memory_bytes keywords), ...]``; the largest estimate is compared with
+    :func:`available_memory_bytes` (unknown: they fit).  The words name the particles, so that
+    the caller prefixes the option or field that set them."""
+    avail = available_memory_bytes()
+    if avail is None:
+        return None
+    worst = None
+    for name, engine, kw in runs:
+        n = belief_size(engine)
+        est = estimate_memory_bytes(scenario, name, n, **kw)
+        if worst is None or est > worst[0]:
+            worst = (est, name, n)
+    if worst is None or worst[0] <= avail:
+        return None
+    est, name, n = worst
+    return (f"{n} particles ({name}) need an estimated {est / 2**30:.1f} GiB of memory, but only "
+            f"{avail / 2**30:.1f} GiB available; use fewer particles")
 
 
 def belief_size(engine) -> int:

@@ -47,10 +47,10 @@ from probgrasp.inference.contract import EngineContractError
 from probgrasp.inference.engines import available_engines
 from probgrasp.inference.errors import SessionError
 from probgrasp.inference.session import built_engine
-from probgrasp.memory import available_memory_bytes, belief_size, estimate_memory_bytes
+from probgrasp.memory import memory_shortfall
 from probgrasp.models import MeasurementError, ScenarioError, get_model, load_scenario
 from probgrasp.models.recorded import parse_flag
-from probgrasp.models.scenario import builtin_scenarios
+from probgrasp.models.scenario import PARTICLE_FIELDS, builtin_scenarios
 from probgrasp.plugins import PluginError, load_recorded_plugins
 from probgrasp.rundir import RunDir, RunDirError
 from probgrasp.session import GraspSession, SessionBusy, observe_line, plan_line, show_session
@@ -63,7 +63,7 @@ _NAME = re.compile(NAME_PATTERN)
 _NEW_FIELDS = ("name", "scenario", "engine", "seed", "particles", "plugins")
 _OBSERVE_FIELDS = ("d1", "d2", "touched1", "touched2", "stable", "grasp", "force")
 # a scenario field a replace() names -> the body field that set it
-_SCENARIO_FIELD = {"filter.n_particles": "particles", "smc.n_particles": "particles"}
+_SCENARIO_FIELD = dict.fromkeys(PARTICLE_FIELDS, "particles")
 
 
 class ServeError(Exception):
@@ -242,9 +242,9 @@ class SessionServer:
             raise ServeError(400, f"engine: {e}") from None
         except ValueError as e:
             raise ServeError(400, f"engine: {engine}: {e}") from None
-        avail, n = available_memory_bytes(), belief_size(built)
-        if avail is not None and estimate_memory_bytes(sc, engine, n) > avail:
-            raise ServeError(400, f"particles: {n} particles ({engine}) would not fit in the memory left")
+        why = memory_shortfall(sc, [(engine, built, {})])
+        if why is not None:
+            raise ServeError(400, f"particles: {why}")
 
     def _scenario(self, scenario, particles):
         if not isinstance(scenario, str):
@@ -260,7 +260,7 @@ class SessionServer:
                                       f"({', '.join(builtin_scenarios())}) or a .toml file")
         changes = {}
         if particles is not None:
-            changes.update({"filter.n_particles": particles, "smc.n_particles": particles})
+            changes.update(dict.fromkeys(PARTICLE_FIELDS, particles))
         try:
             sc = load_scenario(scenario)
             return sc.replace(**changes) if changes else sc

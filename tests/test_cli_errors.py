@@ -309,10 +309,10 @@ def test_os_error_while_writing_is_one_line_error(tmp_path, monkeypatch):
 def test_particle_count_beyond_memory_is_refused_before_allocating(tmp_path, command, monkeypatch):
     import time
 
-    import probgrasp.cli.common
+    import probgrasp.memory
 
     _no_work(monkeypatch)
-    monkeypatch.setattr(probgrasp.cli.common, "available_memory_bytes", lambda: 16 * 2**30)
+    monkeypatch.setattr(probgrasp.memory, "available_memory_bytes", lambda: 16 * 2**30)
     extra = {"demo": [], "compare": ["--engines", "pf-paper,smc", "--seeds", "0"],
              "calibrate": ["--engine", "pf-paper"]}[command]
     t0 = time.perf_counter()

@@ -21,7 +21,7 @@ import typer
 from typer.exceptions import Abort, Exit, TyperException
 
 from probgrasp.inference.engines import BUILTIN_ENGINES
-from probgrasp.memory import available_memory_bytes, belief_size, estimate_memory_bytes
+from probgrasp.memory import memory_shortfall
 
 __all__ = ["CLIError", "ENGINES_HELP", "PLUGIN_HELP", "plugin_option", "import_plugins", "setup_jax",
            "versions", "scenario_from", "engine_names", "check_engines_fit", "check_memory", "progress",
@@ -77,14 +77,14 @@ def scenario_from(scenario: str, *, seed=None, particles=None, model=None, plann
     """The scenario ``scenario`` (a shipped name or a TOML file) with the options given; a bad
     value is a :class:`CLIError` naming the option."""
     from probgrasp.models import ScenarioError, load_scenario
+    from probgrasp.models.scenario import PARTICLE_FIELDS
 
     sc = load_scenario(scenario)
     changes = {}
     if seed is not None:
         changes["seed"] = seed
     if particles is not None:
-        changes["filter.n_particles"] = particles
-        changes["smc.n_particles"] = particles
+        changes.update(dict.fromkeys(PARTICLE_FIELDS, particles))
     if model is not None:
         changes["model"] = model
     if planner is not None:
@@ -94,8 +94,8 @@ def scenario_from(scenario: str, *, seed=None, particles=None, model=None, plann
     try:
         return sc.replace(**changes) if changes else sc
     except ScenarioError as e:
-        opt = {"seed": "--seed", "filter.n_particles": "--particles", "smc.n_particles": "--particles",
-               "model": "--model", "planner.kind": "--planner", "stability.stop": "--stop"}
+        opt = {"seed": "--seed", **dict.fromkeys(PARTICLE_FIELDS, "--particles"), "model": "--model",
+               "planner.kind": "--planner", "stability.stop": "--stop"}
         field = str(e).split(":", 1)[0]
         raise CLIError(f"{opt.get(field, field)}: {str(e).split(':', 1)[1].strip()}") from None
 
@@ -138,22 +138,11 @@ def check_engines_fit(names, sc, option: str = "--engines") -> dict:
 
 
 def check_memory(sc, runs) -> None:
-    """Refuse before any work when a run would not fit: ``runs`` is ``[(engine name, engine,
-    estimate_memory_bytes keywords), ...]``, the largest estimate is compared with
-    :func:`~probgrasp.memory.available_memory_bytes`."""
-    avail = available_memory_bytes()
-    if avail is None:
-        return
-    worst = None
-    for name, engine, kw in runs:
-        n = belief_size(engine)
-        est = estimate_memory_bytes(sc, name, n, **kw)
-        if worst is None or est > worst[0]:
-            worst = (est, name, n)
-    if worst is not None and worst[0] > avail:
-        est, name, n = worst
-        raise CLIError(f"--particles: {n} particles ({name}) need an estimated {est / 2**30:.1f} GiB "
-                       f"of memory, but only {avail / 2**30:.1f} GiB available; use fewer particles")
+    """Refuse before any work when a run would not fit (:func:`probgrasp.memory.memory_shortfall`
+    of ``runs``, ``[(engine name, engine, estimate_memory_bytes keywords), ...]``)."""
+    why = memory_shortfall(sc, runs)
+    if why is not None:
+        raise CLIError(f"--particles: {why}")
 
 
 def progress():
