@@ -47,7 +47,8 @@ def main(inp: str, out: str) -> None:
     for r in range(-1, int(cfg.get("replicates", 1))):
         np.random.seed(int(cfg.get("seed", 0)) + r + 1)  # noqa: NPY002 (particles uses the global RNG)
         # Standard (not waste-free) SMC: N particles, `mcmc_steps` random-walk Metropolis moves
-        # per tempering step, ESS kept at 1/2: the configuration of our SMC engine.
+        # per tempering step, ESS kept at `target_ess` (the driver fixes 5 and 1/2:
+        # benchmarks.suite.particles_lib).
         fk = ssp.AdaptiveTempering(model=model, wastefree=False, len_chain=int(cfg["mcmc_steps"]) + 1,
                                    ESSrmin=float(cfg.get("target_ess", 0.5)))
         alg = particles.SMC(fk=fk, N=int(cfg["n_particles"]), verbose=False)

@@ -7,17 +7,25 @@ One update assimilates the newest attempt ``t``: the population that represented
 kernel; the step is :mod:`probgrasp.inference.steps.tempering`).  So the cost of an update
 depends on how informative the new attempt is, not on how many attempts came before.  When
 several attempts are pending (a recording given at once: ``infer``, the offline comparison),
-the RMH engine tempers their summed likelihood in one schedule instead of one schedule each:
-no intermediate belief is needed, and one schedule takes fewer steps (6-8 against 2 x 7 for
-the paper's two grasps).  The closed loop has one attempt pending and is unchanged.  The split
-is the model's Feynman–Kac pieces (:class:`probgrasp.models.FeynmanKac`): "prior" = the prior x
-the attempts before ``t``, "likelihood" = attempt ``t``'s ``logG_t``.
+the engine (``imh`` or ``rmh`` moves) tempers their summed likelihood in one schedule instead
+of one schedule each: no intermediate belief is needed, and one schedule takes fewer steps
+(8 against 2 x 7 for the paper's two grasps).  The closed loop has one attempt pending and is
+unchanged.  The split is the model's Feynman–Kac pieces (:class:`probgrasp.models.FeynmanKac`):
+"prior" = the prior x the attempts before ``t``, "likelihood" = attempt ``t``'s ``logG_t``.
 
-Inner move (:mod:`probgrasp.inference.steps.kernels`): random-walk Metropolis with a proposal
-covariance ``scale^2 * Cov(particles)``, gradient-free (the contact model has kinks at corners);
-``scale`` adapts after every tempering step, ``scale *= exp(acc - target_acceptance)``.
-``kernel="hmc"`` uses BlackJAX HMC with the particle variance as inverse mass matrix and an
-adapted step size instead.
+Inner move (:mod:`probgrasp.inference.steps.kernels`), ``smc.kernel``: ``imh`` (the default) is
+one independent Metropolis-Hastings move from a multivariate t fitted to the population (its
+weighted mean and covariance; the posterior here is close to Gaussian, so most proposals are
+accepted and a particle is redrawn in one move) followed by one random-walk move;
+``rmh`` is random-walk Metropolis alone, gradient-free (the contact model has kinks at
+corners), with a proposal covariance ``scale^2 * Cov(particles)``; in both ``scale`` adapts
+after every tempering step, ``scale *= exp(acc - target_acceptance)``.  ``kernel="hmc"`` uses
+BlackJAX HMC with the particle variance as inverse mass matrix and an adapted step size instead.
+How many moves a tempering step makes adapts to the population
+(:func:`probgrasp.inference.steps.tempering.adaptive_moves`): at least ``smc.mcmc_steps``, more
+while the particles have not moved half as far as independent redraws would (a precise sensor's
+narrow or two-mode posterior, where the independent proposal is seldom accepted), at most
+:data:`~probgrasp.inference.steps.tempering.MAX_MOVES`; ``extra["moves_step"]`` records them.
 
 The whole update is one jitted function (``lax.while_loop`` over tempering steps) with the
 measurements as arguments: a new attempt never recompiles it, and it can run under ``vmap``.
@@ -29,7 +37,7 @@ attempts and the collapse rule.  Diagnostics (``EngineInfo``): ``ess_before_resa
 smallest Kish ESS any tempering step's resampling saw (about ``target_ess * N`` by construction;
 lower when the buffer ran out and the rest of the likelihood was applied in one importance step);
 ``distinct_ancestors`` composes the ancestor indices of every resampling of the update;
-``extra`` holds the schedule (``tempering``), the acceptance and ESS fraction per step, in buffers
+``extra`` holds the schedule (``tempering``), the acceptance, ESS fraction and moves per step, in buffers
 of :data:`~probgrasp.inference.steps.tempering.MAX_TEMPERING_STEPS` of which the first ``steps``
 entries are used.  ``converged`` is False when the schedule did not reach 1 or when the moves
 did not mix (:mod:`probgrasp.inference.steps.mixing`: the per-coordinate family ESS of the
@@ -62,7 +70,7 @@ __all__ = ["SMCEngine"]
 class SMCEngine(SequentialEngine):
     """Sequential adaptive tempered SMC under the engine contract (jittable).
 
-    The engine-specific carry of the state is the adapted proposal scale (rmh) / step size (hmc)
+    The engine-specific carry of the state is the adapted proposal scale (imh, rmh) / step size (hmc)
     and the particles' families of the mixing check
     (:class:`probgrasp.inference.steps.mixing.Lineage`).
     """
@@ -73,13 +81,13 @@ class SMCEngine(SequentialEngine):
                          "distinct_particles", "max_weight", "acceptance", "steps", "collapsed",
                          "converged"})
     extra_dims = {"tempering": ("step",), "acceptance_step": ("step",), "ess_step": ("step",),
-                  "ess_final": (), "mixing_ess": ()}
+                  "moves_step": ("step",), "ess_final": (), "mixing_ess": ()}
 
     def __init__(self, model: GraspModel, scenario: Scenario, kernel: str | None = None,
                  n_particles: int | None = None, mcmc_steps: int | None = None):
         kernel = kernel or scenario.smc.kernel
         if kernel not in KERNELS:
-            raise ValueError(f"smc.kernel: must be 'rmh' or 'hmc', got {kernel!r}")
+            raise ValueError(f"smc.kernel: must be one of {', '.join(KERNELS)}, got {kernel!r}")
         super().__init__(model, scenario, int(n_particles or scenario.smc.n_particles))
         self.kernel = kernel
         self._inner = KERNELS[kernel]
@@ -88,7 +96,7 @@ class SMCEngine(SequentialEngine):
         self._transforms = {s: biject_to(tr[s]["fn"].support) for s in self.sites}
         self.target_acceptance = self._inner.target_acceptance(scenario.smc)
         # several pending attempts (a recording given at once) in one tempering schedule, where
-        # the move can (rmh): no intermediate belief is needed, and it takes fewer steps
+        # the move can (imh, rmh): no intermediate belief is needed, and it takes fewer steps
         self.joint_pending = self._inner.pending_loglik is not None
         self.attempt = build_adaptive_tempering(
             self.fk, self._inner, self.constrain, self.unconstrain, self.blank_info,
@@ -135,7 +143,8 @@ class SMCEngine(SequentialEngine):
             max_weight=max_weight(state.log_weights), acceptance=jnp.zeros((), jnp.float32),
             # step buffers: only the first ``steps`` entries are meaningful (the contract trims)
             extra=dict(tempering=jnp.ones((k,), jnp.float32), acceptance_step=zeros, ess_step=zeros,
-                       ess_final=ess, mixing_ess=jnp.full((), jnp.nan, jnp.float32)),
+                       moves_step=jnp.zeros((k,), jnp.int32), ess_final=ess,
+                       mixing_ess=jnp.full((), jnp.nan, jnp.float32)),
         )
 
 

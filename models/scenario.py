@@ -207,10 +207,11 @@ class LoopSpec:
 @dataclass(frozen=True)
 class SMCSpec:
     n_particles: int = _f(2000, check="int>=2", doc="tempered SMC population (>= 2)")
-    mcmc_steps: int = _f(5, check="int>=1", doc="random-walk Metropolis moves per tempering step")
+    mcmc_steps: int = _f(1, check="int>=1", doc="moves per tempering step (imh: an independent and a "
+                         "random-walk move each; rmh: random-walk moves)")
     target_ess: float = _f(0.5, check="prob_open", doc="adaptive tempering: ESS kept per step")
     target_acceptance: float = _f(0.3, check="prob_open", doc="proposal scale adaptation target")
-    kernel: str = _f("rmh", check=("rmh", "hmc"), doc="inner MCMC kernel")
+    kernel: str = _f("imh", check=("imh", "rmh", "hmc"), doc="inner MCMC kernel")
 
 
 @dataclass(frozen=True)

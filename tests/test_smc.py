@@ -9,6 +9,7 @@ from test_grid import linear_obs, paper_first_grasp
 
 from probgrasp.inference.grid import grid_posterior
 from probgrasp.inference.smc import SMCEngine
+from probgrasp.inference.steps.tempering import MAX_MOVES
 from probgrasp.models import Scenario, get_model, load_scenario
 from probgrasp.models.oracle import LINEAR_GAUSSIAN_MODEL, linear_gaussian_posterior
 
@@ -65,6 +66,10 @@ def test_smc_linear_gaussian_closed_form(linear_runs, t):
     assert abs(le.mean() - log_ev) < 0.1
     assert np.all(np.asarray(info.steps) >= 1) and np.all(np.asarray(info.converged))
     assert np.all(np.isfinite(np.asarray(st.log_weights)))
+    # every tempering step made between smc.mcmc_steps and MAX_MOVES moves (the unused buffer is 0)
+    moves = np.asarray(info.extra["moves_step"])
+    used = np.arange(moves.shape[-1]) < np.asarray(info.steps)[:, None]
+    assert np.all((moves >= eng.mcmc_steps) & (moves <= MAX_MOVES) | ~used) and np.all(moves[~used] == 0)
 
 
 def test_smc_tempers_pending_attempts_in_one_schedule(linear_runs):
@@ -101,10 +106,12 @@ def test_smc_new_measurement_does_not_recompile(linear_runs):
 
 
 @pytest.mark.slow
-def test_smc_hmc_kernel_linear_gaussian():
+@pytest.mark.parametrize("kernel", ["rmh", "hmc"])
+def test_smc_other_kernels_linear_gaussian(kernel):
+    """The non-default moves (the default, imh, is the fast closed-form test's)."""
     sc = Scenario()
     obs = linear_obs(sc)
-    eng = SMCEngine(LINEAR_GAUSSIAN_MODEL, sc, kernel="hmc", n_particles=500)
+    eng = SMCEngine(LINEAR_GAUSSIAN_MODEL, sc, kernel=kernel, n_particles=500)
     st, _ = run_replicates(eng, [obs.upto(1)], 4)[0]
     mean, cov, log_ev = linear_gaussian_posterior(sc, obs.upto(1))
     sd = np.sqrt(np.diag(cov))

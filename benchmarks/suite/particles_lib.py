@@ -18,6 +18,14 @@ from benchmarks.timing import Figure, figure, ratio
 
 WORKER = Path(__file__).resolve().parents[1] / "particles_worker.py"
 
+# The baseline's own configuration, fixed: standard (not waste-free) SMC with 5 random-walk
+# moves per tempering step and the ESS kept at 1/2 -- the library's usual setting, and the one
+# our engine had when the comparison was set up.  It does not follow our engine's settings:
+# our default move is now one independent + one random-walk move per step (``smc.kernel =
+# "imh"``), and one random-walk move would starve the baseline.
+PARTICLES_MCMC_STEPS = 5
+PARTICLES_TARGET_ESS = 0.5
+
 
 def bench_particles(cfg, sc, o, ref_mean, ref_sd, ours) -> list[Figure]:
     label = "particles lib AdaptiveTempering, attempts 1-2 (ms)"
@@ -31,7 +39,7 @@ def bench_particles(cfg, sc, o, ref_mean, ref_sd, ours) -> list[Figure]:
     with tempfile.TemporaryDirectory() as tmp:
         inp, out = Path(tmp) / "in.json", Path(tmp) / "out.json"
         inp.write_text(json.dumps({"params": nb.params_from_scenario(sc).to_json(), **o, "n_particles": n,
-                                   "mcmc_steps": sc.smc.mcmc_steps, "target_ess": sc.smc.target_ess,
+                                   "mcmc_steps": PARTICLES_MCMC_STEPS, "target_ess": PARTICLES_TARGET_ESS,
                                    "replicates": cfg.replicates, "seed": 0}))
         subprocess.run([str(python), str(WORKER), str(inp), str(out)],
                        check=True, timeout=900)
@@ -43,7 +51,7 @@ def bench_particles(cfg, sc, o, ref_mean, ref_sd, ours) -> list[Figure]:
     figs = [
         figure("engines", label, "ms", [t * 1e3 for t in times],
                note=f"particles {res['particles_version']}, NumPy {res['numpy_version']}, N={n}, "
-               f"{sc.smc.mcmc_steps} RW moves/step, "
+               f"{PARTICLES_MCMC_STEPS} RW moves/step, ESS kept at {PARTICLES_TARGET_ESS}, "
                f"{np.median([r['steps'] for r in reps]):.0f} tempering steps; "
                f"env ready in {env_s:.0f} s",
                extra={"err_sd": err.tolist(), "sd_rel_err": sd_err.tolist()}),

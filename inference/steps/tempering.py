@@ -3,7 +3,8 @@
 ``pi_l(O) ~ P(O | T_1:t-1) P(T_t | O)^l`` for ``0 = l_0 < l_1 < ... < l_K = 1``, each ``l_k``
 chosen so the ESS stays at ``smc.target_ess`` (``blackjax.adaptive_tempered_smc`` kernel), with
 an inner move of :mod:`.kernels` whose scale adapts after every tempering step,
-``scale *= exp(acc - target_acceptance)``.  The step is three pieces:
+``scale *= exp(acc - target_acceptance)``, made as many times as :func:`adaptive_moves` finds
+the population needs.  The step is three pieces:
 
 * :func:`screen` -- the collapse check of the new reading against the starting population;
 * :func:`temper` -- the ``lax.while_loop`` over tempering steps (at most
@@ -14,6 +15,7 @@ an inner move of :mod:`.kernels` whose scale adapts after every tempering step,
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import blackjax.smc.adaptive_tempered as adaptive_tempered
 import blackjax.smc.resampling as bj_resampling
@@ -27,9 +29,56 @@ from probgrasp.inference.steps.mixing import mixing_check
 from probgrasp.inference.steps.resample import distinct_values
 from probgrasp.inference.steps.weigh import max_weight, unexplained
 
-__all__ = ["MAX_TEMPERING_STEPS", "build_adaptive_tempering", "screen", "temper", "finish"]
+__all__ = ["MAX_TEMPERING_STEPS", "MAX_MOVES", "MOVE_JUMP_TARGET", "build_adaptive_tempering",
+           "adaptive_moves", "screen", "temper", "finish"]
 
 MAX_TEMPERING_STEPS = 64  # buffer size of the recorded schedule; reaching it is reported
+# The moves of one tempering step: at least ``smc.mcmc_steps``, then more until the population
+# has moved MOVE_JUMP_TARGET of the way an independent redraw would (mean squared jump from the
+# resampled start, per coordinate in units of the population's variance, against 2 per
+# coordinate for an independent draw), at most MAX_MOVES
+MOVE_JUMP_TARGET = 0.5
+MAX_MOVES = 10
+
+
+class MoveInfo(NamedTuple):
+    """What the moves of one tempering step did: per-particle acceptance of the last move kind
+    (the one the adapted scale follows), the number of moves made and the standardised jump."""
+
+    acceptance_rate: jnp.ndarray
+    moves: jnp.ndarray
+    jump: jnp.ndarray
+
+
+def adaptive_moves(mcmc_init_fn, logposterior_fn, shared_mcmc_step_fn, n_particles, num_mcmc_steps,
+                   **_):
+    """A BlackJAX ``update_strategy`` (``blackjax.smc.tempered.build_kernel``) that moves the
+    resampled population as a whole: ``num_mcmc_steps`` moves, then more while the mean
+    standardised squared jump from the start is below ``MOVE_JUMP_TARGET`` x 2 per coordinate,
+    at most :data:`MAX_MOVES`.  The moves are the kernel's own (each leaves the tempered
+    target invariant); only how many are made depends on the population."""
+
+    def update_fn(keys, particles, _unshared):
+        start = jax.vmap(mcmc_init_fn, in_axes=(0, None))(particles, logposterior_fn)
+        var = jnp.maximum(jnp.var(particles, 0), 1e-30)
+        target = MOVE_JUMP_TARGET * 2.0 * particles.shape[-1]
+        step = jax.vmap(lambda k, st: shared_mcmc_step_fn(k, st, logposterior_fn))
+
+        def cond(c):
+            _, j, _, jump = c
+            return (j < num_mcmc_steps) | ((jump < target) & (j < MAX_MOVES))
+
+        def body(c):
+            states, j, _, _ = c
+            states, info = step(jax.vmap(jax.random.fold_in, (0, None))(keys, j), states)
+            jump = jnp.mean(jnp.sum(jnp.square(states.position - particles) / var, -1))
+            return states, j + 1, info.acceptance_rate, jump
+
+        states, moves, acc, jump = jax.lax.while_loop(
+            cond, body, (start, jnp.zeros((), jnp.int32), jnp.zeros(n_particles), jnp.zeros(())))
+        return states.position, MoveInfo(acc, moves, jump)
+
+    return update_fn, n_particles
 
 
 def screen(loglik_fn, position):
@@ -66,11 +115,13 @@ def temper(rng_key, kernel, t0, scale0, extra0, *, n, mcmc_steps, target_accepta
         new, sinfo = kernel(key, tstate, mcmc_steps, parameters(tstate, scale))
         acc = jnp.mean(sinfo.update_info.acceptance_rate)
         acc = jnp.where(jnp.isfinite(acc), acc, 0.0)
+        moves = sinfo.update_info.moves
         ess = 1.0 / jnp.sum(jnp.square(new.weights)) / n
         scale = jnp.clip(scale * jnp.exp(acc - target_acceptance), 1e-4, 10.0)
         extra = dict(extra, tempering=extra["tempering"].at[k].set(new.tempering_param),
                      acceptance_step=extra["acceptance_step"].at[k].set(acc),
-                     ess_step=extra["ess_step"].at[k].set(ess))
+                     ess_step=extra["ess_step"].at[k].set(ess),
+                     moves_step=extra["moves_step"].at[k].set(moves))
         collapsed = collapsed | (ess < 0.1 * target_ess)
         inc = jnp.where(jnp.isfinite(sinfo.log_likelihood_increment),
                         sinfo.log_likelihood_increment, -jnp.inf)
@@ -137,7 +188,7 @@ def build_adaptive_tempering(fk, inner, constrain, unconstrain, blank, *, n, mcm
 
         kernel = adaptive_tempered.build_kernel(
             logprior_fn, loglik_fn, inner.step_fn, inner.init_fn, bj_resampling.systematic,
-            target_ess)
+            target_ess, update_strategy=adaptive_moves)
         position = unconstrain(state.particles)
         best, no_explanation = screen(loglik_fn, position)
         info0 = blank(state)
