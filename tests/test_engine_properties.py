@@ -133,6 +133,11 @@ def _run_sequence(name, engine, update, seq, key, check_flags, scenario=SCENARIO
         max_ll = float(_max_loglik(parts, obs, t))
         state, info = update(jax.random.fold_in(key, t + 1), state, obs)
         b = _check_invariants(engine, state, info)
+        if name == "manifold":
+            # it does not move the population it had: it proposes afresh on the newest touch's
+            # manifold, so "no particle explains the reading" is about its proposals (the
+            # population after the update), which can explain what the earlier draws could not
+            max_ll = float(_max_loglik(flat_particles(b)[0], obs, t))
         collapsed = bool(np.any(np.asarray(b.collapsed)))
         # the reading-level half of the collapse rule (the other half is degeneracy: ESS or
         # distinct ancestors below the contract's threshold)

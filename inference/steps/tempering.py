@@ -148,7 +148,9 @@ def finish(loglik_fn, out, no_explanation, n):
     logz = logz + jnp.where(not_conv, inc_rest, 0.0)
     logz = jnp.where(jnp.isfinite(logz), logz, -1e30)
     ess_final = ess_from_log_weights(lw)
-    ess_min = jnp.where(not_conv, jnp.minimum(ess_min, ess_final), ess_min)
+    # the final weights are resampled too (by the next update): their ESS counts, so that a last
+    # step whose ESS fell below 0.1 x target (flagged above) shows in ess_before_resampling
+    ess_min = jnp.minimum(ess_min, ess_final)
     collapsed = (collapsed | no_explanation | not_conv
                  | degenerate(ess_min, distinct_count(anc, n), n))
     info = blank_info(
