@@ -56,7 +56,8 @@ class Config:
         self.batch_budget_s = 30.0 if quick else 90.0
         # NUTS (~30 s per run on 2 cores) and the demo (two whole processes) only in the full run
         self.engines = ("smc", "pf-bayes") if quick else ("smc", "pf-bayes", "nuts")
-        self.replicates = 4 if quick else 10
+        # 30: the accuracy ESS of one engine is uncertain by about +-26 % (10 gave +-45 %)
+        self.replicates = 4 if quick else 30
         self.nuts_replicates = 2
 
 
