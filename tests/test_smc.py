@@ -139,9 +139,9 @@ def test_smc_agrees_with_grid_on_the_paper_first_grasp(name):
         assert abs(s[:, i].mean() / gp.sd[site] - 1) < 0.05, site
     # mode mass: at noise 0.05 the per-replicate sd is ~0.02 (binomial at ESS ~1500 is
     # 0.013): 0.04 for the mean of 4.  With the precise sensor the modes separate early in the
-    # tempering and random-walk moves cannot carry mass between them, so each replicate's mode
-    # mass is frozen from a small effective population: measured per-replicate sd 0.09, mean of
-    # 4 -> se 0.045, tolerance 0.15 (3 se).  That spread is a real limitation, reported.
+    # tempering; random-walk moves alone cannot carry mass between them (per-replicate sd 0.09,
+    # mean of 4 -> se 0.045: tolerance 0.15, 3 se); the independent move does (sd 0.03 over 8
+    # replicates, 2026-12-23).  The tolerance stays the random walk's (kernel="rmh" passes it).
     tol = 0.04 if name == "paper" else 0.15
     assert abs(mass.mean() - gp.mass_theta0_positive) < tol
     # log-evidence: per-replicate sd ~0.05 at N = 2000; 0.15 nats for the mean of 4
