@@ -46,15 +46,21 @@ def demo(
     fitted = check_engines_fit([name], sc, "--engine")
     check_writable(out)
     check_memory(sc, [(name, fitted[name], {})])
-    from probgrasp.demo import run_demo
-    from probgrasp.report import build_report, run_figures
-    from probgrasp.reports.figures import figure_pool, figure_workers
+    from probgrasp.reports.figure_pool import figure_pool, figure_workers
 
     try:
         workers = figure_workers()
     except ValueError as e:
         raise CLIError(str(e)) from None
-    with progress() as bar, staged_run_dir(out, force=force) as stage:
+    with contextlib.ExitStack() as stack:
+        # started before the episode: its process imports the figure libraries meanwhile (on a
+        # second CPU; the episode and the saving leave it mostly idle)
+        pool = stack.enter_context(figure_pool(workers)) if workers else None
+        from probgrasp.demo import run_demo
+        from probgrasp.report import build_report, run_figures
+
+        bar = stack.enter_context(progress())
+        stage = stack.enter_context(staged_run_dir(out, force=force))
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
         write_plugins_json(stage, plugins)
         t0 = time.perf_counter()
@@ -62,9 +68,7 @@ def demo(
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        # made here, not before the episode: its imports would compete with the episode
-        with figure_pool(workers) if workers else contextlib.nullcontext() as pool:
-            run_figures(stage, engine=name, pool=pool)
+        run_figures(stage, engine=name, pool=pool)
         timings["figures_s"] = time.perf_counter() - t0
         run = RunDir(stage)
         run.write_json(run.timings_file, timings)  # the report shows the phases before it

@@ -3,15 +3,14 @@ missing, from the beliefs the caller loaded (``probgrasp.rundir.RunDir.beliefs_b
 
 With a ``pool`` (:func:`figure_pool`), the figures drawn from the beliefs alone (Fig. 4, the ESS
 panels, the ArviZ views: matplotlib, no model evaluation) go to another process while this one
-draws those that evaluate the model with JAX (Fig. 3, the landscape, the grid overlay):
-matplotlib holds the GIL, so threads would not help.
+draws those that evaluate the model with JAX (Fig. 3, the landscape, the grid overlay), then
+those of the pool's that it has not started (last first): matplotlib holds the GIL, so threads
+would not help.
 """
 
 from __future__ import annotations
 
 import functools
-import multiprocessing
-import os
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -21,6 +20,7 @@ import matplotlib.pyplot as plt
 
 from probgrasp.models import Scenario, get_model
 from probgrasp.reports.belief_trees import is_exact, true_pose_of
+from probgrasp.reports.figure_pool import WORKERS_ENV, figure_pool, figure_workers  # noqa: F401 - re-exported
 from probgrasp.reports.figures.arviz_views import arviz_energy, arviz_pair, arviz_rank, arviz_trace
 from probgrasp.reports.figures.captions import CAPTIONS
 from probgrasp.reports.figures.clouds import fig4_particle_clouds, fig4d_planner
@@ -37,27 +37,6 @@ class _Job(NamedTuple):
     builder: object  # () -> figure; picklable where ``pooled``
     caption: str
     pooled: bool  # drawn from the beliefs alone: may go to another process
-
-
-WORKERS_ENV = "PROBGRASP_FIGURE_WORKERS"
-
-
-def figure_workers() -> int:
-    """How many processes draw a run's figures beside the calling one: ``$PROBGRASP_FIGURE_WORKERS``
-    (0: none), else 1 where the machine has a second CPU.  A bad value is a ``ValueError``."""
-    raw = os.environ.get(WORKERS_ENV, "").strip()
-    if not raw:
-        return 1 if (os.cpu_count() or 1) > 1 else 0
-    if not raw.isdigit():
-        raise ValueError(f"{WORKERS_ENV}: expected an integer >= 0, got {raw!r}")
-    return int(raw)
-
-
-def figure_pool(workers: int = 1) -> ProcessPoolExecutor:
-    """A pool of ``workers`` spawned processes for :func:`generate_run_figures` (a context
-    manager).  Spawned, not forked: this process has started JAX's threads.  Each first imports
-    the figure libraries (~2.5 s of a CPU here), while this process draws its own share."""
-    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
 
 
 def _draw(builder, path) -> Exception | None:
@@ -93,21 +72,33 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
     futures = {}
     if pool is not None:
         fig_dir.mkdir(parents=True, exist_ok=True)
-        futures = {j: pool.submit(_draw, j.builder, fig_dir / f"{j.name}.png")
-                   for j in todo if j.pooled}
+        try:
+            futures = {j: pool.submit(_draw, j.builder, fig_dir / f"{j.name}.png")
+                       for j in todo if j.pooled}
+        except BrokenProcessPool:  # its process died (or failed to start): draw them all here
+            futures = {}
+
+    def here(j):  # draw ``j`` in this process
+        try:
+            result = j.builder()
+        except Exception as e:  # one broken figure must not sink the report: record it
+            if failures is None:
+                raise
+            errors[j.name] = e
+            plt.close("all")
+            return
+        save_figure(result, fig_dir / f"{j.name}.png")
+
     try:
         for j in todo:
-            if j in futures:
-                continue
-            try:
-                result = j.builder()
-            except Exception as e:  # one broken figure must not sink the report: record it
-                if failures is None:
-                    raise
-                errors[j.name] = e
-                plt.close("all")
-                continue
-            save_figure(result, fig_dir / f"{j.name}.png")
+            if j not in futures:
+                here(j)
+        # then the pool's figures it has not started, last first, drawn here while it draws
+        # the others: whichever process is free takes the next one
+        for j in reversed(list(futures)):
+            if futures[j].cancel():
+                del futures[j]
+                here(j)
         for j, future in futures.items():
             try:
                 error = future.result()
