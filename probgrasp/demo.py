@@ -13,7 +13,7 @@ from probgrasp.inference.engines import make_engine
 from probgrasp.inference.loop import find_stable_grasp
 from probgrasp.models import get_model, latent_sites
 from probgrasp.reports.datatree import episode_to_datatrees
-from probgrasp.reports.io import save_datatree
+from probgrasp.reports.io import read_back, save_datatrees
 from probgrasp.rundir import RunDir
 from probgrasp.summary import build_summary
 
@@ -54,12 +54,17 @@ def episode_summary(episode, scenario, engine_name, seed, sites, versions, engin
 
 
 def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: dict,
-             progress=None) -> dict:
+             progress=None, pool=None) -> dict:
     """Run one closed-loop episode and write the run directory contents into ``stage``.
 
-    Returns the summary, the episode, the model and ``episode_s`` (the episode's wall time);
-    the caller writes ``timings.json`` with the other phases (timings live beside the summary
-    so that ``summary.json`` is reproducible bit for bit).
+    Returns the summary, the episode, the model, ``episode_s`` (the episode's wall time),
+    ``beliefs`` (``{engine: [DataTree, ...]}`` as a read of the saved files gives them, for
+    the figures; None when they must be read from the files) and ``wait_saved`` (returns once
+    the belief files are written).  With a ``pool`` (``probgrasp.reports.figure_pool``) the
+    beliefs are written in its process while the caller goes on (to the figures): call
+    ``wait_saved()`` before reading the files.  The caller writes ``timings.json`` with the
+    other phases (timings live beside the summary so that ``summary.json`` is reproducible bit
+    for bit).
     """
     model = get_model(scenario.model)
     sites = latent_sites(model, scenario)
@@ -79,8 +84,11 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
     if progress:
         progress("saving beliefs")
     # belief t >= 1 carries the engine's diagnostics of the update that produced it
-    for t, dt in enumerate(episode_to_datatrees(episode, engine=engine, scenario=scenario,
-                                                seed=seed, model=model)):
-        save_datatree(dt, run.belief_file(engine_name, t))
+    trees = episode_to_datatrees(episode, engine=engine, scenario=scenario, seed=seed, model=model)
+    wait_saved = save_datatrees([(dt, run.belief_file(engine_name, t)) for t, dt in enumerate(trees)],
+                                pool=pool)
     run.write_record("demo", summary)
-    return {"summary": summary, "episode": episode, "model": model, "episode_s": wall}
+    read = [read_back(dt) for dt in trees]
+    beliefs = None if any(dt is None for dt in read) else {engine_name: read}
+    return {"summary": summary, "episode": episode, "model": model, "episode_s": wall,
+            "beliefs": beliefs, "wait_saved": wait_saved}

@@ -8,13 +8,14 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
 
-__all__ = ["atomic_write_text", "atomic_write_bytes", "save_datatree", "load_datatree",
-           "atomic_path"]
+__all__ = ["atomic_write_text", "atomic_write_bytes", "save_datatree", "save_datatrees", "load_datatree",
+           "read_back", "atomic_path"]
 
 NETCDF_ENGINE = "h5netcdf"
 
@@ -62,12 +63,65 @@ def save_datatree(dt: xr.DataTree, path) -> Path:
     again what it has just written (a netCDF read costs as much as the write).
     """
     path = Path(path)
+    _write_netcdf(dt, path)
+    _remember_written(dt, path)
+    return path
+
+
+def _write_netcdf(dt: xr.DataTree, path: Path) -> None:
     with atomic_path(path, suffix=".nc") as tmp:
         dt.to_netcdf(tmp, engine=NETCDF_ENGINE)
-    read_back = _as_read(dt)
-    if read_back is not None:
-        _remember(_file_key(path), read_back)
-    return path
+
+
+def _write_all(items) -> None:
+    """``(tree, path)`` pairs written (in a pool's process: nothing remembered there)."""
+    for dt, path in items:
+        _write_netcdf(dt, path)
+
+
+def _remember_written(dt: xr.DataTree, path: Path) -> None:
+    tree = read_back(dt)
+    if tree is not None:
+        _remember(_file_key(path), tree)
+
+
+def save_datatrees(items, *, pool=None):
+    """Write each ``(tree, path)`` of ``items`` as :func:`save_datatree` does; with a ``pool``
+    (a ``concurrent.futures`` process pool: ``probgrasp.reports.figure_pool``) in its process,
+    while this one goes on.
+
+    Returns ``wait()``: it returns once every file is written, and from then on this process's
+    reads of them are served from memory as after :func:`save_datatree`; it raises what the
+    writing raised.  Without a pool (or with a broken one) the files are written before this
+    returns; a pool's process that dies before it has written them leaves them to ``wait()``,
+    which writes them here.
+    """
+    items = [(dt, Path(path)) for dt, path in items]
+
+    def here():
+        for dt, path in items:
+            save_datatree(dt, path)
+
+    future = None
+    if pool is not None:
+        try:
+            future = pool.submit(_write_all, items)
+        except BrokenProcessPool:
+            future = None
+    if future is None:
+        here()
+        return lambda: None
+
+    def wait():
+        try:
+            future.result()
+        except BrokenProcessPool:
+            here()
+            return
+        for dt, path in items:
+            _remember_written(dt, path)
+
+    return wait
 
 
 _LOADED: dict[tuple, xr.DataTree] = {}
@@ -78,9 +132,10 @@ _ATTR_READ_BACK = {str: str, int: np.int64, float: np.float64, np.int64: np.int6
                    np.float64: np.float64}
 
 
-def _as_read(dt: xr.DataTree) -> xr.DataTree | None:
-    """A deep copy of ``dt`` with its attributes typed as a netCDF read returns them, or None
-    when one is of another kind (then the file is read)."""
+def read_back(dt: xr.DataTree) -> xr.DataTree | None:
+    """A deep copy of ``dt`` as :func:`load_datatree` gives it back once saved (its attributes
+    typed as a netCDF read returns them), or None when an attribute is of a kind whose round
+    trip is not known (then the file must be read)."""
     out = dt.copy(deep=True)
     for node in out.subtree:
         for holder in (node, *node.variables.values()):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.stats
+import xarray as xr
 
 from probgrasp.inference.belief import Belief, normalise_log_weights
 from probgrasp.inference.contract import sample_stats
@@ -826,6 +827,23 @@ def test_figures_drawn_in_a_pool_are_the_ones_drawn_here(run_dir, tmp_path):
     for name in redrawn:
         assert (copy / "figures" / f"{name}.png").read_bytes() == \
             (run_dir / "figures" / f"{name}.png").read_bytes(), name
+
+
+def test_beliefs_written_in_a_pool_are_the_files_written_here_and_remembered(run_dir, tmp_path):
+    from probgrasp.reports.figure_pool import figure_pool
+    from probgrasp.reports.io import _LOADED, _file_key, read_back, save_datatrees
+
+    dts = [load_datatree(p) for p in sorted((run_dir / "beliefs" / "pf-bayes").glob("*.nc"))[:2]]
+    here = [save_datatree(dt, tmp_path / "here" / f"attempt-{t}.nc") for t, dt in enumerate(dts)]
+    there = [tmp_path / "there" / f"attempt-{t}.nc" for t in range(len(dts))]
+    with figure_pool() as pool:
+        wait = save_datatrees(list(zip(dts, there, strict=True)), pool=pool)
+        wait()
+    for a, b, dt in zip(here, there, dts, strict=True):
+        assert _file_key(b) in _LOADED  # remembered: the report does not read it again
+        assert load_datatree(b).identical(read_back(dt))
+        with xr.open_datatree(b, engine="h5netcdf") as fresh:
+            assert fresh.load().identical(load_datatree(a))
 
 
 def test_a_saved_tree_is_remembered_as_a_fresh_read_gives_it(run_dir, tmp_path):

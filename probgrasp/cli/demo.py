@@ -64,11 +64,16 @@ def demo(
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
         write_plugins_json(stage, plugins)
         t0 = time.perf_counter()
-        result = run_demo(sc, name, sc.seed, stage, versions=versions())
+        # with a pool, the beliefs are written there while this process draws the figures
+        # (inference_and_save_s then holds handing them over; figures_s their writing)
+        result = run_demo(sc, name, sc.seed, stage, versions=versions(), pool=pool)
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        run_figures(stage, engine=name, pool=pool)
+        if result["beliefs"] is None:
+            result["wait_saved"]()  # the figures read the files
+        run_figures(stage, engine=name, pool=pool, beliefs=result["beliefs"])
+        result["wait_saved"]()
         timings["figures_s"] = time.perf_counter() - t0
         run = RunDir(stage)
         run.write_json(run.timings_file, timings)  # the report shows the phases before it
