@@ -31,7 +31,6 @@ import importlib.metadata
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 from numpyro.infer import Predictive
@@ -76,22 +75,29 @@ def resample_equal_weights(rng_key, log_weights, num_draws: int | None = None):
     Multinomial rather than systematic resampling so consecutive draws are independent
     (systematic indices are sorted, which ArviZ's autocorrelation-based ESS would misread).
     """
-    lw = normalise_log_weights(jnp.asarray(log_weights))
+    lw = normalise_log_weights(_on_device(log_weights))
     c, d = lw.shape
     num_draws = d if num_draws is None else num_draws
     keys = jax.random.split(rng_key, c)
     return jax.vmap(lambda k, l: jax.random.categorical(k, l, shape=(num_draws,)))(keys, lw)
 
 
+def _on_device(x):
+    """``x`` as a JAX array: ``jax.device_put`` (a copy), where ``jnp.asarray`` of a NumPy array
+    runs an executable per shape (``lax.stage``), each loaded from the compilation cache."""
+    return x if isinstance(x, jax.Array) else jax.device_put(np.asarray(x))
+
+
 def _is_uniform(log_weights) -> bool:
-    lw = np.asarray(normalise_log_weights(jnp.asarray(log_weights)))
+    lw = np.asarray(normalise_log_weights(_on_device(log_weights)))
     return bool(np.allclose(lw, lw[:, :1], atol=1e-6))
 
 
 def trim_observations(obs: Observations, attempt: int | None = None) -> Observations:
     """The first ``n`` attempts only (capacity ``n``), ``n = min(count, attempt)``."""
     n = int(obs.count) if attempt is None else min(int(obs.count), int(attempt))
-    return Observations(*(None if f is None else jnp.asarray(f)[:n] for f in obs))
+    # sliced in NumPy: a JAX slice is an executable per field and length (one cache load each)
+    return Observations(*(None if f is None else _on_device(np.asarray(f)[:n]) for f in obs))
 
 
 def _coords_attempt(n):
@@ -231,7 +237,7 @@ def belief_to_datatree(
     key = jax.random.fold_in(jax.random.PRNGKey(seed), attempt) if rng_key is None else rng_key
     k_resample, k_prior, k_pred = jax.random.split(key, 3)
     c, d = belief.shape
-    lw = np.asarray(normalise_log_weights(jnp.asarray(belief.log_weights)))
+    lw = np.asarray(normalise_log_weights(_on_device(belief.log_weights)))
     missing = [s for s in sites if s not in belief.particles]
     if missing:
         raise ValueError(f"belief.particles: missing sites {missing} of model {model.name!r}")
@@ -285,7 +291,7 @@ def belief_to_datatree(
     for name, (dims, value) in (sample_stats or {}).items():
         sstats.setdefault(name, (tuple(dims), np.asarray(value)))
     if not _is_uniform(lw):  # Kish ESS of the stored weights (after the update's resampling)
-        sstats.setdefault("ess", (("chain",), np.asarray(ess_from_log_weights(jnp.asarray(lw)))))
+        sstats.setdefault("ess", (("chain",), np.asarray(ess_from_log_weights(_on_device(lw)))))
     sstats.setdefault("collapsed", (("chain",), np.asarray(belief.collapsed, bool).reshape(c)))
     if has_evidence:
         sstats.setdefault("log_evidence", (("chain",), np.asarray(belief.log_evidence).reshape(c)))
@@ -319,7 +325,7 @@ def belief_to_datatree(
         groups["observed_data"] = _dataset(observed, coords)
 
         # log_likelihood: pointwise, from the NumPyro model
-        post_j = {s: jnp.asarray(v) for s, v in flat_post.items()}
+        post_j = {s: _on_device(v) for s, v in flat_post.items()}
         ll = _trim(_pointwise_log_likelihood(model, scenario, post_j, full_obs), n)
         keep = [k for k in ll if k in _TACTILE_SITES or (k == "stable" and "stable" in observed)]
         groups["log_likelihood"] = _site_dataset(ll, keep, pc, pd_, coords)
@@ -387,19 +393,20 @@ def episode_to_datatrees(episode, *, engine, scenario: Scenario, seed: int, mode
         raise ValueError("episode.beliefs: the episode was run without keeping its beliefs")
     n = int(episode.n_attempts)
     made = np.asarray(episode.made)
+    # the stacks in NumPy once: indexing a JAX array eagerly is an executable per field and
+    # shape (39 for the paper's demo, each loaded from the compilation cache); the same values
+    eb, plans, info = jax.device_get((episode.beliefs, episode.plans, episode.info))
     out = []
     for t in range(n + 1):
-        eb = episode.beliefs
-        b = Belief({k: v[t] for k, v in eb.particles.items()}, eb.log_weights[t], eb.log_evidence[t],
-                   eb.collapsed[t])
+        b = jax.device_put(Belief({k: v[t] for k, v in eb.particles.items()}, eb.log_weights[t],
+                                  eb.log_evidence[t], eb.collapsed[t]))
         plan = None
-        if t < made.shape[0] and made[t] and episode.plans is not None:
-            plan = jax.tree_util.tree_map(lambda x, t=t: np.asarray(x[t]), episode.plans)
+        if t < made.shape[0] and made[t] and plans is not None:
+            plan = jax.tree_util.tree_map(lambda x, t=t: np.asarray(x[t]), plans)
         if sample_stats is not None:
             stats = sample_stats[t]
-        elif t >= 1 and episode.info is not None:
-            stats = info_stats(engine, jax.tree_util.tree_map(lambda x, t=t: np.asarray(x[t - 1]),
-                                                               episode.info))
+        elif t >= 1 and info is not None:
+            stats = info_stats(engine, jax.tree_util.tree_map(lambda x, t=t: np.asarray(x[t - 1]), info))
         else:
             stats = None
         out.append(belief_to_datatree(
