@@ -21,19 +21,24 @@ def tactile_density(scenario: Scenario, model=None, n: int = 401):
     """
     model = get_model(scenario.model) if model is None else model
     pose = dict(zip(POSE_SITES, np.asarray(scenario.prior.mean, float), strict=True))
-    obs = Observations.empty(1).append(jnp.zeros(3), jnp.ones(2), jnp.ones(2, bool), check=False)
 
     def tactile(scenario, obs):
         obj = model.object_prior(scenario)
         model.tactile_model(scenario, obj, obs)
 
-    seeded = handlers.seed(handlers.substitute(tactile, data=pose), 0)
-    tr = handlers.trace(seeded).get_trace(scenario, obs)
-    fn, d_star = tr["distance"]["fn"], float(tr["d_star"]["value"][0, 0])
+    def trace():
+        obs = Observations.empty(1).append(jnp.zeros(3), jnp.ones(2), jnp.ones(2, bool), check=False)
+        seeded = handlers.seed(handlers.substitute(tactile, data=pose), 0)
+        return handlers.trace(seeded).get_trace(scenario, obs)
+
+    # the trace jitted (two executables, from the compilation cache): run eagerly, each of
+    # its ~100 operations was an executable of its own
+    d_star = float(jax.jit(lambda: trace()["d_star"]["value"][0, 0])())
     spread = 5 * scenario.sensor.noise_sd
     d = np.linspace(d_star - spread, d_star + spread, n)
-    values = jnp.broadcast_to(jnp.asarray(d)[:, None, None], (n, 1, 2))
-    dens = np.exp(np.asarray(fn.log_prob(values))[:, 0, 0])
+    values = jax.device_put(np.broadcast_to(d.astype(np.float32)[:, None, None], (n, 1, 2)))
+    log_p = jax.jit(lambda v: trace()["distance"]["fn"].log_prob(v))(values)
+    dens = np.exp(np.asarray(log_p)[:, 0, 0])
     return d - d_star, dens
 
 
