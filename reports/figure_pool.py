@@ -13,17 +13,45 @@ import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["WORKERS_ENV", "figure_workers", "figure_pool"]
+__all__ = ["WORKERS_ENV", "cpu_mark", "idle_cpus", "figure_workers", "figure_pool"]
 
 WORKERS_ENV = "PROBGRASP_FIGURE_WORKERS"
 
 
-def figure_workers() -> int:
+def cpu_mark() -> tuple[int, int] | None:
+    """The machine's ``(idle, total)`` CPU time so far (``/proc/stat``, clock ticks), for
+    :func:`figure_workers`; None where it cannot be read."""
+    try:
+        with open("/proc/stat") as f:
+            ticks = [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    if len(ticks) < 5:
+        return None
+    return ticks[3] + ticks[4], sum(ticks[:8])  # idle + iowait; user .. steal
+
+
+def idle_cpus(since: tuple[int, int] | None) -> float | None:
+    """How many CPUs stood idle on average since ``since`` (:func:`cpu_mark`); None unknown."""
+    now = cpu_mark()
+    if since is None or now is None or now[1] <= since[1]:
+        return None
+    return (now[0] - since[0]) / (now[1] - since[1]) * (os.cpu_count() or 1)
+
+
+def figure_workers(since: tuple[int, int] | None = None) -> int:
     """How many processes draw a run's figures beside the calling one: ``$PROBGRASP_FIGURE_WORKERS``
-    (0: none), else 1 where the machine has a second CPU.  A bad value is a ``ValueError``."""
+    (0: none), else 1 where the machine has a second CPU and, with ``since`` (a
+    :func:`cpu_mark` taken while the caller imported), at least half a CPU stood idle meanwhile:
+    on a machine whose second CPU is busy, the second process's imports and hand-overs cost more
+    than it draws (measured on 2 cores at load 3-4: 23.8 s against 18.9 s in one process).  A
+    bad value is a ``ValueError``."""
     raw = os.environ.get(WORKERS_ENV, "").strip()
     if not raw:
-        return 1 if (os.cpu_count() or 1) > 1 else 0
+        if (os.cpu_count() or 1) < 2:
+            return 0
+        idle = idle_cpus(since)
+        return 0 if idle is not None and idle < 0.5 else 1
     if not raw.isdigit():
         raise ValueError(f"{WORKERS_ENV}: expected an integer >= 0, got {raw!r}")
     return int(raw)

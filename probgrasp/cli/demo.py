@@ -37,8 +37,10 @@ def demo(
 ):
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
     from probgrasp.plugins import write_plugins_json
+    from probgrasp.reports.figure_pool import cpu_mark, figure_pool, figure_workers
     from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
+    mark = cpu_mark()  # whether a second CPU is free is read over the checks' imports
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles, planner=planner, stop=stop)
     check_destination(out, force=force)
@@ -46,10 +48,8 @@ def demo(
     fitted = check_engines_fit([name], sc, "--engine")
     check_writable(out)
     check_memory(sc, [(name, fitted[name], {})])
-    from probgrasp.reports.figure_pool import figure_pool, figure_workers
-
     try:
-        workers = figure_workers()
+        workers = figure_workers(mark)
     except ValueError as e:
         raise CLIError(str(e)) from None
     with contextlib.ExitStack() as stack:
