@@ -37,8 +37,10 @@ def demo(
 ):
     """Run the paper's demonstration (Sec. IV) and write a run directory with a report."""
     from probgrasp.plugins import write_plugins_json
+    from probgrasp.reports.figure_pool import cpu_mark, figure_pool, figure_workers
     from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
+    mark = cpu_mark()  # whether a second CPU is free is read over the checks' imports
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles, planner=planner, stop=stop)
     check_destination(out, force=force)
@@ -46,25 +48,32 @@ def demo(
     fitted = check_engines_fit([name], sc, "--engine")
     check_writable(out)
     check_memory(sc, [(name, fitted[name], {})])
-    from probgrasp.demo import run_demo
-    from probgrasp.report import build_report, run_figures
-    from probgrasp.reports.figures import figure_pool, figure_workers
-
     try:
-        workers = figure_workers()
+        workers = figure_workers(mark)
     except ValueError as e:
         raise CLIError(str(e)) from None
-    with progress() as bar, staged_run_dir(out, force=force) as stage:
+    with contextlib.ExitStack() as stack:
+        # started before the episode: its process imports the figure libraries meanwhile (on a
+        # second CPU; the episode and the saving leave it mostly idle)
+        pool = stack.enter_context(figure_pool(workers)) if workers else None
+        from probgrasp.demo import run_demo
+        from probgrasp.report import build_report, run_figures
+
+        bar = stack.enter_context(progress())
+        stage = stack.enter_context(staged_run_dir(out, force=force))
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
         write_plugins_json(stage, plugins)
         t0 = time.perf_counter()
-        result = run_demo(sc, name, sc.seed, stage, versions=versions())
+        # with a pool, the beliefs are written there while this process draws the figures
+        # (inference_and_save_s then holds handing them over; figures_s their writing)
+        result = run_demo(sc, name, sc.seed, stage, versions=versions(), pool=pool)
         timings = {"episode_s": result["episode_s"], "inference_and_save_s": time.perf_counter() - t0}
         bar.update(task, advance=1, description="figures")
         t0 = time.perf_counter()
-        # made here, not before the episode: its imports would compete with the episode
-        with figure_pool(workers) if workers else contextlib.nullcontext() as pool:
-            run_figures(stage, engine=name, pool=pool)
+        if result["beliefs"] is None:
+            result["wait_saved"]()  # the figures read the files
+        run_figures(stage, engine=name, pool=pool, beliefs=result["beliefs"])
+        result["wait_saved"]()
         timings["figures_s"] = time.perf_counter() - t0
         run = RunDir(stage)
         run.write_json(run.timings_file, timings)  # the report shows the phases before it
