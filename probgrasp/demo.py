@@ -13,7 +13,7 @@ from probgrasp.inference.engines import make_engine
 from probgrasp.inference.loop import find_stable_grasp
 from probgrasp.models import get_model, latent_sites
 from probgrasp.reports.datatree import episode_to_datatrees
-from probgrasp.reports.io import read_back, save_datatrees
+from probgrasp.reports.io import save_datatrees
 from probgrasp.rundir import RunDir
 from probgrasp.summary import build_summary
 
@@ -85,10 +85,9 @@ def run_demo(scenario, engine_name: str, seed: int, stage: Path, *, versions: di
         progress("saving beliefs")
     # belief t >= 1 carries the engine's diagnostics of the update that produced it
     trees = episode_to_datatrees(episode, engine=engine, scenario=scenario, seed=seed, model=model)
-    wait_saved = save_datatrees([(dt, run.belief_file(engine_name, t)) for t, dt in enumerate(trees)],
-                                pool=pool)
+    wait_saved, read = save_datatrees([(dt, run.belief_file(engine_name, t)) for t, dt in enumerate(trees)],
+                                      pool=pool)
     run.write_record("demo", summary)
-    read = [read_back(dt) for dt in trees]
     beliefs = None if any(dt is None for dt in read) else {engine_name: read}
     return {"summary": summary, "episode": episode, "model": model, "episode_s": wall,
             "beliefs": beliefs, "wait_saved": wait_saved}

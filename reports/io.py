@@ -90,17 +90,25 @@ def save_datatrees(items, *, pool=None):
     (a ``concurrent.futures`` process pool: ``probgrasp.reports.figure_pool``) in its process,
     while this one goes on.
 
-    Returns ``wait()``: it returns once every file is written, and from then on this process's
-    reads of them are served from memory as after :func:`save_datatree`; it raises what the
-    writing raised.  Without a pool (or with a broken one) the files are written before this
-    returns; a pool's process that dies before it has written them leaves them to ``wait()``,
-    which writes them here.
+    Returns ``(wait, trees)``: ``trees`` are the trees as a read of the files gives them back
+    (:func:`read_back`; None for one whose round trip is not known), made once here; ``wait()``
+    returns once every file is written, and from then on this process's reads of them are
+    served from those trees as after :func:`save_datatree`; it raises what the writing raised,
+    and a second call does nothing.  Without a pool (or with a broken one) the files are
+    written before this returns; a pool's process that dies before it has written them leaves
+    them to ``wait()``, which writes them here.
     """
     items = [(dt, Path(path)) for dt, path in items]
+    trees = [read_back(dt) for dt, _ in items]
+
+    def remember():
+        for (_, path), tree in zip(items, trees, strict=True):
+            if tree is not None:
+                _remember(_file_key(path), tree)
 
     def here():
-        for dt, path in items:
-            save_datatree(dt, path)
+        _write_all(items)
+        remember()
 
     future = None
     if pool is not None:
@@ -110,18 +118,22 @@ def save_datatrees(items, *, pool=None):
             future = None
     if future is None:
         here()
-        return lambda: None
+        return (lambda: None), trees
+
+    done = []
 
     def wait():
+        if done:
+            return
         try:
             future.result()
         except BrokenProcessPool:
             here()
-            return
-        for dt, path in items:
-            _remember_written(dt, path)
+        else:
+            remember()
+        done.append(True)
 
-    return wait
+    return wait, trees
 
 
 _LOADED: dict[tuple, xr.DataTree] = {}

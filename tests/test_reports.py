@@ -837,7 +837,7 @@ def test_beliefs_written_in_a_pool_are_the_files_written_here_and_remembered(run
     here = [save_datatree(dt, tmp_path / "here" / f"attempt-{t}.nc") for t, dt in enumerate(dts)]
     there = [tmp_path / "there" / f"attempt-{t}.nc" for t in range(len(dts))]
     with figure_pool() as pool:
-        wait = save_datatrees(list(zip(dts, there, strict=True)), pool=pool)
+        wait, _ = save_datatrees(list(zip(dts, there, strict=True)), pool=pool)
         wait()
     for a, b, dt in zip(here, there, dts, strict=True):
         assert _file_key(b) in _LOADED  # remembered: the report does not read it again
