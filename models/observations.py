@@ -50,10 +50,15 @@ class Observations(NamedTuple):
         )
 
     @classmethod
-    def from_arrays(cls, grasp, distance, touched, capacity: int | None = None) -> Observations:
-        """Build a buffer from ``(t, 3)``, ``(t, 2)``, ``(t, 2)`` arrays, validating them.
+    def from_arrays(cls, grasp, distance, touched, capacity: int | None = None,
+                    stable=None) -> Observations:
+        """Build a buffer from ``(t, 3)``, ``(t, 2)``, ``(t, 2)`` arrays, validating them;
+        ``stable``: ``t`` observed outcomes, NaN where none was observed.
 
-        Rows are validated one at a time (ragged input names the field, not a numpy error).
+        Rows are validated one at a time (ragged input names the field, not a numpy error), as
+        :meth:`append` validates them; the buffer is filled in NumPy and put on the device once
+        (appending eagerly runs a few executables per attempt).  The same arrays as
+        :meth:`empty`, :meth:`append` and :meth:`with_outcome` give.
         """
         rows = []
         for name, value in (("grasp", grasp), ("distance", distance), ("touched", touched)):
@@ -70,10 +75,18 @@ class Observations(NamedTuple):
         capacity = t if capacity is None else capacity
         if t > capacity:
             raise MeasurementError(f"observations: {t} attempts exceed the capacity {capacity}")
-        obs = cls.empty(capacity)
+        real = jax.dtypes.canonicalize_dtype(float)  # as empty(): float32 unless x64
+        buf = {"grasp": np.zeros((capacity, 3), real), "distance": np.zeros((capacity, 2), real),
+               "touched": np.zeros((capacity, 2), bool), "mask": np.zeros(capacity, bool),
+               "outcome": np.zeros(capacity, real), "outcome_mask": np.zeros(capacity, bool)}
         for i in range(t):
-            obs = obs.append(rows[0][i], rows[1][i], rows[2][i])
-        return obs
+            buf["grasp"][i], buf["distance"][i], buf["touched"][i] = _checked(*(r[i] for r in rows))
+        buf["mask"][:t] = True
+        if stable is not None:
+            for i, v in enumerate(np.asarray(stable, float)):
+                if np.isfinite(v):
+                    buf["outcome"][i], buf["outcome_mask"][i] = v, True
+        return cls(**jax.device_put(buf))
 
     def append(self, grasp, distance, touched, *, check: bool = True) -> Observations:
         """Record one attempt in the first free slot (jittable when ``check=False``).
@@ -117,6 +130,11 @@ class Observations(NamedTuple):
 
 def check_measurement(grasp, distance, touched):
     """Validate one attempt at the Python boundary; raise :class:`MeasurementError`."""
+    return tuple(jnp.asarray(a) for a in _checked(grasp, distance, touched))
+
+
+def _checked(grasp, distance, touched):
+    """:func:`check_measurement`'s checks; the attempt as NumPy arrays."""
     grasp = _as_array("grasp", grasp, float)
     distance = _as_array("distance", distance, float)
     touched = _as_array("touched", touched, None)
@@ -130,7 +148,7 @@ def check_measurement(grasp, distance, touched):
     numeric = np.issubdtype(touched.dtype, np.number)
     if touched.dtype != bool and not (numeric and np.all(np.isin(touched, (0, 1)))):
         raise MeasurementError(f"touched: must be booleans, got {touched.tolist()}")
-    return jnp.asarray(grasp), jnp.asarray(distance), jnp.asarray(touched.astype(bool))
+    return grasp, distance, touched.astype(bool)
 
 
 def _check_values(grasp, distance):

@@ -84,11 +84,8 @@ class Recording:
         # imported here: reading and validating a recording needs no JAX, a refusal stays light
         from probgrasp.models.observations import Observations
 
-        obs = Observations.from_arrays(self.grasp, self.distance, self.touched, capacity=capacity)
-        for i, s in enumerate(self.stable):
-            if not np.isnan(s):
-                obs = obs.with_outcome(i, float(s))
-        return obs
+        return Observations.from_arrays(self.grasp, self.distance, self.touched, capacity=capacity,
+                                        stable=self.stable)
 
     def check_physics(self, scenario) -> list[str]:
         """Refuse a reading the scenario's gripper cannot make (:func:`models.physics.check_reading`),

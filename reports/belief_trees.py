@@ -3,12 +3,10 @@ it knows, its draws and weighted particles, its engine's kind, the observations 
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import xarray as xr
 
 from probgrasp.models import Observations, Scenario
-from probgrasp.models.observations import check_measurement
 
 __all__ = ["scenario_of", "true_pose_of", "draws", "weighted_particles", "is_exact", "observations_of"]
 
@@ -74,19 +72,6 @@ def observations_of(dt: xr.DataTree, scenario: Scenario | None = None) -> Observ
     if n == 0:
         return Observations.empty(capacity)
     od = dt["observed_data"]
-    grasp = np.asarray(dt["constant_data"]["grasp"].values, float)
-    dist, touched = np.asarray(od["distance"].values, float), np.asarray(od["touched"].values, bool)
-    for i in range(n):  # each attempt validated as Observations.append does
-        check_measurement(grasp[i], dist[i], touched[i])
-    # the buffer filled in NumPy and put on the device once (Observations.append, eagerly, is
-    # ~25 executables, each loaded from the compilation cache): the same arrays
-    real = jax.dtypes.canonicalize_dtype(float)  # as Observations.empty: float32 unless x64
-    buf = {"grasp": np.zeros((capacity, 3), real), "distance": np.zeros((capacity, 2), real),
-           "touched": np.zeros((capacity, 2), bool), "mask": np.zeros(capacity, bool),
-           "outcome": np.zeros(capacity, real), "outcome_mask": np.zeros(capacity, bool)}
-    buf["grasp"][:n], buf["distance"][:n], buf["touched"][:n], buf["mask"][:n] = grasp, dist, touched, True
-    if "stable" in od:
-        for i, v in enumerate(np.asarray(od["stable"].values, float)):
-            if np.isfinite(v):
-                buf["outcome"][i], buf["outcome_mask"][i] = v, True
-    return Observations(**jax.device_put(buf))
+    stable = np.asarray(od["stable"].values, float) if "stable" in od else None
+    return Observations.from_arrays(dt["constant_data"]["grasp"].values, od["distance"].values,
+                                    od["touched"].values, capacity=capacity, stable=stable)
