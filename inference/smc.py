@@ -34,8 +34,9 @@ Latent sites are moved in unconstrained space (``numpyro`` ``biject_to`` of each
 The engine is the adaptive-tempering step of the shared sequential Monte Carlo skeleton
 (:mod:`probgrasp.inference.sequential`), which supplies the prior draw, the loop over pending
 attempts and the collapse rule.  Diagnostics (``EngineInfo``): ``ess_before_resampling`` is the
-smallest Kish ESS any tempering step's resampling saw (about ``target_ess * N`` by construction;
-lower when the buffer ran out and the rest of the likelihood was applied in one importance step);
+smallest Kish ESS any tempering step's resampling saw or the next update's will see (the final
+weights; about ``target_ess * N`` by construction; lower when a step's ESS collapsed or the buffer
+ran out and the rest of the likelihood was applied in one importance step);
 ``distinct_ancestors`` composes the ancestor indices of every resampling of the update;
 ``extra`` holds the schedule (``tempering``), the acceptance, ESS fraction and moves per step, in buffers
 of :data:`~probgrasp.inference.steps.tempering.MAX_TEMPERING_STEPS` of which the first ``steps``

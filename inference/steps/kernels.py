@@ -178,10 +178,9 @@ KERNELS = {
     "rmh": InnerKernel("rmh", _rmh_step, blackjax.mcmc.random_walk.init, _rmh_parameters,
                        _rmh_history, lambda d: 2.38 / math.sqrt(d),
                        lambda spec: spec.target_acceptance, _rmh_pending),
-    "imh": InnerKernel("imh", _imh_step, blackjax.mcmc.random_walk.init, _imh_parameters,
-                       _rmh_history, lambda d: 2.38 / math.sqrt(d),
-                       lambda spec: spec.target_acceptance, _rmh_pending),
     # HMC's usual optimum is higher than RWM's
     "hmc": InnerKernel("hmc", _hmc_step, blackjax.mcmc.hmc.init, _hmc_parameters, _hmc_history,
                        lambda d: 0.5, lambda spec: max(spec.target_acceptance, 0.65)),
 }
+# the random walk's densities, initial scale and target, with the independent move in front
+KERNELS["imh"] = KERNELS["rmh"]._replace(name="imh", step_fn=_imh_step, parameters=_imh_parameters)
