@@ -58,6 +58,10 @@ def register_engine(name: str, factory: Callable, *, description: str = "", repl
         raise ValueError(f"engine: an engine named {name!r} is already registered")
     spec = EngineSpec(name, factory, description or (factory.__doc__ or "").strip().split("\n")[0],
                       source)
+    if source != "builtin":
+        from probgrasp.programs import suspend
+
+        suspend(f"engine {name!r} registered ({source})")  # its code is not in a program's key
     _REGISTRY[name] = spec
     return spec
 
@@ -113,6 +117,7 @@ def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
     except Exception as e:  # noqa: BLE001 - whatever a plugin raises is that plugin's error
         raise _raised(f"engine {name!r}: factory", e) from e
     check_declared(engine, name)
+    _stamp_program_key(engine, spec, name, model, scenario, overrides)
     key = (spec.factory, model, scenario, repr(sorted(overrides.items())))
     if spec.source != "builtin" and key not in _VERIFIED:
         verify_engine(engine, scenario, name)
@@ -121,6 +126,21 @@ def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
 
 
 _VERIFIED: set = set()  # (factory, model, scenario, overrides) whose engine passed verify_engine
+
+
+def _stamp_program_key(engine, spec, name, model, scenario, overrides) -> None:
+    """``engine.program_key``: what the shipped engine's traced programs are a function of (its
+    name, the shipped model's, the scenario, the overrides), for :mod:`probgrasp.programs`;
+    left unset for anything from outside the package or a value without a faithful ``repr``."""
+    from probgrasp.models.registry import program_identity
+
+    text = program_identity(name, model, scenario, sorted(overrides.items()))
+    if spec.source != "builtin" or text is None:
+        return
+    try:
+        engine.program_key = text
+    except AttributeError:  # an engine type without instance attributes: never stored
+        pass
 
 
 def _raised(who: str, e: Exception) -> EngineContractError:

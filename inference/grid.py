@@ -52,7 +52,9 @@ from probgrasp.inference.steps.weigh import LOG_LIK_FLOOR
 from probgrasp.models.feynman_kac import feynman_kac
 from probgrasp.models.grasp_model import POSE_SITES, GraspModel, latent_sites
 from probgrasp.models.observations import Observations
+from probgrasp.models.registry import program_identity
 from probgrasp.models.scenario import Scenario
+from probgrasp.programs import stored
 
 __all__ = ["GridPosterior", "grid_posterior", "best_new_log_lik", "GridEngine"]
 
@@ -147,7 +149,7 @@ def _block_fn(model: GraspModel, scenario: Scenario):
 
         return jax.lax.map(chunk, jnp.arange(_BLOCK)).reshape(-1)
 
-    return block
+    return stored(block, program_identity("inference.grid.block", model, scenario))
 
 
 def _evaluate(model, scenario, obs, lo, h, dims) -> np.ndarray:

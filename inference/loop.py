@@ -35,6 +35,7 @@ from probgrasp.inference.planner import PlanResult, expected_stability
 from probgrasp.inference.planning import plan_grasp, stop_rule
 from probgrasp.models import POSE_SITES, latent_sites
 from probgrasp.models.observations import Observations
+from probgrasp.programs import stored
 
 __all__ = [
     "Episode", "find_stable_grasp", "run_episodes", "default_batch_size", "default_devices",
@@ -235,10 +236,14 @@ def _compiled(engine, model, scenario, keep_beliefs: bool, batched, n_devices: i
     """
     fn = functools.partial(_episode_scan, engine=engine, model=model, scenario=scenario,
                            keep_beliefs=keep_beliefs)
+    # the engine's key names everything the episode closes over (probgrasp.programs): its
+    # traced program is loaded from the store instead of traced again in a later process
+    key = getattr(engine, "program_key", None)
+    identity = None if key is None else ("inference.loop.episode", *key, repr(keep_beliefs), repr(batched))
     if batched is False:
-        return jax.jit(fn)
+        return stored(jax.jit(fn), identity)
     if batched is True:
-        return jax.jit(jax.vmap(fn))
+        return stored(jax.jit(jax.vmap(fn)), identity)
     # batch_size=1 maps without vmap, so lax.cond and while loops really exit early
     bs = None if int(batched) == 1 else int(batched)
 
@@ -246,7 +251,7 @@ def _compiled(engine, model, scenario, keep_beliefs: bool, batched, n_devices: i
         return jax.lax.map(lambda a: fn(*a), (k, p), batch_size=bs)
 
     if n_devices == 1:
-        return jax.jit(mapped)
+        return stored(jax.jit(mapped), identity)
     from jax.sharding import Mesh, PartitionSpec
 
     mesh = Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",))

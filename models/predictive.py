@@ -24,7 +24,9 @@ from numpyro.infer import Predictive
 
 from probgrasp.models.grasp_model import GraspModel, joint_model, latent_sites
 from probgrasp.models.observations import Observations
+from probgrasp.models.registry import program_identity
 from probgrasp.models.scenario import Scenario
+from probgrasp.programs import stored
 
 __all__ = ["prior_predictive", "posterior_predictive", "PREDICTIVE_SITES"]
 
@@ -58,7 +60,7 @@ def _prior_fn(model: GraspModel, scenario: Scenario, num_samples: int):
     sites = (*latent_sites(model, scenario), *PREDICTIVE_SITES)
     pred = Predictive(functools.partial(joint_model, model, scenario), num_samples=num_samples,
                       return_sites=list(sites))
-    return jax.jit(pred)
+    return stored(jax.jit(pred), program_identity("models.predictive.prior", model, scenario, num_samples))
 
 
 @functools.lru_cache(maxsize=32)
@@ -68,7 +70,7 @@ def _posterior_fn(model: GraspModel, scenario: Scenario):
                           return_sites=list(PREDICTIVE_SITES))
         return pred(rng_key, obs)
 
-    return jax.jit(run)
+    return stored(jax.jit(run), program_identity("models.predictive.posterior", model, scenario))
 
 
 def prior_predictive(model: GraspModel, scenario: Scenario, obs_grasps_or_obs, rng_key,

@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from probgrasp.models.grasp_model import GraspModel
 
-__all__ = ["register", "get_model", "available_models", "BUILTIN_MODELS", "ENTRY_POINT_GROUP"]
+__all__ = ["register", "get_model", "available_models", "is_builtin",
+           "program_identity", "BUILTIN_MODELS", "ENTRY_POINT_GROUP"]
 
 ENTRY_POINT_GROUP = "probgrasp.models"
 
@@ -66,8 +67,27 @@ def register(model: GraspModel, *, replace: bool = False) -> GraspModel:
     old = _REGISTRY.get(model.name)
     if old is not None and not replace and old != model:
         raise ValueError(f"model: a model named {model.name!r} is already registered")
+    from probgrasp.programs import suspend
+
+    suspend(f"model {model.name!r} registered")  # its code is not in a stored program's key
     _REGISTRY[model.name] = model
     return model
+
+
+def is_builtin(model) -> bool:
+    """``model`` is the shipped model of its name (none registered over it)."""
+    return model.name in _BUILTIN and _REGISTRY.get(model.name) is model
+
+
+def program_identity(what: str, model, scenario, *extra) -> tuple | None:
+    """The ``identity`` of a traced program (:func:`probgrasp.programs.stored`) that is a
+    function of the shipped ``model``, ``scenario`` and ``extra`` alone: ``what`` names the
+    program; None (never stored) for a model from outside the package or a value whose
+    ``repr`` does not say all of it."""
+    if not is_builtin(model):
+        return None
+    text = (what, model.name, repr(scenario), *map(repr, extra))
+    return None if any(" at 0x" in t for t in text) else text
 
 
 def load_entry_point_group(group: str, what: str, registered, handle) -> None:
@@ -79,6 +99,9 @@ def load_entry_point_group(group: str, what: str, registered, handle) -> None:
     for ep in importlib.metadata.entry_points(group=group):
         if ep.name in registered:
             continue
+        from probgrasp.programs import suspend
+
+        suspend(f"{what} entry point {ep.name!r} loaded")  # its code is not in a program's key
         try:
             obj = ep.load()
         except Exception as e:  # noqa: BLE001 - a broken third-party plugin must be named, not crash

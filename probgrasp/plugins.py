@@ -81,6 +81,9 @@ def load_plugin(spec) -> dict:
     spec = str(spec)
     if not spec.strip():
         raise PluginError("--plugin: give a .py file or a module name, got ''")
+    from probgrasp.programs import suspend
+
+    suspend(f"plugin {spec!r} loaded")  # a plugin's code is not in a stored program's key
     if _is_file_spec(spec):
         path = Path(spec).expanduser()
         if not path.is_file():

@@ -39,6 +39,8 @@ from numpyro.infer.util import log_likelihood as numpyro_log_likelihood
 from probgrasp.inference.belief import Belief, ess_from_log_weights, normalise_log_weights
 from probgrasp.models import Observations, Scenario, get_model, joint_model, latent_sites
 from probgrasp.models.predictive import posterior_predictive
+from probgrasp.models.registry import program_identity
+from probgrasp.programs import stored
 
 __all__ = [
     "belief_to_datatree",
@@ -135,14 +137,26 @@ def _trim(samples: dict, n: int) -> dict:
     return {k: (np.asarray(v)[:, :n] if np.ndim(v) >= 2 else np.asarray(v)) for k, v in samples.items()}
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
 def _pointwise_log_likelihood(model, scenario, post, obs):
-    return numpyro_log_likelihood(joint_model, post, model, scenario, obs, parallel=True)
+    return _pointwise_fn(model, scenario)(post, obs)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+@functools.lru_cache(maxsize=32)
+def _pointwise_fn(model, scenario):
+    fn = jax.jit(lambda post, obs: numpyro_log_likelihood(joint_model, post, model, scenario, obs,
+                                                          parallel=True))
+    return stored(fn, program_identity("reports.datatree.log_likelihood", model, scenario))
+
+
 def _prior_draws(model, scenario, n_prior, key):
-    return Predictive(model.object_prior, num_samples=n_prior, parallel=True)(key, scenario)
+    return _prior_draws_fn(model, scenario, n_prior)(key)
+
+
+@functools.lru_cache(maxsize=32)
+def _prior_draws_fn(model, scenario, n_prior):
+    draws = Predictive(model.object_prior, num_samples=n_prior, parallel=True)
+    fn = jax.jit(lambda key: draws(key, scenario))
+    return stored(fn, program_identity("reports.datatree.prior_draws", model, scenario, n_prior))
 
 
 def _as_attr(v):

@@ -19,6 +19,13 @@ from probgrasp.jaxconfig import configure  # noqa: E402
 # the CLI's ($PROBGRASP_CACHE_DIR, else the user cache dir; PROBGRASP_CACHE_DIR=off disables).
 configure()
 
+from probgrasp.programs import suspend  # noqa: E402
+
+# No stored programs in the test processes: a test that patches the code a program traces must
+# see it traced (the store's key is the source on disk).  The CLI runs that tests start as
+# subprocesses use the store, like a user's commands; tests/test_programs.py checks it.
+suspend("in-process tests")
+
 # the compile counter, its per-test log and the fast suite's compile budget
 pytest_plugins = ["compile_budget", "pytester"]
 

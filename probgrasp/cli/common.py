@@ -63,8 +63,10 @@ def _entry_points_installed() -> bool:
 def setup_jax():
     """:func:`probgrasp.jaxconfig.configure`, before the first heavy import (again: a no-op)."""
     from probgrasp.jaxconfig import configure
+    from probgrasp.programs import activate
 
     configure()
+    activate()  # a command's traced programs are kept beside its compilation cache
 
 
 def versions() -> dict:

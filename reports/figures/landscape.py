@@ -13,6 +13,8 @@ from matplotlib.figure import Figure
 
 from probgrasp.inference.planner import expected_stability
 from probgrasp.models import POSE_SITES, Scenario, get_model
+from probgrasp.models.registry import program_identity
+from probgrasp.programs import stored
 from probgrasp.reports.belief_trees import scenario_of, weighted_particles
 from probgrasp.reports.figures.style import ANGLE_UNIT, LENGTH_UNIT
 
@@ -25,7 +27,7 @@ def expected_stability_fn(model, scenario):
     def fn(params, weights, grasps):
         return expected_stability(model, scenario, params, jnp.log(weights), grasps)
 
-    return fn
+    return stored(fn, program_identity("reports.figures.landscape.expected_stability", model, scenario))
 
 
 def _landscape_centre(dt: xr.DataTree, parts, w):
