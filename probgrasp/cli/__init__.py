@@ -21,6 +21,7 @@ place, so that ``--help`` does not depend on the order of imports.
 
 from __future__ import annotations
 
+import os
 import sys
 
 import typer
@@ -66,4 +67,24 @@ def main(argv=None) -> int:
 
 
 def console():  # pragma: no cover - thin wrapper for the console script
-    sys.exit(main())
+    exit_now(main())
+
+
+def exit_now(status: int):
+    """End the process with ``status`` once its output is flushed, its other threads joined and
+    its ``atexit`` handlers run, without the interpreter's teardown: freeing the modules of
+    JAX, NumPyro, xarray, ArviZ and matplotlib one object at a time costs 0.5 s here, after the
+    command has done and written everything (its files are written atomically and synced)."""
+    import atexit
+    import threading
+
+    for t in threading.enumerate():
+        if t is not threading.main_thread() and not t.daemon:
+            t.join()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can be said
+            pass
+    os._exit(status if isinstance(status, int) else 1)
