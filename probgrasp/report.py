@@ -59,6 +59,29 @@ def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:
     return run.write_text(run.report_html, html), run.write_text(run.report_md, md)
 
 
+def build_report_beside(run_dir, pool=None, plugins=()) -> tuple[Path, Path]:
+    """:func:`build_report` in the process of ``pool`` (:mod:`probgrasp.reports.figure_pool`),
+    once the figures are drawn: it has imported what the report reads with (ArviZ's statistics,
+    1.1 s of the demo's own process here), holds the beliefs it wrote, and is idle by then.
+    Here without a pool or with a broken one.  ``plugins``: the specs of the plugins this
+    command loaded, loaded there first (the scenario may name their models)."""
+    if pool is not None:
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return pool.submit(_build_report_with, run_dir, tuple(plugins)).result()
+        except BrokenProcessPool:
+            pass
+    return build_report(run_dir)
+
+
+def _build_report_with(run_dir, plugins) -> tuple[Path, Path]:
+    from probgrasp.plugins import load_plugins
+
+    load_plugins(plugins)
+    return build_report(run_dir)
+
+
 def _run(run: RunDir, force_figures: bool) -> tuple[str, str]:
     from probgrasp.reports.html import run_report
 

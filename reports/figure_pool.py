@@ -59,10 +59,26 @@ def figure_workers(since: tuple[int, int] | None = None) -> int:
 
 def _import_figure_libraries() -> None:
     """A pool process's start: everything its figures import (arviz-plots is otherwise imported
-    by the first ArviZ view)."""
+    by the first ArviZ view).  Its end skips the interpreter's teardown, which the caller would
+    wait for (0.5 s here): the process has written its files and handed back its results."""
+    import atexit
+
     import arviz_plots  # noqa: F401
 
     import probgrasp.reports.figures.run  # noqa: F401
+
+    atexit.register(_exit_now)  # runs first: registered after multiprocessing's own
+
+
+def _exit_now() -> None:
+    import sys
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(0)
 
 
 def _ready() -> None:

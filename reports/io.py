@@ -74,9 +74,11 @@ def _write_netcdf(dt: xr.DataTree, path: Path) -> None:
 
 
 def _write_all(items) -> None:
-    """``(tree, path)`` pairs written (in a pool's process: nothing remembered there)."""
+    """``(tree, path)`` pairs written and remembered (in a pool's process too: the run's report
+    may be built there, :func:`probgrasp.report.build_report_beside`)."""
     for dt, path in items:
         _write_netcdf(dt, path)
+        _remember_written(dt, path)
 
 
 def _remember_written(dt: xr.DataTree, path: Path) -> None:

@@ -57,7 +57,7 @@ def demo(
         # second CPU; the episode and the saving leave it mostly idle)
         pool = stack.enter_context(figure_pool(workers)) if workers else None
         from probgrasp.demo import run_demo
-        from probgrasp.report import build_report, run_figures
+        from probgrasp.report import build_report_beside, run_figures
 
         bar = stack.enter_context(progress())
         stage = stack.enter_context(staged_run_dir(out, force=force))
@@ -79,7 +79,7 @@ def demo(
         run.write_json(run.timings_file, timings)  # the report shows the phases before it
         bar.update(task, advance=1, description="report")
         t0 = time.perf_counter()
-        build_report(stage)
+        build_report_beside(stage, pool, [p["spec"] for p in plugins])
         timings["report_s"] = time.perf_counter() - t0
         run.write_json(run.timings_file, timings)
         bar.update(task, advance=1)

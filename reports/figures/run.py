@@ -11,6 +11,7 @@ would not help.
 from __future__ import annotations
 
 import functools
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -37,6 +38,10 @@ class _Job(NamedTuple):
     builder: object  # () -> figure; picklable where ``pooled``
     caption: str
     pooled: bool  # drawn from the beliefs alone: may go to another process
+    needs: tuple = ()  # modules its drawing imports beyond matplotlib's (the pool has them)
+
+
+_ARVIZ = ("arviz_plots",)  # the ArviZ views' drawing library (1.2 s to import here)
 
 
 def _draw(builder, path) -> Exception | None:
@@ -72,9 +77,11 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
     futures = {}
     if pool is not None:
         fig_dir.mkdir(parents=True, exist_ok=True)
+        # the pool's own libraries' figures first: this process takes from the end of the
+        # queue those it can draw without importing anything
+        queue = sorted((j for j in todo if j.pooled), key=lambda j: not j.needs)
         try:
-            futures = {j: pool.submit(_draw, j.builder, fig_dir / f"{j.name}.png")
-                       for j in todo if j.pooled}
+            futures = {j: pool.submit(_draw, j.builder, fig_dir / f"{j.name}.png") for j in queue}
         except BrokenProcessPool:  # its process died (or failed to start): draw them all here
             futures = {}
 
@@ -94,9 +101,10 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
             if j not in futures:
                 here(j)
         # then the pool's figures it has not started, last first, drawn here while it draws
-        # the others: whichever process is free takes the next one
+        # the others -- those whose libraries this process has: the pool draws the others
+        # sooner than this process would import them
         for j in reversed(list(futures)):
-            if futures[j].cancel():
+            if all(m in sys.modules for m in j.needs) and futures[j].cancel():
                 del futures[j]
                 here(j)
         for j, future in futures.items():
@@ -123,8 +131,8 @@ def _jobs(scenario: Scenario, beliefs: dict, engine: str | None) -> list[_Job]:
     """Every figure of the run, in report order."""
     out: list[_Job] = []
 
-    def make(name, builder, caption_key=None, prefix="", pooled=False):
-        out.append(_Job(name, builder, prefix + CAPTIONS[caption_key or name], pooled))
+    def make(name, builder, caption_key=None, prefix="", pooled=False, needs=()):
+        out.append(_Job(name, builder, prefix + CAPTIONS[caption_key or name], pooled, needs))
 
     def updated(name):  # the beliefs after each attempt (the prior alone if none was made)
         dts = beliefs[name]
@@ -170,10 +178,10 @@ def _jobs(scenario: Scenario, beliefs: dict, engine: str | None) -> list[_Job]:
             # trace and rank plots read chains: MCMC chains or independent replicates, never the
             # storage order of one weighted particle set
             if chains or str(dt.attrs.get("kind", "")) == "mcmc":
-                make(f"{tag}-trace", functools.partial(arviz_trace, dt), "trace", prefix, True)
+                make(f"{tag}-trace", functools.partial(arviz_trace, dt), "trace", prefix, True, _ARVIZ)
             if chains:  # rank plots compare chains
-                make(f"{tag}-rank", functools.partial(arviz_rank, dt), "rank", prefix, True)
-            make(f"{tag}-pair", functools.partial(arviz_pair, dt), "pair", prefix, True)
+                make(f"{tag}-rank", functools.partial(arviz_rank, dt), "rank", prefix, True, _ARVIZ)
+            make(f"{tag}-pair", functools.partial(arviz_pair, dt), "pair", prefix, True, _ARVIZ)
             if "sample_stats" in dt.children and "energy" in dt["sample_stats"]:
-                make(f"{tag}-energy", functools.partial(arviz_energy, dt), "energy", prefix, True)
+                make(f"{tag}-energy", functools.partial(arviz_energy, dt), "energy", prefix, True, _ARVIZ)
     return out
