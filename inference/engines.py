@@ -15,6 +15,7 @@ engine name is checked without it: a refusal stays fast.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -128,19 +129,32 @@ def make_engine(name: str, model: GraspModel, scenario: Scenario, **overrides):
 _VERIFIED: set = set()  # (factory, model, scenario, overrides) whose engine passed verify_engine
 
 
+_PROGRAM_KEYS: dict[int, tuple] = {}  # id(engine) -> (weak reference to it, key); by identity
+
+
 def _stamp_program_key(engine, spec, name, model, scenario, overrides) -> None:
-    """``engine.program_key``: what the shipped engine's traced programs are a function of (its
-    name, the shipped model's, the scenario, the overrides), for :mod:`probgrasp.programs`;
-    left unset for anything from outside the package or a value without a faithful ``repr``."""
+    """Remember what the shipped engine's traced programs are a function of (its name, the
+    shipped model's, the scenario, the overrides), for :func:`program_key`; nothing for an
+    engine from outside the package or a value without a faithful ``repr``.  Kept beside the
+    engine, not on it: a wrapper that forwards attributes to it is not it."""
     from probgrasp.models.registry import program_identity
 
     text = program_identity(name, model, scenario, sorted(overrides.items()))
     if spec.source != "builtin" or text is None:
         return
     try:
-        engine.program_key = text
-    except AttributeError:  # an engine type without instance attributes: never stored
-        pass
+        ref = weakref.ref(engine)
+    except TypeError:  # not weakly referenceable: never stored
+        return
+    _PROGRAM_KEYS[id(engine)] = (ref, text)
+    weakref.finalize(engine, _PROGRAM_KEYS.pop, id(engine), None)
+
+
+def program_key(engine) -> tuple | None:
+    """The identity of ``engine``'s traced programs (:mod:`probgrasp.programs`): the shipped
+    engine exactly as :func:`make_engine` built it, else None."""
+    ref, key = _PROGRAM_KEYS.get(id(engine), (None, None))
+    return key if ref is not None and ref() is engine else None
 
 
 def _raised(who: str, e: Exception) -> EngineContractError:

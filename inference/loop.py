@@ -31,6 +31,7 @@ import numpy as np
 from probgrasp import sim
 from probgrasp.inference.belief import Belief, belief_summary, flat_particles
 from probgrasp.inference.contract import check_belief, check_info
+from probgrasp.inference.engines import program_key
 from probgrasp.inference.planner import PlanResult, expected_stability
 from probgrasp.inference.planning import plan_grasp, stop_rule
 from probgrasp.models import POSE_SITES, latent_sites
@@ -238,7 +239,7 @@ def _compiled(engine, model, scenario, keep_beliefs: bool, batched, n_devices: i
                            keep_beliefs=keep_beliefs)
     # the engine's key names everything the episode closes over (probgrasp.programs): its
     # traced program is loaded from the store instead of traced again in a later process
-    key = getattr(engine, "program_key", None)
+    key = program_key(engine)
     identity = None if key is None else ("inference.loop.episode", *key, repr(keep_beliefs), repr(batched))
     if batched is False:
         return stored(jax.jit(fn), identity)

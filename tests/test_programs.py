@@ -124,11 +124,11 @@ def test_code_from_outside_the_package_suspends_the_store(monkeypatch):
 
 
 def test_only_shipped_engines_of_shipped_models_get_a_program_key():
-    from probgrasp.inference.engines import make_engine
+    from probgrasp.inference.engines import make_engine, program_key
     from probgrasp.models import get_model
 
     engine = make_engine("pf-paper", get_model("paper"), SMALL)
-    name, model, scenario, overrides = engine.program_key
+    name, model, scenario, overrides = program_key(engine)
     assert (name, model, scenario) == ("pf-paper", "paper", repr(SMALL))
     import dataclasses
 
@@ -136,7 +136,13 @@ def test_only_shipped_engines_of_shipped_models_get_a_program_key():
 
     alias = dataclasses.replace(get_model("paper"))  # equal but not the registered object
     assert isinstance(alias, GraspModel)
-    assert getattr(make_engine("pf-paper", alias, SMALL), "program_key", None) is None
+    assert program_key(make_engine("pf-paper", alias, SMALL)) is None
+
+    class Forwarding:  # a wrapper that forwards every attribute to the shipped engine
+        def __getattr__(self, name):
+            return getattr(engine, name)
+
+    assert program_key(Forwarding()) is None
 
 
 def test_the_episode_from_the_store_is_the_episode_bit_for_bit(store):
