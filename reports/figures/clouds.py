@@ -11,7 +11,7 @@ from matplotlib.figure import Figure
 
 from probgrasp.models import POSE_SITES, Scenario
 from probgrasp.reports.belief_trees import draws, scenario_of, true_pose_of
-from probgrasp.reports.figures.style import axis_label
+from probgrasp.reports.figures.style import axis_label, legend_above
 
 
 def _rectangle(scenario: Scenario, pose):
@@ -83,9 +83,7 @@ def fig4_particle_clouds(dts, scenario: Scenario | None = None, *, n_ticks: int 
     for ax in axes.flat[:n]:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
-    fig.tight_layout()
-    leg = fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), fontsize=8,
-                     bbox_to_anchor=(0.5, 1.0), frameon=False)
+    leg = legend_above(fig, handles)
     for h in leg.legend_handles:  # the draws' dots are tiny: show them legibly in the legend
         if isinstance(h, matplotlib.lines.Line2D) and h.get_marker() == ".":
             h.set_markersize(8)

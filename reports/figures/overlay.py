@@ -9,7 +9,7 @@ from matplotlib.figure import Figure
 
 from probgrasp.models import POSE_SITES
 from probgrasp.reports.belief_trees import draws, is_exact, true_pose_of, weighted_particles
-from probgrasp.reports.figures.style import axis_label, engine_color, unit_of
+from probgrasp.reports.figures.style import axis_label, engine_color, legend_above, unit_of
 
 
 def _weighted_hist(dt, site, bins):
@@ -75,7 +75,5 @@ def marginals_overlay(dts: dict, grid=None, sites=POSE_SITES, bins: int = 60, *,
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
-    fig.tight_layout()
-    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), fontsize=8,
-               bbox_to_anchor=(0.5, 1.0), frameon=False)
+    legend_above(fig, handles)
     return fig

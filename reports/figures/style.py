@@ -25,13 +25,69 @@ class FigureInfo(NamedTuple):
 
 
 def save_figure(fig, path, dpi: int = 100) -> Path:
-    """PNG of a matplotlib figure (or arviz-plots PlotCollection), written atomically."""
+    """PNG of a matplotlib figure (or arviz-plots PlotCollection), cropped to what it draws
+    (as ``savefig(bbox_inches="tight")``), written atomically."""
     if not isinstance(fig, Figure):
         fig = fig.viz["figure"].item() if hasattr(fig, "viz") else fig
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    png = _tight_png(fig, dpi)
     plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
+    return atomic_write_bytes(path, png)
+
+
+def _tight_png(fig: Figure, dpi: int) -> bytes:
+    """The figure drawn once and cropped to its tight box plus ``savefig.pad_inches``.
+
+    ``savefig(bbox_inches="tight")`` draws it a second time on a canvas of the cropped size,
+    whose new renderer measures every text again (a third of the demo's figure time).  Where
+    something is drawn outside the canvas (a figure legend above the axes), only that second
+    drawing shows it: then it is used."""
+    import matplotlib as mpl
+    import matplotlib.image as mimage
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else None
+    if canvas is None or fig.dpi != dpi:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+        return buf.getvalue()
+    canvas.draw()
+    box = fig.get_tightbbox(canvas.get_renderer())
+    w, h = fig.get_size_inches()
+    if box.x0 < 0 or box.y0 < 0 or box.x1 > w or box.y1 > h:  # drawn outside the canvas
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+        return buf.getvalue()
+    pad = float(mpl.rcParams["savefig.pad_inches"])
+    rgba = np.asarray(canvas.buffer_rgba())
+    rows, cols = rgba.shape[:2]
+    top, bottom = int(round((h - box.y1 - pad) * dpi)), int(round((h - box.y0 + pad) * dpi))
+    left, right = int(round((box.x0 - pad) * dpi)), int(round((box.x1 + pad) * dpi))
+    # the padding that falls outside the canvas is the figure's background, as savefig's
+    crop = np.empty((bottom - top, right - left, 4), np.uint8)
+    crop[:] = np.round(np.asarray(mpl.colors.to_rgba(fig.get_facecolor())) * 255).astype(np.uint8)
+    r0, c0 = max(top, 0), max(left, 0)
+    r1, c1 = min(bottom, rows), min(right, cols)
+    crop[r0 - top:r1 - top, c0 - left:c1 - left] = rgba[r0:r1, c0:c1]
+    buf = io.BytesIO()
+    # savefig's PNG metadata: the same file as savefig's for the same pixels
+    software = f"Matplotlib version{mpl.__version__}, https://matplotlib.org/"
+    mimage.imsave(buf, crop, format="png", dpi=dpi, metadata={"Software": software})
+    return buf.getvalue()
+
+
+LEGEND_BAND_INCHES = 0.3  # the band above the axes that a figure legend of one row takes
+
+
+def legend_above(fig: Figure, handles: dict, fontsize: int = 8):
+    """Lay the figure out (``tight_layout``) below a band at its top and put one legend row of
+    ``handles`` (label -> artist) there, inside the canvas (:func:`save_figure` crops what it
+    draws once; a legend outside the canvas would need a second drawing).  Returns the legend."""
+    band = min(0.3, LEGEND_BAND_INCHES / fig.get_size_inches()[1])
+    fig.tight_layout(rect=(0, 0, 1, 1 - band))
+    return fig.legend(list(handles.values()), list(handles.keys()), loc="upper center",
+                      ncol=max(len(handles), 1), fontsize=fontsize, bbox_to_anchor=(0.5, 1.0),
+                      frameon=False)
 
 
 def unit_of(site: str) -> str:
