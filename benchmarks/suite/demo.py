@@ -105,14 +105,21 @@ def bench_demo(cfg) -> list[Figure]:
         floor_s = float(np.median(floor))
         figs += _refusals(exe_cmd, env, outdir)
         runs, phases = [], []
-        # the third run draws every figure in the demo's own process: the figure process's
-        # share of the second run's saving, on this machine
-        for label, extra_env in (("first run (empty compilation cache)", {}),
-                                 ("second run (warm persistent cache)", {}),
-                                 ("warm, figures in one process", {"PROBGRASP_FIGURE_WORKERS": "0"})):
+        # the warm run three times (its median is judged: one run of it moves by 1 s here); the
+        # last draws every figure in the demo's own process: the figure process's share of the
+        # warm run, on this machine
+        one_process = {"PROBGRASP_FIGURE_WORKERS": "0"}
+        for label, extra_env, repeats in (("first run (empty compilation cache)", {}, 1),
+                                          ("second run (warm persistent cache)", {}, 3),
+                                          ("warm, figures in one process", one_process, 1)):
             cmd = exe_cmd + ["demo", "--out", str(outdir / "run"), "--force"]
-            wall, rss, rc, output = _run_child(cmd, dict(env, **extra_env))
-            runs.append(wall)
+            walls = []
+            for _ in range(repeats):
+                wall, rss, rc, output = _run_child(cmd, dict(env, **extra_env))
+                walls.append(wall)
+                if rc != 0:
+                    break
+            runs.append(float(np.median(walls)))
             try:
                 ph = json.loads((outdir / "run" / "timings.json").read_text())
             except (OSError, ValueError):
@@ -120,10 +127,11 @@ def bench_demo(cfg) -> list[Figure]:
             phases.append(ph)
             status = None if rc == 0 else "ERROR"
             split = ", ".join(f"{k.removesuffix('_s')} {v:.1f} s" for k, v in ph.items())
-            figs.append(figure("demo", f"`probgrasp demo` wall, {label}", "s", [wall], status=status,
+            runs_note = "" if repeats == 1 else f"median of {len(walls)} runs; the last run's "
+            failed = "" if rc == 0 else f"; exit {rc}: " + output.strip()[-200:]
+            figs.append(figure("demo", f"`probgrasp demo` wall, {label}", "s", walls, status=status,
                                extra={"peak_rss_mib": rss, "returncode": rc, "phases_s": ph},
-                               note=f"peak RSS {rss:.0f} MiB; {split}" + ("" if rc == 0 else f"; exit {rc}: "
-                                                                       + output.strip()[-200:])))
+                               note=f"peak RSS {rss:.0f} MiB; {runs_note}{split}{failed}"))
         n_entries = sum(1 for p in cache.rglob("*") if p.is_file())
         figs.append(figure("demo", "demo speed-up second / first run", "x", [runs[0] / runs[1]],
                            target=(">=", 2.0), note=f"{n_entries} cache files written"
