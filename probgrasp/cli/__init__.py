@@ -71,20 +71,22 @@ def console():  # pragma: no cover - thin wrapper for the console script
 
 
 def exit_now(status: int):
-    """End the process with ``status`` once its output is flushed, its other threads joined and
-    its ``atexit`` handlers run, without the interpreter's teardown: freeing the modules of
-    JAX, NumPyro, xarray, ArviZ and matplotlib one object at a time costs 0.5 s here, after the
-    command has done and written everything (its files are written atomically and synced)."""
+    """End the process with ``status`` once its output is flushed and its ``atexit`` handlers
+    have run, without the interpreter's teardown: freeing the modules of JAX, NumPyro, xarray,
+    ArviZ and matplotlib one object at a time costs 0.5 s here, after the command has done and
+    written everything (its files are written atomically and synced).  Where another
+    non-daemon thread still runs (a server's, an executor's), the ordinary exit waits for it."""
     import atexit
     import threading
 
-    for t in threading.enumerate():
-        if t is not threading.main_thread() and not t.daemon:
-            t.join()
+    status = status if isinstance(status, int) else 1
+    if any(t is not threading.main_thread() and not t.daemon and t.is_alive()
+           for t in threading.enumerate()):
+        sys.exit(status)
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (OSError, ValueError):  # a closed pipe: nothing more can be said
             pass
-    os._exit(status if isinstance(status, int) else 1)
+    os._exit(status)
