@@ -40,15 +40,27 @@ def store(tmp_path, monkeypatch):
 
 
 def _counted():
-    """A jitted function with a NamedTuple of the package and nested containers in its result."""
+    """A jitted function of a typed PRNG key and arrays, with a while loop, a cond and random
+    draws inside (what the episode is made of), and a NamedTuple of the package and nested
+    containers in its result."""
     traced = []
 
-    def f(x, y):
+    def f(key, x, y):
         traced.append(1)
-        info = EngineInfo(*(x.sum() * (i + 1) for i in range(len(EngineInfo._fields) - 1)), {"y": y})
-        return {"a": x * 2.0, "b": (y, [x + y.sum(), None]), "info": info}
+        noise = jax.random.normal(key, x.shape)
+
+        def body(c):
+            i, v = c
+            return i + 1, jax.lax.cond(v.sum() > 0, lambda u: u * 0.5, lambda u: u + 1.0, v)
+
+        n, v = jax.lax.while_loop(lambda c: (c[0] < 20) & (jnp.abs(c[1]).sum() > 1e-3), body, (0, x + noise))
+        info = EngineInfo(*(v.sum() * (i + 1) for i in range(len(EngineInfo._fields) - 1)), {"y": y})
+        return {"a": v, "n": n, "b": (y, [x + y.sum(), None]), "info": info}
 
     return jax.jit(f), traced
+
+
+KEY = jax.random.key(7)
 
 
 def _same(a, b):
@@ -63,21 +75,21 @@ def test_a_stored_program_is_loaded_not_traced_and_gives_the_same_result(store):
     jitted, _ = _counted()
     fn = programs.stored(jitted, ("test", "counted"))
     x, y = jnp.arange(4.0), jnp.ones(3)
-    first = fn(x, y)
+    first = fn(KEY, x, y)
     assert len(list(store.path.glob("*.program"))) == 1 and len(store.exports) == 1
     programs._memo.clear()  # as a new process: only the file is left
-    again = fn(x, y)
+    again = fn(KEY, x, y)
     assert len(store.exports) == 1, "a stored program was traced again"
     _same(first, again)
-    _same(first, jitted(x, y))
+    _same(first, jitted(KEY, x, y))
 
 
 def test_other_shapes_and_identities_are_other_programs(store):
     jitted, _ = _counted()
     fn = programs.stored(jitted, ("test", "counted"))
-    fn(jnp.arange(4.0), jnp.ones(3))
-    fn(jnp.arange(5.0), jnp.ones(3))
-    programs.stored(jitted, ("test", "counted", "other"))(jnp.arange(4.0), jnp.ones(3))
+    fn(KEY, jnp.arange(4.0), jnp.ones(3))
+    fn(KEY, jnp.arange(5.0), jnp.ones(3))
+    programs.stored(jitted, ("test", "counted", "other"))(KEY, jnp.arange(4.0), jnp.ones(3))
     assert len(list(store.path.glob("*.program"))) == 3 and len(store.exports) == 3
 
 
@@ -85,7 +97,7 @@ def test_a_broken_or_foreign_file_is_traced_again_and_replaced(store):
     jitted, _ = _counted()
     fn = programs.stored(jitted, ("test", "counted"))
     x, y = jnp.arange(4.0), jnp.ones(3)
-    want = fn(x, y)
+    want = fn(KEY, x, y)
     (path,) = store.path.glob("*.program")
     good = path.read_bytes()
     for junk in (b"not a program", good.replace(b"probgrasp-program-1", b"probgrasp-program-0", 1),
@@ -93,10 +105,10 @@ def test_a_broken_or_foreign_file_is_traced_again_and_replaced(store):
         path.write_bytes(junk)
         programs._memo.clear()
         n = len(store.exports)
-        _same(fn(x, y), want)
+        _same(fn(KEY, x, y), want)
         assert len(store.exports) == n + 1
         programs._memo.clear()
-        fn(x, y)  # the file was replaced by a good one
+        fn(KEY, x, y)  # the file was replaced by a good one
         assert len(store.exports) == n + 1
 
 
@@ -104,11 +116,11 @@ def test_suspended_switched_off_or_unnamed_means_plain_jit(store, monkeypatch):
     jitted, _ = _counted()
     assert programs.stored(jitted, None) is jitted
     monkeypatch.setenv(programs.STORE_ENV, "off")
-    programs.stored(jitted, ("test", "counted"))(jnp.arange(4.0), jnp.ones(3))
+    programs.stored(jitted, ("test", "counted"))(KEY, jnp.arange(4.0), jnp.ones(3))
     assert not store.exports
     monkeypatch.delenv(programs.STORE_ENV)
     programs.suspend("a plugin")
-    programs.stored(jitted, ("test", "counted"))(jnp.arange(4.0), jnp.ones(3))
+    programs.stored(jitted, ("test", "counted"))(KEY, jnp.arange(4.0), jnp.ones(3))
     assert not list(store.path.glob("*.program")) and not store.exports
 
 
@@ -145,6 +157,8 @@ def test_only_shipped_engines_of_shipped_models_get_a_program_key():
     assert program_key(Forwarding()) is None
 
 
+@pytest.mark.slow  # a compilation of the whole episode (20 s on an empty cache); the small
+# program above has its parts
 def test_the_episode_from_the_store_is_the_episode_bit_for_bit(store):
     """The demo's path: the scanned episode of a shipped engine, exported, loaded as a later
     process would, against the plain jitted episode."""
