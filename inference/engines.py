@@ -139,8 +139,13 @@ def _stamp_program_key(engine, spec, name, model, scenario, overrides) -> None:
     engine, not on it: a wrapper that forwards attributes to it is not it."""
     from probgrasp.models.registry import program_identity
 
-    text = program_identity(name, model, scenario, sorted(overrides.items()))
-    if spec.source != "builtin" or text is None:
+    if spec.source != "builtin":
+        return
+    try:
+        text = program_identity(name, model, scenario, sorted(overrides.items()))
+    except Exception:  # noqa: BLE001 - a model without the registry's attributes: never stored
+        return
+    if text is None:
         return
     try:
         ref = weakref.ref(engine)

@@ -36,6 +36,7 @@ from probgrasp.inference.planner import PlanResult, expected_stability
 from probgrasp.inference.planning import plan_grasp, stop_rule
 from probgrasp.models import POSE_SITES, latent_sites
 from probgrasp.models.observations import Observations
+from probgrasp.models.registry import program_identity
 from probgrasp.programs import stored
 
 __all__ = [
@@ -239,8 +240,11 @@ def _compiled(engine, model, scenario, keep_beliefs: bool, batched, n_devices: i
                            keep_beliefs=keep_beliefs)
     # the engine's key names everything the episode closes over (probgrasp.programs): its
     # traced program is loaded from the store instead of traced again in a later process
+    # and the model and scenario the episode is traced with (a caller may pass others than the
+    # engine's)
     key = program_key(engine)
-    identity = None if key is None else ("inference.loop.episode", *key, repr(keep_beliefs), repr(batched))
+    traced = program_identity("inference.loop.episode", model, scenario, keep_beliefs, batched)
+    identity = None if key is None or traced is None else (*traced, *key)
     if batched is False:
         return stored(jax.jit(fn), identity)
     if batched is True:

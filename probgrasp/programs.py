@@ -47,17 +47,22 @@ _TRACERS = ("jax", "jaxlib", "numpyro", "blackjax", "numpy")
 # JAX settings that change what a traced program computes
 _SETTINGS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
              "jax_default_matmul_precision", "jax_numpy_rank_promotion", "jax_numpy_dtype_promotion",
-             "jax_enable_checks", "jax_debug_nans", "jax_disable_jit")
+             "jax_enable_checks", "jax_debug_nans", "jax_disable_jit", "jax_random_seed_offset",
+             "jax_threefry_gpu_kernel_lowering", "jax_use_shardy_partitioner")
 
 _state = {"active": False, "suspended": None}
 _lock = threading.Lock()
 _memo: dict[str, object] = {}  # key -> the loaded program's call (this process)
+_UNEXPORTABLE = object()  # in _memo: JAX could not export it; plain jit from then on
 _fingerprint: list[str] = []
 
 
 def activate(flag: bool = True) -> None:
-    """Use the store from now on in this process (the command line's entry point calls it)."""
+    """Use the store from now on in this process (the command line's entry point calls it).
+    The package's source is read now, before the command runs (:func:`code_fingerprint`)."""
     _state["active"] = bool(flag)
+    if flag:
+        code_fingerprint()
 
 
 def suspend(reason: str) -> None:
@@ -69,7 +74,7 @@ def store_dir() -> Path | None:
     """``<persistent compilation cache>/programs``, or None where the store is not in use."""
     if not _state["active"] or _state["suspended"] is not None:
         return None
-    if os.environ.get(STORE_ENV, "").strip().lower() in _OFF:
+    if os.environ.get(STORE_ENV, "").strip().lower() in _OFF or code_fingerprint() is None:
         return None
     cache = _compilation_cache()
     return Path(cache) / "programs" if cache else None
@@ -85,25 +90,38 @@ def active() -> bool:
     return store_dir() is not None
 
 
-def code_fingerprint() -> str:
-    """sha256 of this package's source: every ``.py`` file of its (sub)package directories
-    (separate folders in an editable install, one in a wheel)."""
+def code_fingerprint() -> str | None:
+    """sha256 of this package's version and source: every ``.py`` file of its (sub)package
+    directories (separate folders in an editable install, one in a wheel), read once per
+    process; None (no store) where they cannot all be read or none are found."""
     if not _fingerprint:
-        import importlib.util
+        _fingerprint.append(_read_fingerprint())
+    return _fingerprint[0]
 
-        import probgrasp
 
+def _read_fingerprint() -> str | None:
+    import importlib.metadata
+    import importlib.util
+
+    import probgrasp
+
+    try:
         roots = {Path(p).resolve() for p in probgrasp.__path__}
         for sub in ("models", "inference", "sim", "reports", "cli"):
             spec = importlib.util.find_spec(f"probgrasp.{sub}")  # not executed
             roots.update(Path(p).resolve() for p in (spec.submodule_search_locations or ()) if spec)
-        files = sorted({f for root in roots for f in root.rglob("*.py")})
-        h = hashlib.sha256()
+        # an editor's lock or backup files (".#x.py", broken links) are not the package's source
+        files = sorted({f for root in roots for f in root.rglob("*.py")
+                        if not f.name.startswith(".") and f.is_file()})
+        if not files:
+            return None
+        h = hashlib.sha256(importlib.metadata.version("probgrasp").encode())
         for f in files:
             h.update(f"{f.parent.name}/{f.name}".encode())
             h.update(f.read_bytes())
-        _fingerprint.append(h.hexdigest())
-    return _fingerprint[0]
+    except (OSError, ImportError, ValueError):
+        return None
+    return h.hexdigest()
 
 
 def _environment() -> list:
@@ -200,12 +218,25 @@ def stored(jitted, identity: tuple | None):
             return jitted(*args)
         key = hashlib.sha256(text.encode()).hexdigest()
         program = _memo.get(key)
+        if program is _UNEXPORTABLE:
+            return jitted(*args)
         if program is None:
-            program = _load(directory, key) or _export(directory, key, jitted, args)
+            loaded = _load(directory, key)
+            if loaded is not None:
+                try:  # its first call: a program that loads but does not run is traced again
+                    out = loaded[0](*leaves)
+                    jax.block_until_ready(out)
+                except Exception:  # noqa: BLE001 - whatever the loaded program raises
+                    (directory / f"{key}.program").unlink(missing_ok=True)
+                else:
+                    with _lock:
+                        _memo[key] = loaded
+                    return jax.tree.unflatten(loaded[1], out)
+            program = _export(directory, key, jitted, args)
+            with _lock:
+                _memo[key] = _UNEXPORTABLE if program is None else program
             if program is None:
                 return jitted(*args)
-            with _lock:
-                _memo[key] = program
         flat_call, out_tree = program
         return jax.tree.unflatten(out_tree, flat_call(*leaves))
 
@@ -256,7 +287,7 @@ def _export(directory: Path, key: str, jitted, args):
     head = json.dumps({"format": _FORMAT, "out_tree": encoded}).encode()
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        tmp = directory / f".{key}.{os.getpid()}.tmp"
+        tmp = directory / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"
         tmp.write_bytes(head + b"\n" + bytes(body))
         os.replace(tmp, directory / f"{key}.program")
     except OSError:

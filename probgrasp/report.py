@@ -69,16 +69,23 @@ def build_report_beside(run_dir, pool=None, plugins=()) -> tuple[Path, Path]:
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            return pool.submit(_build_report_with, run_dir, tuple(plugins)).result()
+            paths = pool.submit(_build_report_with, run_dir, tuple(plugins)).result()
         except BrokenProcessPool:
-            pass
+            paths = None
+        if paths is not None:
+            return paths
     return build_report(run_dir)
 
 
-def _build_report_with(run_dir, plugins) -> tuple[Path, Path]:
-    from probgrasp.plugins import load_plugins
+def _build_report_with(run_dir, plugins) -> tuple[Path, Path] | None:
+    """In the pool's process: the plugins, then the report; None (build it in the caller,
+    where they are loaded) when a plugin does not load there."""
+    from probgrasp.plugins import PluginError, load_plugins
 
-    load_plugins(plugins)
+    try:
+        load_plugins(plugins)
+    except (PluginError, ImportError):
+        return None
     return build_report(run_dir)
 
 

@@ -181,3 +181,55 @@ def test_the_episode_from_the_store_is_the_episode_bit_for_bit(store):
     loop._compiled.cache_clear()
     _same(loaded, stored_ep)
     _same(loaded, plain)
+
+
+def test_a_loaded_program_that_fails_to_run_is_traced_again(store, monkeypatch):
+    jitted, _ = _counted()
+    fn = programs.stored(jitted, ("test", "counted"))
+    x, y = jnp.arange(4.0), jnp.ones(3)
+    want = fn(KEY, x, y)
+    programs._memo.clear()
+
+    def broken(*leaves):
+        raise RuntimeError("NOT_FOUND: Function fusion.2 not found")
+
+    load = programs._load
+    monkeypatch.setattr(programs, "_load", lambda d, k: (broken, load(d, k)[1]))
+    n = len(store.exports)
+    _same(fn(KEY, x, y), want)
+    assert len(store.exports) == n + 1  # traced and exported again, the file replaced
+
+
+def test_unreadable_source_means_no_store(store, monkeypatch):
+    from pathlib import Path
+
+    def unreadable(self):
+        raise PermissionError(self)
+
+    monkeypatch.setattr(programs, "_fingerprint", [])
+    monkeypatch.setattr(Path, "read_bytes", unreadable)
+    assert programs.code_fingerprint() is None
+    assert programs.store_dir() is None
+
+
+def test_the_environment_is_in_the_key(monkeypatch):
+    before = programs._environment()
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=7")
+    assert programs._environment() != before
+
+
+def test_the_episode_key_names_the_model_and_scenario_it_is_traced_with(monkeypatch):
+    """``_compiled`` may be handed a scenario other than the engine's: the key is both."""
+    from probgrasp.inference import loop
+    from probgrasp.inference.engines import make_engine
+    from probgrasp.models import get_model
+
+    model = get_model("paper")
+    engine = make_engine("pf-paper", model, SMALL)
+    other = SMALL.replace(**{"loop.max_attempts": SMALL.loop.max_attempts + 1})
+    seen = []
+    monkeypatch.setattr(loop, "stored", lambda fn, identity: seen.append(identity) or fn)
+    for scenario in (SMALL, other):
+        loop._compiled.__wrapped__(engine, model, scenario, True, False)
+    assert None not in seen and seen[0] != seen[1]
+    assert repr(other) in seen[1]

@@ -47,7 +47,10 @@ def _tight_png(fig: Figure, dpi: int) -> bytes:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else None
-    if canvas is None or fig.dpi != dpi:
+    # savefig's own colours (a matplotlibrc's savefig.*) are savefig's to apply
+    own = (mpl.rcParams["savefig.facecolor"] == "auto" and mpl.rcParams["savefig.edgecolor"] == "auto"
+           and not mpl.rcParams["savefig.transparent"])
+    if canvas is None or fig.dpi != dpi or not own:
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
         return buf.getvalue()
