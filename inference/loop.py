@@ -238,10 +238,9 @@ def _compiled(engine, model, scenario, keep_beliefs: bool, batched, n_devices: i
     """
     fn = functools.partial(_episode_scan, engine=engine, model=model, scenario=scenario,
                            keep_beliefs=keep_beliefs)
-    # the engine's key names everything the episode closes over (probgrasp.programs): its
-    # traced program is loaded from the store instead of traced again in a later process
-    # and the model and scenario the episode is traced with (a caller may pass others than the
-    # engine's)
+    # its traced program is loaded from the store (probgrasp.programs) instead of traced again
+    # in a later process, keyed by the engine's key and by the model and scenario the episode
+    # is traced with (a caller may pass others than the engine's)
     key = program_key(engine)
     traced = program_identity("inference.loop.episode", model, scenario, keep_beliefs, batched)
     identity = None if key is None or traced is None else (*traced, *key)

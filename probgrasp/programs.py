@@ -13,7 +13,7 @@ under ``<compilation cache>/programs/``, keyed by what fully determines it:
 
 A later process loads the program (milliseconds) and calls it; its executable comes from the
 persistent cache.  The exported program is the one ``jax.jit`` would compile, so the numbers
-are the same bit for bit (``tests/test_executables.py`` checks the demo's episode).
+are the same bit for bit (``tests/test_programs.py`` checks them, the whole episode too).
 
 The store is used only where it is safe and asked for:
 
@@ -37,7 +37,7 @@ import sys
 import threading
 from pathlib import Path
 
-__all__ = ["STORE_ENV", "activate", "suspend", "active", "stored", "store_dir", "code_fingerprint"]
+__all__ = ["STORE_ENV", "activate", "suspend", "stored", "store_dir", "code_fingerprint"]
 
 STORE_ENV = "PROBGRASP_PROGRAMS"
 _OFF = {"off", "none", "0", "false", "no"}
@@ -54,7 +54,7 @@ _state = {"active": False, "suspended": None}
 _lock = threading.Lock()
 _memo: dict[str, object] = {}  # key -> the loaded program's call (this process)
 _UNEXPORTABLE = object()  # in _memo: JAX could not export it; plain jit from then on
-_fingerprint: list[str] = []
+_fingerprint: list[str | None] = []
 
 
 def activate(flag: bool = True) -> None:
@@ -84,10 +84,6 @@ def _compilation_cache() -> str | None:
     """The persistent compilation cache's directory (:func:`probgrasp.jaxconfig.configure`)."""
     jax = sys.modules.get("jax")
     return jax.config.jax_compilation_cache_dir if jax is not None else None
-
-
-def active() -> bool:
-    return store_dir() is not None
 
 
 def code_fingerprint() -> str | None:
@@ -203,6 +199,10 @@ def stored(jitted, identity: tuple | None):
     None: never stored).  Returns a function called like ``jitted``."""
     if identity is None:
         return jitted
+    try:  # once: the identity holds a scenario's whole repr
+        named = json.dumps([_FORMAT, list(identity)], default=repr)
+    except (TypeError, ValueError):
+        return jitted
 
     def call(*args):
         directory = store_dir()
@@ -212,8 +212,7 @@ def stored(jitted, identity: tuple | None):
 
         leaves, in_tree = jax.tree.flatten(args)
         try:
-            text = json.dumps([_FORMAT, list(identity), _environment(), str(in_tree),
-                               _signature(leaves)], default=repr)
+            text = named + json.dumps([_environment(), str(in_tree), _signature(leaves)])
         except (TypeError, ValueError):
             return jitted(*args)
         key = hashlib.sha256(text.encode()).hexdigest()
