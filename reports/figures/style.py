@@ -43,24 +43,35 @@ def _tight_png(fig: Figure, dpi: int) -> bytes:
     drawing shows it: then it is used."""
     import matplotlib as mpl
     import matplotlib.image as mimage
+
+    crop = _drawn_once(fig, dpi)
+    buf = io.BytesIO()
+    if crop is None:
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    else:  # savefig's PNG metadata: the same file as savefig's for the same pixels
+        software = f"Matplotlib version{mpl.__version__}, https://matplotlib.org/"
+        mimage.imsave(buf, crop, format="png", dpi=dpi, metadata={"Software": software})
+    return buf.getvalue()
+
+
+def _drawn_once(fig: Figure, dpi: int):
+    """The figure's RGBA pixels, drawn once on its canvas and cropped to its tight box, or None
+    where savefig must draw it: another canvas or dpi, a matplotlibrc's ``savefig.*`` colours
+    (savefig's to apply), something drawn outside the canvas."""
+    import matplotlib as mpl
     import numpy as np
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else None
-    # savefig's own colours (a matplotlibrc's savefig.*) are savefig's to apply
     own = (mpl.rcParams["savefig.facecolor"] == "auto" and mpl.rcParams["savefig.edgecolor"] == "auto"
            and not mpl.rcParams["savefig.transparent"])
-    if canvas is None or fig.dpi != dpi or not own:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-        return buf.getvalue()
+    if not isinstance(fig.canvas, FigureCanvasAgg) or fig.dpi != dpi or not own:
+        return None
+    canvas = fig.canvas
     canvas.draw()
     box = fig.get_tightbbox(canvas.get_renderer())
     w, h = fig.get_size_inches()
-    if box.x0 < 0 or box.y0 < 0 or box.x1 > w or box.y1 > h:  # drawn outside the canvas
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-        return buf.getvalue()
+    if box.x0 < 0 or box.y0 < 0 or box.x1 > w or box.y1 > h:
+        return None
     pad = float(mpl.rcParams["savefig.pad_inches"])
     rgba = np.asarray(canvas.buffer_rgba())
     rows, cols = rgba.shape[:2]
@@ -72,11 +83,7 @@ def _tight_png(fig: Figure, dpi: int) -> bytes:
     r0, c0 = max(top, 0), max(left, 0)
     r1, c1 = min(bottom, rows), min(right, cols)
     crop[r0 - top:r1 - top, c0 - left:c1 - left] = rgba[r0:r1, c0:c1]
-    buf = io.BytesIO()
-    # savefig's PNG metadata: the same file as savefig's for the same pixels
-    software = f"Matplotlib version{mpl.__version__}, https://matplotlib.org/"
-    mimage.imsave(buf, crop, format="png", dpi=dpi, metadata={"Software": software})
-    return buf.getvalue()
+    return crop
 
 
 LEGEND_BAND_INCHES = 0.3  # the band above the axes that a figure legend of one row takes
