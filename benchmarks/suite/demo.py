@@ -46,11 +46,11 @@ def _run_child(cmd, env):
 
 
 # The libraries the demo process imports (its floor): JAX and NumPyro for the episode, xarray with
-# h5netcdf (and distributed: xarray's netCDF writer asks dask for its scheduler whenever dask is
+# netCDF4 (and distributed: xarray's netCDF writer asks dask for its scheduler whenever dask is
 # installed; dask.array: xarray imports it when it makes its first Dataset, whenever dask is
 # installed -- 0.3-0.5 s here, counted in the demo's own time before 2026-12-24) for the beliefs,
 # ArviZ, matplotlib and SciPy for the report, typer and rich for the CLI.
-DEMO_LIBRARIES = ("jax", "jax.numpy", "numpyro", "xarray", "h5netcdf", "distributed", "dask.array",
+DEMO_LIBRARIES = ("jax", "jax.numpy", "numpyro", "xarray", "netCDF4", "distributed", "dask.array",
                   "arviz_base", "arviz_stats", "arviz_plots", "matplotlib.pyplot", "scipy.stats", "typer",
                   "rich")
 
