@@ -13,7 +13,7 @@ import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["WORKERS_ENV", "cpu_mark", "idle_cpus", "figure_workers", "figure_pool"]
+__all__ = ["WORKERS_ENV", "cpu_mark", "idle_cpus", "figure_workers", "figure_pool", "FigurePool"]
 
 WORKERS_ENV = "PROBGRASP_FIGURE_WORKERS"
 
@@ -85,12 +85,49 @@ def _ready() -> None:
     """The task that starts a pool's process now (a pool spawns its processes on demand)."""
 
 
-def figure_pool(workers: int = 1) -> ProcessPoolExecutor:
+class _Spawning:
+    """The spawn start method, remembering the processes it starts (:meth:`FigurePool.stop`)."""
+
+    def __init__(self):
+        self._context = multiprocessing.get_context("spawn")
+        self.started: list = []
+
+    def __getattr__(self, name):
+        return getattr(self._context, name)
+
+    def Process(self, *args, **kwargs):  # noqa: N802 - the multiprocessing context's name
+        process = self._context.Process(*args, **kwargs)
+        self.started.append(process)
+        return process
+
+
+class FigurePool(ProcessPoolExecutor):
+    """:func:`figure_pool`'s executor.  Leaving its ``with`` block on an exception stops its
+    processes at once (:meth:`stop`) instead of waiting for their imports to finish: a command
+    that refuses its input after starting the pool answers as fast as without it."""
+
+    def __init__(self, workers: int):
+        self._spawning = _Spawning()
+        super().__init__(workers, mp_context=self._spawning, initializer=_import_figure_libraries)
+
+    def stop(self) -> None:
+        """Terminate the pool's processes; its pending work is cancelled (a broken pool)."""
+        for process in self._spawning.started:
+            if process.is_alive():
+                process.terminate()
+        self.shutdown(wait=True, cancel_futures=True)
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            self.stop()
+        return super().__exit__(exc_type, exc, tb)
+
+
+def figure_pool(workers: int = 1) -> FigurePool:
     """A pool of ``workers`` spawned processes for :func:`generate_run_figures` (a context
     manager), started now: each imports the figure libraries while the caller goes on.
     Spawned, not forked: the caller may have started JAX's threads."""
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_import_figure_libraries)
+    pool = FigurePool(workers)
     for _ in range(workers):
         pool.submit(_ready)
     return pool

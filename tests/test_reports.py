@@ -829,9 +829,24 @@ def test_figures_drawn_in_a_pool_are_the_ones_drawn_here(run_dir, tmp_path):
             (run_dir / "figures" / f"{name}.png").read_bytes(), name
 
 
+def test_a_pool_left_on_an_error_is_stopped_not_waited_for():
+    """A command that refuses its input after starting the pool (the heavy checks come after it)
+    must not wait for the pool's imports: its process is terminated mid-import."""
+    import signal
+
+    from probgrasp.reports.figure_pool import figure_pool
+
+    with pytest.raises(RuntimeError, match="refused"):
+        with figure_pool() as pool:
+            started = list(pool._spawning.started)
+            raise RuntimeError("refused")
+    assert started and all(not p.is_alive() for p in started)
+    assert [p.exitcode for p in started] == [-signal.SIGTERM] * len(started)
+
+
 def test_beliefs_written_in_a_pool_are_the_files_written_here_and_remembered(run_dir, tmp_path):
     from probgrasp.reports.figure_pool import figure_pool
-    from probgrasp.reports.io import _LOADED, _file_key, read_back, save_datatrees
+    from probgrasp.reports.io import _LOADED, NETCDF_ENGINE, _file_key, read_back, save_datatrees
 
     dts = [load_datatree(p) for p in sorted((run_dir / "beliefs" / "pf-bayes").glob("*.nc"))[:2]]
     here = [save_datatree(dt, tmp_path / "here" / f"attempt-{t}.nc") for t, dt in enumerate(dts)]
@@ -842,7 +857,7 @@ def test_beliefs_written_in_a_pool_are_the_files_written_here_and_remembered(run
     for a, b, dt in zip(here, there, dts, strict=True):
         assert _file_key(b) in _LOADED  # remembered: the report does not read it again
         assert load_datatree(b).identical(read_back(dt))
-        with xr.open_datatree(b, engine="h5netcdf") as fresh:
+        with xr.open_datatree(b, engine=NETCDF_ENGINE) as fresh:
             assert fresh.load().identical(load_datatree(a))
 
 

@@ -40,22 +40,23 @@ def demo(
     from probgrasp.reports.figure_pool import cpu_mark, figure_pool, figure_workers
     from probgrasp.rundir import RunDir, check_destination, check_writable, staged_run_dir
 
-    mark = cpu_mark()  # whether a second CPU is free is read over the checks' imports
+    mark = cpu_mark()  # whether a second CPU is free is read over the light checks
     plugins = import_plugins(plugin)
     sc = scenario_from(scenario, seed=seed, particles=particles, planner=planner, stop=stop)
     check_destination(out, force=force)
     (name,) = engine_names(engine, "--engine", single=True)
-    fitted = check_engines_fit([name], sc, "--engine")
-    check_writable(out)
-    check_memory(sc, [(name, fitted[name], {})])
     try:
         workers = figure_workers(mark)
     except ValueError as e:
         raise CLIError(str(e)) from None
     with contextlib.ExitStack() as stack:
-        # started before the episode: its process imports the figure libraries meanwhile (on a
-        # second CPU; the episode and the saving leave it mostly idle)
+        # started before the heavy checks and the episode: its process imports the figure
+        # libraries meanwhile (on a second CPU; JAX's import, the episode and the saving leave it
+        # mostly idle); a refusal below stops it at once (FigurePool)
         pool = stack.enter_context(figure_pool(workers)) if workers else None
+        fitted = check_engines_fit([name], sc, "--engine")
+        check_writable(out)
+        check_memory(sc, [(name, fitted[name], {})])
         from probgrasp.demo import run_demo
         from probgrasp.report import build_report_beside, run_figures
 
