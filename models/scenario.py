@@ -53,6 +53,11 @@ class ScenarioError(ValueError):
 # physical is this large, and float32 contact geometry (the engines' precision) loses the
 # paper's ~0.05 noise scale long before 1e30: a size beyond it is a typo, not an experiment.
 MAX_LENGTH = 1e3
+# A count (particles, steps, draws) sizes JAX arrays and is passed to their programs as int32;
+# a seed is a NumPy int64 (the PRNG key, the run's attributes).  Beyond these an integer is
+# refused here, not met as an overflow inside a compiled program.
+MAX_COUNT = 2**31 - 1
+MAX_SEED = 2**63 - 1
 
 
 _DEFAULT = object()
@@ -237,7 +242,7 @@ class Scenario:
         doc="free text",
     )
     model: str = _f("paper", doc="name of the grasp model in models.registry")
-    seed: int = _f(0, check="int>=0", doc="root PRNG seed")
+    seed: int = _f(0, check="seed", doc="root PRNG seed")
     offline_grasps: tuple = _f(
         (), doc="fixed grasp sequence [[x, y, theta], ...] for offline comparisons"
     )
@@ -465,18 +470,16 @@ def _check_one(v, check, name):
         raise ScenarioError(f"{name}: must be in [0, 1], got {v!r}")
     elif check == "prob_open" and not 0 < v < 1:
         raise ScenarioError(f"{name}: must be in (0, 1), got {v!r}")
-    elif check == "int>=1" and not (isinstance(v, int) and v >= 1):
-        raise ScenarioError(f"{name}: must be an integer >= 1, got {v!r}")
-    elif check == "int>=2" and not (isinstance(v, int) and v >= 2):
-        raise ScenarioError(f"{name}: must be an integer >= 2, got {v!r}")
+    elif check in ("int>=0", "int>=1", "int>=2") and not (isinstance(v, int) and int(check[-1]) <= v <= MAX_COUNT):
+        raise ScenarioError(f"{name}: must be an integer >= {check[-1]} and <= {MAX_COUNT} (a count), got {v!r}")
+    elif check == "seed" and not (isinstance(v, int) and 0 <= v <= MAX_SEED):
+        raise ScenarioError(f"{name}: must be an integer >= 0 and <= {MAX_SEED} (a 64-bit seed), got {v!r}")
     elif check == "length" and not 0 < v <= MAX_LENGTH:
         raise ScenarioError(f"{name}: must be > 0 and <= {MAX_LENGTH:g} (a physical size), got {v!r}")
     elif check == "angle" and not abs(v) <= 360:
         raise ScenarioError(f"{name}: the angle (degrees) must be within +-360, got {v!r}")
     elif check == "coord" and not abs(v) <= MAX_LENGTH:
         raise ScenarioError(f"{name}: a coordinate must have |value| <= {MAX_LENGTH:g}, got {v!r}")
-    elif check == "int>=0" and not (isinstance(v, int) and v >= 0):
-        raise ScenarioError(f"{name}: must be an integer >= 0, got {v!r}")
     elif check == "nonneg" and not v >= 0:
         raise ScenarioError(f"{name}: must be >= 0, got {v!r}")
 

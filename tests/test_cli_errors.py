@@ -70,6 +70,7 @@ def test_refusals_and_help_import_nothing_heavy(tmp_path):
     session = _fake_session(tmp_path / "sess")
     refusals = [
         ["demo", "--particles", "-3", "--out", out], ["demo", "--scenario", str(bad), "--out", out],
+        ["demo", "--particles", str(2**36), "--out", out], ["demo", "--seed", str(2**70), "--out", out],
         ["demo", "--engine", "nope", "--out", out], ["demo", "--out", str(a_file)],
         ["compare", "--seeds", "-1", "--out", out], ["compare", "--engines", "pf-paper,nope", "--out", out],
         ["calibrate", "--engine", "smc", "--draws", "0", "--out", out],

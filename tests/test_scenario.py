@@ -232,6 +232,12 @@ def test_ragged_and_non_numeric_measurements_name_the_field():
          "object.vertices", "<= 1000"),
         ({"filter.n_particles": 1}, "filter.n_particles", ">= 2"),
         ({"smc.n_particles": 1}, "smc.n_particles", ">= 2"),
+        # beyond what a compiled program takes (int32 counts, int64 seeds): refused here, not
+        # met as an OverflowError inside JAX
+        ({"filter.n_particles": 2**31}, "filter.n_particles", "<= 2147483647"),
+        ({"filter.rejuvenation_steps": 2**40}, "filter.rejuvenation_steps", "<= 2147483647"),
+        ({"seed": 2**63}, "seed", "<= 9223372036854775807"),
+        ({"seed": -1}, "seed", ">= 0"),
     ],
 )
 def test_physically_impossible_values_name_the_field(changes, field, why):
