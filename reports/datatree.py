@@ -106,12 +106,22 @@ def _coords_attempt(n):
     return {"attempt": np.arange(1, n + 1), "finger": np.array([1, 2]), "pose": list(POSE_DIMS)}
 
 
+def _variable(dims, values) -> xr.Variable:
+    """A Variable of a NumPy array as xarray would make it from ``(dims, values)``, without
+    the conversion pass that first imports ``dask.array`` (0.4 s of the demo's own process here,
+    for an ``isinstance`` check): numbers and strings need no conversion."""
+    a = np.asarray(values)
+    if a.dtype.kind not in "biufcUS":  # objects, dates: xarray's own conversion
+        return xr.Variable(dims, a)
+    return xr.Variable(dims, a, fastpath=True)
+
+
 def _dataset(variables: dict, coords: dict, attrs: dict | None = None) -> xr.Dataset:
     """A Dataset from ``name -> (dims, array)``, keeping only the coords its dims use."""
     used = {d for dims, _ in variables.values() for d in dims}
     ds = xr.Dataset(
-        {k: (dims, np.asarray(v)) for k, (dims, v) in variables.items()},
-        coords={k: v for k, v in coords.items() if k in used},
+        {k: _variable(dims, v) for k, (dims, v) in variables.items()},
+        coords={k: _variable((k,), v) for k, v in coords.items() if k in used},
     )
     ds.attrs.update(attrs or {})
     return ds
