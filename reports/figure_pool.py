@@ -57,12 +57,22 @@ def figure_workers(since: tuple[int, int] | None = None) -> int:
     return int(raw)
 
 
-def _import_figure_libraries() -> None:
-    """A pool process's start: everything its figures import (arviz-plots is otherwise imported
-    by the first ArviZ view).  Its end skips the interpreter's teardown, which the caller would
-    wait for (0.5 s here): the process has written its files and handed back its results."""
+def _import_figure_libraries(programs: bool = False) -> None:
+    """A pool process's start: JAX set up as a command sets it up (:func:`probgrasp.jaxconfig.configure`:
+    the same host devices and compilation cache, so that the report's diagnostics load their
+    executables instead of compiling them, 0.3 s here; with ``programs``, the traced programs'
+    store too), then everything its figures import (arviz-plots is otherwise imported by the
+    first ArviZ view).  Its end skips the interpreter's teardown, which the caller would wait for
+    (0.5 s here): the process has written its files and handed back its results."""
     import atexit
 
+    from probgrasp.jaxconfig import configure
+
+    configure()
+    if programs:
+        from probgrasp.programs import activate
+
+        activate()
     import arviz_plots  # noqa: F401
 
     import probgrasp.reports.figures.run  # noqa: F401
@@ -106,9 +116,10 @@ class FigurePool(ProcessPoolExecutor):
     processes at once (:meth:`stop`) instead of waiting for their imports to finish: a command
     that refuses its input after starting the pool answers as fast as without it."""
 
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, programs: bool = False):
         self._spawning = _Spawning()
-        super().__init__(workers, mp_context=self._spawning, initializer=_import_figure_libraries)
+        super().__init__(workers, mp_context=self._spawning, initializer=_import_figure_libraries,
+                         initargs=(programs,))
 
     def stop(self) -> None:
         """Terminate the pool's processes; its pending work is cancelled (a broken pool)."""
@@ -123,11 +134,12 @@ class FigurePool(ProcessPoolExecutor):
         return super().__exit__(exc_type, exc, tb)
 
 
-def figure_pool(workers: int = 1) -> FigurePool:
+def figure_pool(workers: int = 1, *, programs: bool = False) -> FigurePool:
     """A pool of ``workers`` spawned processes for :func:`generate_run_figures` (a context
     manager), started now: each imports the figure libraries while the caller goes on.
-    Spawned, not forked: the caller may have started JAX's threads."""
-    pool = FigurePool(workers)
+    Spawned, not forked: the caller may have started JAX's threads.  ``programs``: the processes
+    keep and load traced programs (:mod:`probgrasp.programs`), as a command does."""
+    pool = FigurePool(workers, programs)
     for _ in range(workers):
         pool.submit(_ready)
     return pool

@@ -53,7 +53,7 @@ def demo(
         # started before the heavy checks and the episode: its process imports the figure
         # libraries meanwhile (on a second CPU; JAX's import, the episode and the saving leave it
         # mostly idle); a refusal below stops it at once (FigurePool)
-        pool = stack.enter_context(figure_pool(workers)) if workers else None
+        pool = stack.enter_context(figure_pool(workers, programs=True)) if workers else None
         fitted = check_engines_fit([name], sc, "--engine")
         check_writable(out)
         check_memory(sc, [(name, fitted[name], {})])
