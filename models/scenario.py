@@ -470,8 +470,10 @@ def _check_one(v, check, name):
         raise ScenarioError(f"{name}: must be in [0, 1], got {v!r}")
     elif check == "prob_open" and not 0 < v < 1:
         raise ScenarioError(f"{name}: must be in (0, 1), got {v!r}")
-    elif check in ("int>=0", "int>=1", "int>=2") and not (isinstance(v, int) and int(check[-1]) <= v <= MAX_COUNT):
-        raise ScenarioError(f"{name}: must be an integer >= {check[-1]} and <= {MAX_COUNT} (a count), got {v!r}")
+    elif check in ("int>=0", "int>=1", "int>=2") and not (
+            isinstance(v, int) and int(check[-1]) <= v <= MAX_COUNT):
+        raise ScenarioError(
+            f"{name}: must be an integer >= {check[-1]} and <= {MAX_COUNT} (a count), got {v!r}")
     elif check == "seed" and not (isinstance(v, int) and 0 <= v <= MAX_SEED):
         raise ScenarioError(f"{name}: must be an integer >= 0 and <= {MAX_SEED} (a 64-bit seed), got {v!r}")
     elif check == "length" and not 0 < v <= MAX_LENGTH:

@@ -17,7 +17,8 @@ import xarray as xr
 __all__ = ["atomic_write_text", "atomic_write_bytes", "save_datatree", "save_datatrees", "load_datatree",
            "read_back", "atomic_path"]
 
-NETCDF_ENGINE = "netcdf4"  # netCDF4-python (libnetcdf): writes and reads a belief 7x faster than h5netcdf here
+# netCDF4-python (libnetcdf): writes and reads a belief ~7x faster than h5netcdf here
+NETCDF_ENGINE = "netcdf4"
 
 
 @contextlib.contextmanager
