@@ -8,6 +8,7 @@ naming the file.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 from probgrasp.rundir import RunDir, RunDirError
@@ -16,13 +17,14 @@ __all__ = ["build_report", "run_figures"]
 
 
 def run_figures(run_dir, *, engine: str | None = None, force: bool = False, failures: list | None = None,
-                beliefs: dict | None = None, pool=None):
+                beliefs: dict | None = None, pool=None, prepare_report: bool = False):
     """Every figure of a demo, compare, infer or session run, made from its saved beliefs when
     missing (or ``force``): :func:`probgrasp.reports.figures.generate_run_figures` on the run's
     scenario and the beliefs that :meth:`RunDir.beliefs_by_engine` loads (or ``beliefs``, already
     loaded), Fig. 4 of ``engine`` (default: ``summary.json``'s engine, else the first);
     ``pool``: :func:`probgrasp.reports.figures.run.figure_pool`, where the figures drawn from the
-    beliefs alone are made meanwhile."""
+    beliefs alone are made meanwhile; with ``prepare_report``, that process then prepares the
+    report that :func:`build_report_beside` will ask it for (:func:`_prepare_report`)."""
     from probgrasp.reports.figures import generate_run_figures
 
     run = RunDir(run_dir)
@@ -34,8 +36,21 @@ def run_figures(run_dir, *, engine: str | None = None, force: bool = False, fail
         except RunDirError:
             summary = None  # a corrupt summary is reported by the report, not by its figures
         engine = summary.get("engine") if isinstance(summary, dict) else None
+    after = (functools.partial(_prepare_report, run.path),) if prepare_report and pool is not None else ()
     return generate_run_figures(run.figures_dir, run.read_scenario(), beliefs, engine=engine,
-                                force=force, failures=failures, pool=pool)
+                                force=force, failures=failures, pool=pool, pool_after=after)
+
+
+def _prepare_report(run_dir) -> None:
+    """In the pool's process, once it has drawn its figures (while the caller draws its last):
+    :func:`probgrasp.reports.html.prepare_run_report` of the beliefs it wrote.  Best effort: a
+    belief not readable yet (another of the pool's processes still writing it) skips it."""
+    from probgrasp.reports.html import prepare_run_report
+
+    try:
+        prepare_run_report(RunDir(run_dir).load_beliefs())
+    except RunDirError:
+        pass
 
 
 def build_report(run_dir, *, force_figures: bool = False) -> tuple[Path, Path]:

@@ -11,6 +11,7 @@ anywhere else: it opens offline in any browser.  The cells come from
 from __future__ import annotations
 
 import base64
+import functools
 from pathlib import Path
 
 import jinja2
@@ -30,10 +31,22 @@ from probgrasp.reports.tables import (
     timeline,
 )
 
-__all__ = ["run_report", "sbc_record", "sbc_report"]
+__all__ = ["run_report", "sbc_record", "sbc_report", "prepare_run_report"]
 
 
+def prepare_run_report(beliefs) -> None:
+    """Pay :func:`run_report`'s first-call costs ahead of it: its template compiled, and the
+    diagnostics of ``beliefs`` (``(engine, t, DataTree)``) computed once, which loads their
+    compiled programs and ArviZ's first calls (together 0.2-0.3 s of a first report here)."""
+    _env().get_template("report.html.j2")
+    for _, _, dt in beliefs:
+        diag.diagnose(dt)
+
+
+@functools.cache
 def _env():
+    """The templates' environment, one per process: it compiles each template once (auto-reloaded
+    when the file changes)."""
     return jinja2.Environment(
         loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
         autoescape=jinja2.select_autoescape(["html", "j2"]), undefined=jinja2.StrictUndefined,

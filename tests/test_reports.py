@@ -829,6 +829,22 @@ def test_figures_drawn_in_a_pool_are_the_ones_drawn_here(run_dir, tmp_path):
             (run_dir / "figures" / f"{name}.png").read_bytes(), name
 
 
+def test_a_report_prepared_ahead_is_the_same_report(run_dir, tmp_path):
+    """The figure process prepares the report while the demo draws its last figures
+    (``run_figures(prepare_report=True)``): the report built after that is byte for byte the one
+    built without it, and preparing a run directory that has no beliefs yet is no error."""
+    from probgrasp.report import _prepare_report, build_report
+
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    html, md = build_report(copy)
+    before = html.read_bytes(), md.read_bytes()
+    _prepare_report(tmp_path / "missing")
+    _prepare_report(copy)
+    html, md = build_report(copy)
+    assert (html.read_bytes(), md.read_bytes()) == before
+
+
 def test_a_pool_left_on_an_error_is_stopped_not_waited_for():
     """A command that refuses its input after starting the pool (the heavy checks come after it)
     must not wait for the pool's imports: its process is terminated mid-import."""

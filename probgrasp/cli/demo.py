@@ -73,7 +73,7 @@ def demo(
         t0 = time.perf_counter()
         if result["beliefs"] is None:
             result["wait_saved"]()  # the figures read the files
-        run_figures(stage, engine=name, pool=pool, beliefs=result["beliefs"])
+        run_figures(stage, engine=name, pool=pool, beliefs=result["beliefs"], prepare_report=True)
         result["wait_saved"]()
         timings["figures_s"] = time.perf_counter() - t0
         run = RunDir(stage)

@@ -56,7 +56,7 @@ def _draw(builder, path) -> Exception | None:
 
 def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: str | None = None,
                          force: bool = False, failures: list | None = None,
-                         pool: ProcessPoolExecutor | None = None) -> list[FigureInfo]:
+                         pool: ProcessPoolExecutor | None = None, pool_after=()) -> list[FigureInfo]:
     """Every figure of a run, made into ``fig_dir`` only when missing there (or ``force``).
 
     ``scenario`` and ``beliefs`` (engine name -> its belief DataTrees in attempt order) are
@@ -65,7 +65,9 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
     the first). Returns the figures in report order with captions. With a ``failures`` list, a
     figure that cannot be made is skipped and ``(name, error)`` appended to it; without one, the
     error propagates.  With a ``pool`` (:func:`figure_pool`), the figures drawn from the beliefs
-    alone are made there, side by side with the others (the same files).
+    alone are made there, side by side with the others (the same files); ``pool_after``:
+    picklable callables queued there after them (run once it has drawn its share, while this
+    process may still draw; their results and errors are ignored).
     """
     fig_dir = Path(fig_dir)
     beliefs = {name: list(dts) for name, dts in beliefs.items() if len(dts)}
@@ -82,6 +84,8 @@ def generate_run_figures(fig_dir, scenario: Scenario, beliefs: dict, *, engine: 
         queue = sorted((j for j in todo if j.pooled), key=lambda j: not j.needs)
         try:
             futures = {j: pool.submit(_draw, j.builder, fig_dir / f"{j.name}.png") for j in queue}
+            for task in pool_after:
+                pool.submit(task)
         except BrokenProcessPool:  # its process died (or failed to start): draw them all here
             futures = {}
 
