@@ -93,33 +93,38 @@ def bench_demo(cfg) -> list[Figure]:
     env = dict(os.environ, PROBGRASP_CACHE_DIR=str(cache))
     env.pop("XLA_FLAGS", None)
     try:
-        floor = []
-        for _ in range(3):
-            imports = "import " + ", ".join(DEMO_LIBRARIES)
+        imports = "import " + ", ".join(DEMO_LIBRARIES)
+
+        def floor_run() -> float:
             wall, _, rc, output = _run_child([sys.executable, "-c", imports], env)
             if rc != 0:
                 raise RuntimeError(f"import floor: {output.strip()[-200:]}")
-            floor.append(wall)
-        figs.append(figure("demo", "import floor: a process importing the demo's libraries", "s", floor,
-                           note=", ".join(DEMO_LIBRARIES)))
-        floor_s = float(np.median(floor))
+            return wall
+
+        floor = [floor_run()]
         figs += _refusals(exe_cmd, env, outdir)
-        runs, phases = [], []
-        # the warm run three times (its median is judged: one run of it moves by 1 s here); the
-        # last draws every figure in the demo's own process: the figure process's share of the
-        # warm run, on this machine
+        runs, phases, ratios = [], [], []
+        # each demo run right after a run of its floor, and each ratio taken against that floor:
+        # these CPUs drift by up to 2x within minutes, so a floor measured before every demo run
+        # (one figure) moved the warm ratio by 0.8 between two fresh clones of one commit.  The
+        # warm run three times (the median of its ratios is judged; one run moves by 1 s here);
+        # the last draws every figure in the demo's own process: the figure process's share of
+        # the warm run, on this machine
         one_process = {"PROBGRASP_FIGURE_WORKERS": "0"}
         for label, extra_env, repeats in (("first run (empty compilation cache)", {}, 1),
                                           ("second run (warm persistent cache)", {}, 3),
                                           ("warm, figures in one process", one_process, 1)):
             cmd = exe_cmd + ["demo", "--out", str(outdir / "run"), "--force"]
-            walls = []
+            walls, paired = [], []
             for _ in range(repeats):
+                floor.append(floor_run())
                 wall, rss, rc, output = _run_child(cmd, dict(env, **extra_env))
                 walls.append(wall)
+                paired.append(wall / floor[-1])
                 if rc != 0:
                     break
             runs.append(float(np.median(walls)))
+            ratios.append((float(np.median(paired)), float(np.median(floor[-len(paired):]))))
             try:
                 ph = json.loads((outdir / "run" / "timings.json").read_text())
             except (OSError, ValueError):
@@ -132,16 +137,21 @@ def bench_demo(cfg) -> list[Figure]:
             figs.append(figure("demo", f"`probgrasp demo` wall, {label}", "s", walls, status=status,
                                extra={"peak_rss_mib": rss, "returncode": rc, "phases_s": ph},
                                note=f"peak RSS {rss:.0f} MiB; {runs_note}{split}{failed}"))
+        figs.insert(0, figure("demo", "import floor: a process importing the demo's libraries", "s", floor,
+                              note=", ".join(DEMO_LIBRARIES) + "; one run before each demo run"))
         n_entries = sum(1 for p in cache.rglob("*") if p.is_file())
         figs.append(figure("demo", "demo speed-up second / first run", "x", [runs[0] / runs[1]],
                            target=(">=", 2.0), note=f"{n_entries} cache files written"
                            + ("" if n_entries else " (the demo did not enable the cache: "
                                                  "jaxconfig.configure())")))
-        for label, wall, goal in (("warm cache", runs[1], ("<=", 2.0)), ("cold cache", runs[0], ("<=", 4.0)),
-                                  ("warm, figures in one process", runs[2], None)):
-            figs.append(ratio("demo", f"`probgrasp demo`, {label} / import floor", wall / floor_s,
-                              goal, measured=f"demo {wall:.1f} s",
-                              peer=f"import floor {floor_s:.1f} s"))
+        for label, wall, (r, floor_s), goal in (
+                ("warm cache", runs[1], ratios[1], ("<=", 2.0)),
+                ("cold cache", runs[0], ratios[0], ("<=", 4.0)),
+                ("warm, figures in one process", runs[2], ratios[2], None)):
+            figs.append(ratio("demo", f"`probgrasp demo`, {label} / import floor", r, goal,
+                              measured=f"demo {wall:.1f} s",
+                              peer=f"import floor {floor_s:.1f} s (each run against the floor run "
+                                   "before it)"))
     finally:
         shutil.rmtree(cache, ignore_errors=True)
         shutil.rmtree(outdir, ignore_errors=True)
