@@ -173,7 +173,8 @@ def _line_width(w: np.ndarray, h: float, axis: int) -> float:
     m = x.sum(-1)
     ok = m > 0
     p = x[ok] / m[ok][:, None]
-    ent = -np.sum(np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0), -1)
+    # p log p, with log 1 = 0 where p = 0: the same sum as masking those terms, one pass fewer
+    ent = -np.sum(p * np.log(np.where(p > 0, p, 1.0)), -1)
     return float(h * np.sum(m[ok] * np.exp(ent)) / m[ok].sum() / math.sqrt(2 * math.pi * math.e))
 
 

@@ -23,6 +23,7 @@ further information.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -199,7 +200,16 @@ def joint_model(model: GraspModel, scenario: Scenario, obs: Observations):
 
 
 def latent_sites(model: GraspModel, scenario: Scenario) -> tuple[str, ...]:
-    """Names of the latent sample sites of ``model.object_prior``, in model order."""
+    """Names of the latent sample sites of ``model.object_prior``, in model order (traced once
+    per model and scenario: a demo asked 24 times, 6 ms a trace)."""
+    try:
+        hash((model, scenario))
+    except TypeError:  # a model with an unhashable field: traced every time
+        return _latent_sites(model, scenario)
+    return _latent_sites_memo(model, scenario)
+
+
+def _latent_sites(model: GraspModel, scenario: Scenario) -> tuple[str, ...]:
     names = []
 
     def trace():  # abstract (eval_shape): only the site names are wanted, not op-by-op compiles
@@ -208,6 +218,9 @@ def latent_sites(model: GraspModel, scenario: Scenario) -> tuple[str, ...]:
 
     jax.eval_shape(trace)
     return tuple(names)
+
+
+_latent_sites_memo = functools.lru_cache(maxsize=128)(_latent_sites)
 
 
 def object_from_params(model: GraspModel, scenario: Scenario, params: dict) -> ObjectState:
