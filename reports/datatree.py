@@ -77,7 +77,7 @@ def resample_equal_weights(rng_key, log_weights, num_draws: int | None = None):
     Multinomial rather than systematic resampling so consecutive draws are independent
     (systematic indices are sorted, which ArviZ's autocorrelation-based ESS would misread).
     """
-    lw = normalise_log_weights(_on_device(log_weights))
+    lw = _normalised(_on_device(log_weights))
     c, d = lw.shape
     num_draws = d if num_draws is None else num_draws
     keys = jax.random.split(rng_key, c)
@@ -90,8 +90,13 @@ def _on_device(x):
     return x if isinstance(x, jax.Array) else jax.device_put(np.asarray(x))
 
 
+# one executable per shape instead of normalise_log_weights' ten operations dispatched one by
+# one (each an executable loaded from the compilation cache: 0.17 s of a demo's belief trees)
+_normalised = jax.jit(normalise_log_weights, static_argnames=("axis",))
+
+
 def _is_uniform(log_weights) -> bool:
-    lw = np.asarray(normalise_log_weights(_on_device(log_weights)))
+    lw = np.asarray(_normalised(_on_device(log_weights)))
     return bool(np.allclose(lw, lw[:, :1], atol=1e-6))
 
 
@@ -261,7 +266,7 @@ def belief_to_datatree(
     key = jax.random.fold_in(jax.random.PRNGKey(seed), attempt) if rng_key is None else rng_key
     k_resample, k_prior, k_pred = jax.random.split(key, 3)
     c, d = belief.shape
-    lw = np.asarray(normalise_log_weights(_on_device(belief.log_weights)))
+    lw = np.asarray(_normalised(_on_device(belief.log_weights)))
     missing = [s for s in sites if s not in belief.particles]
     if missing:
         raise ValueError(f"belief.particles: missing sites {missing} of model {model.name!r}")
