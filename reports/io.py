@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import tempfile
+import threading
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
@@ -69,8 +71,28 @@ def save_datatree(dt: xr.DataTree, path) -> Path:
     return path
 
 
+@contextlib.contextmanager
+def _interrupt_after():
+    """Hold Ctrl-C (SIGINT) until the block ends, then raise ``KeyboardInterrupt``: one raised
+    inside a netCDF4 read or write leaves xarray's netCDF lock held, and the clean-up that
+    follows waits for it forever (the command hangs).  The main thread only (signal handlers
+    live there), and only where SIGINT has Python's default handler."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
 def _write_netcdf(dt: xr.DataTree, path: Path) -> None:
-    with atomic_path(path, suffix=".nc") as tmp:
+    with atomic_path(path, suffix=".nc") as tmp, _interrupt_after():
         dt.to_netcdf(tmp, engine=NETCDF_ENGINE)
 
 
@@ -190,7 +212,7 @@ def load_datatree(path) -> xr.DataTree:
     key = _file_key(path)
     if key not in _LOADED:
         try:
-            with xr.open_datatree(path, engine=NETCDF_ENGINE) as dt:
+            with _interrupt_after(), xr.open_datatree(path, engine=NETCDF_ENGINE) as dt:
                 loaded = dt.load()
         except (OSError, ValueError, KeyError) as e:
             raise ValueError(f"{path}: not a readable netCDF DataTree ({type(e).__name__}: {e})") from e

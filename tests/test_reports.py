@@ -894,3 +894,37 @@ def test_a_saved_tree_is_remembered_as_a_fresh_read_gives_it(run_dir, tmp_path):
     assert remembered.identical(fresh)
     assert typed_attrs(remembered) == typed_attrs(fresh)
     assert type(fresh.attrs["count"]) is np.int64
+
+
+def test_ctrl_c_during_a_belief_write_is_raised_once_the_write_is_done(tmp_path, monkeypatch):
+    """A KeyboardInterrupt raised inside a netCDF4 write left xarray's netCDF lock held and the
+    command hung in the clean-up: Ctrl-C is held until the write returns, then raised (the file
+    is not kept, as for any error), and the next write is not blocked."""
+    import os
+    import signal
+    import threading
+
+    from probgrasp.reports import io
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        dt = xr.DataTree.from_dict({"posterior": xr.Dataset({"x0": (("chain", "draw"), np.zeros((1, 5)))})})
+        write = xr.DataTree.to_netcdf
+        seen = []
+
+        def interrupted_write(self, *args, **kwargs):
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C arrives in the middle of the write
+            seen.append("after the signal")
+            return write(self, *args, **kwargs)
+
+        monkeypatch.setattr(xr.DataTree, "to_netcdf", interrupted_write)
+        with pytest.raises(KeyboardInterrupt):
+            io.save_datatree(dt, tmp_path / "a.nc")
+        assert seen == ["after the signal"] and not (tmp_path / "a.nc").exists()
+        monkeypatch.setattr(xr.DataTree, "to_netcdf", write)
+        done = threading.Thread(target=io.save_datatree, args=(dt, tmp_path / "b.nc"), daemon=True)
+        done.start()
+        done.join(30)
+        assert not done.is_alive() and (tmp_path / "b.nc").is_file()
+    finally:
+        signal.signal(signal.SIGINT, previous)
