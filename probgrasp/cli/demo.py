@@ -62,6 +62,9 @@ def demo(
 
         bar = stack.enter_context(progress())
         stage = stack.enter_context(staged_run_dir(out, force=force))
+        if pool is not None:  # on an error, stopped before the staged directory is removed: it
+            # may be writing the beliefs there
+            stack.push(lambda exc_type, exc, tb: pool.stop() if exc_type is not None else None)
         task = bar.add_task(f"{sc.name}: closed loop with {name}", total=3)
         write_plugins_json(stage, plugins)
         t0 = time.perf_counter()
